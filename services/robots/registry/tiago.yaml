@@ -1,0 +1,44 @@
+# PAL TIAGo (single arm): the cross-embodiment target (stand-in for the paper's Linearbot).
+id: tiago
+description: PAL TIAGo with one 7-DoF arm, Hey5 hand, torso lift, pan-tilt head with an RGB-D camera
+urdf: tiago_description/robots/tiago.urdf
+locked_joints: ["caster_*", "suspension_*", "wheel_*", "hand_*"]
+base:
+  type: planar
+  frame: base_footprint
+  footprint: [[0.28, 0.0], [0.2587, 0.1072], [0.198, 0.198], [0.1072, 0.2587], [0.0, 0.28], [-0.1072, 0.2587],
+              [-0.198, 0.198], [-0.2587, 0.1072], [-0.28, 0.0], [-0.2587, -0.1072], [-0.198, -0.198],
+              [-0.1072, -0.2587], [0.0, -0.28], [0.1072, -0.2587], [0.198, -0.198], [0.2587, -0.1072]]
+  max_linear_velocity: 0.5
+  max_angular_velocity: 1.0
+  max_linear_acceleration: 0.5
+  max_angular_acceleration: 1.0
+torso: [torso_lift_joint]
+head: [head_1_joint, head_2_joint]
+arms:
+  right:
+    joints: [arm_1_joint, arm_2_joint, arm_3_joint, arm_4_joint, arm_5_joint, arm_6_joint, arm_7_joint]
+    ee_frame: hand_grasping_frame
+    wrist_link: wrist_ft_tool_link
+    gripper:
+      joints: [hand_index_virtual_1_joint, hand_index_flex_1_joint, hand_index_virtual_2_joint, hand_index_flex_2_joint, hand_index_virtual_3_joint, hand_index_flex_3_joint, hand_middle_virtual_1_joint, hand_middle_flex_1_joint, hand_middle_virtual_2_joint, hand_middle_flex_2_joint, hand_middle_virtual_3_joint, hand_middle_flex_3_joint, hand_ring_virtual_1_joint, hand_ring_flex_1_joint, hand_ring_virtual_2_joint, hand_ring_flex_2_joint, hand_ring_virtual_3_joint, hand_ring_flex_3_joint, hand_little_virtual_1_joint, hand_little_flex_1_joint, hand_little_virtual_2_joint, hand_little_flex_2_joint, hand_little_virtual_3_joint, hand_little_flex_3_joint, hand_thumb_virtual_1_joint, hand_thumb_flex_1_joint, hand_thumb_virtual_2_joint, hand_thumb_flex_2_joint]
+      open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+      closed: [0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70]
+    carried_posture: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+head_camera: head
+cameras:
+  head:
+    frame: xtion_rgb_optical_frame
+    width: 640
+    height: 400
+    hfov_deg: 58.0
+  right_wrist:
+    frame: wrist_ft_tool_link
+    offset: {xyz: [0.0, 0.0, -0.07], rpy: [1.22173, 0.0, 1.570796]}
+    width: 400
+    height: 240
+    hfov_deg: 80.0
+    depth_min_m: 0.07
+neutral:
+  torso_lift_joint: 0.15
+  head_2_joint: -0.35

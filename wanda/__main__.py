@@ -1,0 +1,5 @@
+import sys
+
+from wanda.cli import main
+
+sys.exit(main())

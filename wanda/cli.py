@@ -1,0 +1,126 @@
+"""``wanda`` command line: one entry point, subcommands import their engine module lazily."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+
+def _demo_record(args: argparse.Namespace) -> int:
+    from services.demo.sim.record import RecordConfig, record_demo
+
+    cfg = RecordConfig(
+        task=args.task,
+        seed=args.seed,
+        layout=args.layout,
+        head_resolution=tuple(args.head_resolution),
+        wrist_resolution=tuple(args.wrist_resolution),
+        fps=args.fps,
+        workers=args.workers,
+    )
+    result = record_demo(cfg, Path(args.out), ground_truth_dir=Path(args.ground_truth) if args.ground_truth else None)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def _demo_validate(args: argparse.Namespace) -> int:
+    from services.demo.validate import validate_bundle
+
+    problems = validate_bundle(Path(args.dir))
+    if not problems:
+        print(f"{args.dir}: valid")
+        return 0
+    if args.json:
+        print(json.dumps([p.as_dict() for p in problems], indent=2))
+    else:
+        print(f"{args.dir}: {len(problems)} problem(s)")
+        for p in problems:
+            print(f"  {p.where}: {p.problem}\n      hint: {p.hint}")
+    return 1
+
+
+def _demo_info(args: argparse.Namespace) -> int:
+    from services.demo.reader import bundle_info
+
+    print(json.dumps(bundle_info(Path(args.dir)), indent=2))
+    return 0
+
+
+def _demo_import_lerobot(args: argparse.Namespace) -> int:
+    from services.demo.lerobot_import import import_lerobot
+
+    problems = import_lerobot(
+        Path(args.dataset), Path(args.annotations), Path(args.out), episode_index=args.episode
+    )
+    for p in problems:
+        print(f"  {p.where}: {p.problem}\n      hint: {p.hint}")
+    return 1 if problems else 0
+
+
+def _world_export(args: argparse.Namespace) -> int:
+    from services.demo.sim.world_export import export_world
+
+    print(json.dumps(export_world(args.layout, Path(args.out), seed=args.seed), indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="wanda", description="WANDA synthetic data engine")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="source demonstrations: record (simulated), validate, inspect, import")
+    demo_sub = demo.add_subparsers(dest="demo_command", required=True)
+
+    rec = demo_sub.add_parser("record", help="record a simulated teleoperated demo as a bundle")
+    rec.add_argument("--task", default="drop_trash", choices=["drop_trash", "bimanual_box"])
+    rec.add_argument("--out", required=True, help="bundle directory to write")
+    rec.add_argument("--ground-truth", help="ground-truth sidecar directory (default: <out>.groundtruth)")
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--layout", type=int, default=0, help="house layout (0 = the demo house)")
+    rec.add_argument("--fps", type=float, default=30.0)
+    rec.add_argument("--head-resolution", type=int, nargs=2, default=(640, 400), metavar=("W", "H"))
+    rec.add_argument("--wrist-resolution", type=int, nargs=2, default=(400, 240), metavar=("W", "H"))
+    rec.add_argument("--workers", type=int, default=2, help="render processes")
+    rec.set_defaults(func=_demo_record)
+
+    val = demo_sub.add_parser("validate", help="check a bundle; exit 0 when valid, 1 with the problems")
+    val.add_argument("dir")
+    val.add_argument("--json", action="store_true", help="print problems as JSON")
+    val.set_defaults(func=_demo_validate)
+
+    info = demo_sub.add_parser("info", help="summarise a bundle as JSON")
+    info.add_argument("dir")
+    info.set_defaults(func=_demo_info)
+
+    imp = demo_sub.add_parser("import-lerobot", help="convert one episode of a LeRobot dataset into a bundle")
+    imp.add_argument("dataset", help="LeRobot dataset root (v2.1 or v3.0 layout)")
+    imp.add_argument("--annotations", required=True, help="annotations JSON (segments, objects, cameras)")
+    imp.add_argument("--out", required=True)
+    imp.add_argument("--episode", type=int, default=0)
+    imp.set_defaults(func=_demo_import_lerobot)
+
+    world = sub.add_parser("world", help="generated worlds")
+    world_sub = world.add_subparsers(dest="world_command", required=True)
+    exp = world_sub.add_parser("export", help="export a simulated room as a world package (mesh + splats)")
+    exp.add_argument("--layout", type=int, default=1)
+    exp.add_argument("--out", required=True)
+    exp.add_argument("--seed", type=int, default=0)
+    exp.set_defaults(func=_world_export)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
