@@ -21,7 +21,9 @@ def _demo_record(args: argparse.Namespace) -> int:
         fps=args.fps,
         workers=args.workers,
     )
-    result = record_demo(cfg, Path(args.out), ground_truth_dir=Path(args.ground_truth) if args.ground_truth else None)
+    result = record_demo(
+        cfg, Path(args.out), ground_truth_dir=Path(args.ground_truth) if args.ground_truth else None
+    )
     print(json.dumps(result, indent=2))
     return 0
 

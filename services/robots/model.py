@@ -82,7 +82,9 @@ class Robot:
         names = tuple(model.names[j] for j in range(2, model.njoints))
         for j in range(2, model.njoints):
             if model.joints[j].nq != 1:
-                raise ValueError(f"robot {spec.id}: joint {model.names[j]} is not 1-DoF; lock it in the registry")
+                raise ValueError(
+                    f"robot {spec.id}: joint {model.names[j]} is not 1-DoF; lock it in the registry"
+                )
         q_index = {model.names[j]: model.joints[j].idx_q for j in range(2, model.njoints)}
         robot = Robot(spec, model, collision_red, visual_red, names, locked_values, q_index)
         robot._check_spec()
@@ -92,7 +94,9 @@ class Robot:
         for arm_name, arm in self.spec.arms.items():
             for j in arm.joints:
                 if j not in self._joint_q_index:
-                    raise ValueError(f"robot {self.spec.id}: arm {arm_name} joint {j} is not an actuated joint")
+                    raise ValueError(
+                        f"robot {self.spec.id}: arm {arm_name} joint {j} is not an actuated joint"
+                    )
             for f in (arm.ee_frame, arm.wrist_link):
                 self.frame_id(f)
         for j in [*self.spec.torso, *self.spec.head]:

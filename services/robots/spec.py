@@ -78,7 +78,9 @@ class Arm(_Strict):
 class Base(_Strict):
     type: Literal["planar"] = "planar"
     frame: str = "base_footprint"
-    footprint: list[tuple[float, float]] = Field(min_length=3, description="polygon in the base frame, metres")
+    footprint: list[tuple[float, float]] = Field(
+        min_length=3, description="polygon in the base frame, metres"
+    )
     max_linear_velocity: float = Field(gt=0.0, description="m/s")
     max_angular_velocity: float = Field(gt=0.0, description="rad/s")
     max_linear_acceleration: float = Field(gt=0.0, description="m/s^2")
@@ -96,9 +98,16 @@ class RobotSpec(_Strict):
     arms: dict[str, Arm] = Field(min_length=1)
     cameras: dict[str, CameraMount] = Field(min_length=1)
     head_camera: str
-    neutral: dict[str, float] = Field(default_factory=dict, description="joint values for the default posture")
+    neutral: dict[str, float] = Field(
+        default_factory=dict, description="joint values for the default posture"
+    )
     joint_velocity_scale: float = Field(default=1.0, gt=0.0, le=1.0)
     joint_acceleration_limit: float = Field(default=2.0, gt=0.0, description="rad/s^2 (m/s^2 for prismatic)")
+    pybullet_drop_links: list[str] = Field(
+        default_factory=list,
+        description="link-name globs removed (with their subtrees) from the URDF given to pybullet, "
+        "whose shared-memory state holds at most ~121 joints",
+    )
     self_collision_skip_pairs: list[tuple[str, str]] = Field(
         default_factory=list, description="extra link pairs (beyond adjacent ones) never checked"
     )

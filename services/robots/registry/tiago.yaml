@@ -24,7 +24,7 @@ arms:
       joints: [hand_index_virtual_1_joint, hand_index_flex_1_joint, hand_index_virtual_2_joint, hand_index_flex_2_joint, hand_index_virtual_3_joint, hand_index_flex_3_joint, hand_middle_virtual_1_joint, hand_middle_flex_1_joint, hand_middle_virtual_2_joint, hand_middle_flex_2_joint, hand_middle_virtual_3_joint, hand_middle_flex_3_joint, hand_ring_virtual_1_joint, hand_ring_flex_1_joint, hand_ring_virtual_2_joint, hand_ring_flex_2_joint, hand_ring_virtual_3_joint, hand_ring_flex_3_joint, hand_little_virtual_1_joint, hand_little_flex_1_joint, hand_little_virtual_2_joint, hand_little_flex_2_joint, hand_little_virtual_3_joint, hand_little_flex_3_joint, hand_thumb_virtual_1_joint, hand_thumb_flex_1_joint, hand_thumb_virtual_2_joint, hand_thumb_flex_2_joint]
       open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
       closed: [0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70]
-    carried_posture: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    carried_posture: [0.48, -0.939, -2.99, 1.925, 0.13, -0.828, -1.016]
 head_camera: head
 cameras:
   head:

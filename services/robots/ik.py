@@ -1,0 +1,192 @@
+"""Whole-body inverse kinematics: damped least squares on stacked SE(3) errors.
+
+Targets are ``T_world_ee`` (4x4, world frame z up) per arm. The solver moves
+the arms that have a target, optionally the torso and the planar base, and
+respects joint limits by projection after each step. Errors are measured in
+the end-effector frame: position error in metres, rotation error as the
+angle of ``R_ee^T R_target`` in radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from services.robots.model import BASE_NQ, BASE_NV, FloatArray, Robot
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """Defaults tuned with bench/kinematics.py on tiago_dual (many short restarts beat few long runs)."""
+
+    max_iters: int = 60
+    pos_tol_m: float = 1e-3
+    rot_tol_rad: float = 1e-2
+    damping: float = 1e-3
+    rot_weight: float = 0.5
+    max_step: float = 0.8
+    use_torso: bool = True
+    use_base: bool = False
+    n_random_seeds: int = 40
+    stall_iters: int = 8
+
+
+@dataclass
+class IKResult:
+    success: bool
+    q: FloatArray
+    pos_err_m: dict[str, float]
+    rot_err_rad: dict[str, float]
+    iterations: int
+    seeds_tried: int = 1
+    seed_index: int = 0
+
+    @property
+    def worst_pos_err_m(self) -> float:
+        return max(self.pos_err_m.values())
+
+    @property
+    def worst_rot_err_rad(self) -> float:
+        return max(self.rot_err_rad.values())
+
+
+@dataclass
+class _Problem:
+    """Per-call precomputation: frame ids, active tangent columns, target SE3s."""
+
+    frame_ids: list[int]
+    arms: list[str]
+    targets: list[pin.SE3]
+    active_v: np.ndarray
+
+
+def active_tangent_columns(robot: Robot, arms: list[str], use_torso: bool, use_base: bool) -> np.ndarray:
+    """Indices into pinocchio's tangent vector of the DoFs the solver may move."""
+    cols: list[int] = list(range(BASE_NV)) if use_base else []
+    joints = [j for a in arms for j in robot.spec.arms[a].joints]
+    if use_torso:
+        joints = [*robot.spec.torso, *joints]
+    cols += [BASE_NV + robot.joint_index(j) for j in joints]
+    return np.asarray(sorted(set(cols)), dtype=int)
+
+
+def _errors(
+    robot: Robot, data: pin.Data, prob: _Problem
+) -> tuple[list[pin.SE3], dict[str, float], dict[str, float]]:
+    iMds, pos, rot = [], {}, {}
+    for arm, fid, target in zip(prob.arms, prob.frame_ids, prob.targets, strict=True):
+        iMd = data.oMf[fid].actInv(target)
+        iMds.append(iMd)
+        pos[arm] = float(np.linalg.norm(iMd.translation))
+        rot[arm] = float(np.linalg.norm(pin.log3(iMd.rotation)))
+    return iMds, pos, rot
+
+
+def _solve_from(robot: Robot, data: pin.Data, prob: _Problem, q0: FloatArray, cfg: IKConfig) -> IKResult:
+    model = robot.model
+    q = q0.copy()
+    lo, hi = robot.lower_limits, robot.upper_limits
+    n_rows = 6 * len(prob.arms)
+    w = np.ones(n_rows)
+    for k in range(len(prob.arms)):
+        w[6 * k + 3 : 6 * k + 6] = cfg.rot_weight
+    best_err = np.inf
+    stall = 0
+    it = 0
+    while True:
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        iMds, pos, rot = _errors(robot, data, prob)
+        converged = all(pos[a] <= cfg.pos_tol_m and rot[a] <= cfg.rot_tol_rad for a in prob.arms)
+        if converged or it >= cfg.max_iters:
+            return IKResult(converged, q, pos, rot, it)
+        total = sum(pos.values()) + cfg.rot_weight * sum(rot.values())
+        if total < best_err - 1e-6:
+            best_err, stall = total, 0
+        else:
+            stall += 1
+            if stall >= cfg.stall_iters:
+                return IKResult(False, q, pos, rot, it)
+        err = np.empty(n_rows)
+        J = np.empty((n_rows, prob.active_v.size))
+        for k, (fid, iMd) in enumerate(zip(prob.frame_ids, iMds, strict=True)):
+            err[6 * k : 6 * k + 6] = pin.log6(iMd).vector
+            Jf = pin.getFrameJacobian(model, data, fid, pin.LOCAL)[:, prob.active_v]
+            J[6 * k : 6 * k + 6] = -pin.Jlog6(iMd.inverse()) @ Jf
+        err *= w
+        J *= w[:, None]
+        dv_active = -J.T @ np.linalg.solve(J @ J.T + cfg.damping * np.eye(n_rows), err)
+        norm = np.linalg.norm(dv_active)
+        if norm > cfg.max_step:
+            dv_active *= cfg.max_step / norm
+        dv = np.zeros(model.nv)
+        dv[prob.active_v] = dv_active
+        q = pin.integrate(model, q, dv)
+        q[BASE_NQ:] = np.clip(q[BASE_NQ:], lo, hi)
+        it += 1
+
+
+def solve_ik(
+    robot: Robot,
+    data: pin.Data,
+    targets: dict[str, FloatArray],
+    q_seed: FloatArray,
+    cfg: IKConfig = IKConfig(),
+) -> IKResult:
+    """Single-seed whole-body IK from pinocchio configuration ``q_seed``.
+
+    ``targets`` maps arm name to ``T_world_ee``. Joints without a role
+    (other arm, head) stay at their seed values.
+    """
+    arms = list(targets)
+    prob = _Problem(
+        frame_ids=[robot.frame_id(robot.spec.arms[a].ee_frame) for a in arms],
+        arms=arms,
+        targets=[pin.SE3(np.asarray(targets[a], dtype=float)) for a in arms],
+        active_v=active_tangent_columns(robot, arms, cfg.use_torso, cfg.use_base),
+    )
+    q0 = q_seed.copy()
+    q0[BASE_NQ:] = np.clip(q0[BASE_NQ:], robot.lower_limits, robot.upper_limits)
+    return _solve_from(robot, data, prob, q0, cfg)
+
+
+def solve_ik_multiseed(
+    robot: Robot,
+    data: pin.Data,
+    targets: dict[str, FloatArray],
+    seeds: list[FloatArray],
+    cfg: IKConfig = IKConfig(),
+    rng: np.random.Generator | None = None,
+) -> IKResult:
+    """IK from each given seed (e.g. current, then source posture), then random seeds.
+
+    Random seeds keep the base and the non-active joints of the first seed and
+    draw active joints uniformly within limits. Returns the first converged
+    solution, else the one with the smallest worst-arm position error.
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    candidates = list(seeds)
+    arms = list(targets)
+    active_joint_idx = [robot.joint_index(j) for a in arms for j in robot.spec.arms[a].joints]
+    if cfg.use_torso:
+        active_joint_idx += robot.joint_indices(robot.spec.torso)
+    best: IKResult | None = None
+    n_total = len(candidates) + cfg.n_random_seeds
+    for k in range(n_total):
+        if k < len(candidates):
+            q0 = candidates[k]
+        else:
+            q0 = seeds[0].copy()
+            rand = robot.random_joints(rng)
+            q0[BASE_NQ + np.asarray(active_joint_idx)] = rand[active_joint_idx]
+        res = solve_ik(robot, data, targets, q0, cfg)
+        res.seeds_tried, res.seed_index = k + 1, k
+        if res.success:
+            return res
+        if best is None or res.worst_pos_err_m < best.worst_pos_err_m:
+            best = res
+    assert best is not None
+    best.seeds_tried = n_total
+    return best

@@ -1,0 +1,208 @@
+"""Robot registry, kinematics (against pybullet's FK), IK and self-collision."""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+import pytest
+import yaml
+
+from services.robots.collision import SelfCollisionChecker
+from services.robots.ik import IKConfig, solve_ik, solve_ik_multiseed
+from services.robots.kinematics import base_pose_matrix, camera_pose, ee_pose, frame_jacobian, frame_pose
+from services.robots.model import Robot, camera_intrinsics, load_robot
+from services.robots.pybullet_urdf import pybullet_urdf
+from services.robots.registry import UnknownRobotError, get_robot_spec, known_robots
+
+ROBOTS = ["tiago_dual", "tiago"]
+
+
+def test_registry_lists_both_robots() -> None:
+    assert {"tiago_dual", "tiago"} <= set(known_robots())
+    with pytest.raises(UnknownRobotError, match="registered robots"):
+        get_robot_spec("no_such_robot")
+
+
+def test_new_robot_is_data_only(tmp_path, monkeypatch) -> None:
+    """A registry folder added by env var adds a robot without code."""
+    raw = yaml.safe_load((get_robot_spec.__globals__["BUILTIN_REGISTRY"] / "tiago.yaml").read_text())
+    raw["id"] = "tiago_lab_copy"
+    raw["neutral"]["torso_lift_joint"] = 0.3
+    (tmp_path / "tiago_lab_copy.yaml").write_text(yaml.safe_dump(raw))
+    monkeypatch.setenv("WANDA_ROBOT_REGISTRY", str(tmp_path))
+    assert "tiago_lab_copy" in known_robots()
+    robot = Robot.from_spec(get_robot_spec("tiago_lab_copy"))
+    assert robot.neutral_joints()[robot.joint_index("torso_lift_joint")] == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("robot_id", ROBOTS)
+def test_reduced_model_locks_hands_and_wheels(robot_id: str) -> None:
+    robot = load_robot(robot_id)
+    assert not any(n.startswith(("hand_", "wheel_", "caster_")) for n in robot.joint_names)
+    assert robot.model.nq == 4 + robot.n_joints
+    for arm in robot.spec.arms.values():
+        assert all(j in robot.joint_names for j in arm.joints)
+
+
+def _pybullet_link_poses(robot: Robot, base_xyyaw, joints) -> dict[str, np.ndarray]:
+    cid = p.connect(p.DIRECT)
+    try:
+        body = p.loadURDF(str(pybullet_urdf(robot.spec)), useFixedBase=True, physicsClientId=cid)
+        x, y, yaw = base_xyyaw
+        p.resetBasePositionAndOrientation(
+            body, [x, y, 0], p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=cid
+        )
+        values = dict(robot.locked_values)
+        values.update(zip(robot.joint_names, joints, strict=True))
+        link_index = {}
+        for j in range(p.getNumJoints(body, physicsClientId=cid)):
+            info = p.getJointInfo(body, j, physicsClientId=cid)
+            name, link = info[1].decode(), info[12].decode()
+            link_index[link] = j
+            if name in values:
+                p.resetJointState(body, j, values[name], physicsClientId=cid)
+        out = {}
+        for link, j in link_index.items():
+            st = p.getLinkState(body, j, computeForwardKinematics=True, physicsClientId=cid)
+            T = np.eye(4)
+            T[:3, :3] = np.asarray(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
+            T[:3, 3] = st[4]
+            out[link] = T
+        return out
+    finally:
+        p.disconnect(cid)
+
+
+@pytest.mark.parametrize("robot_id", ROBOTS)
+def test_fk_matches_pybullet(robot_id: str) -> None:
+    robot = load_robot(robot_id)
+    data = robot.new_data()
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        base = (rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-np.pi, np.pi))
+        joints = robot.random_joints(rng)
+        ref = _pybullet_link_poses(robot, base, joints)
+        q = robot.q(base, joints)
+        checked = 0
+        for link, T_ref in ref.items():
+            if not robot.has_frame(link):
+                continue
+            T = frame_pose(robot, data, q, link)
+            assert np.abs(T[:3, 3] - T_ref[:3, 3]).max() <= 1e-6, link
+            assert np.abs(T[:3, :3] - T_ref[:3, :3]).max() <= 1e-6, link
+            checked += 1
+        assert checked >= 20
+
+
+def test_camera_pose_is_optical_and_intrinsics() -> None:
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    q = robot.q((1.0, 2.0, 0.3), robot.neutral_joints())
+    T = camera_pose(robot, data, q, "head")
+    # OpenCV optical: z forward roughly along the base heading, y down.
+    heading = np.array([np.cos(0.3), np.sin(0.3), 0.0])
+    assert T[:3, 2] @ heading > 0.8
+    assert T[:3, 1] @ np.array([0, 0, -1.0]) > 0.3
+    assert np.isclose(np.linalg.det(T[:3, :3]), 1.0)
+    K = camera_intrinsics(robot.camera("head"))
+    assert K[0, 2] == 320 and K[1, 2] == 200
+    # a point on the optical axis 2 m ahead projects to the principal point
+    p_cam = np.array([0.0, 0.0, 2.0])
+    uvw = K @ p_cam
+    assert np.allclose(uvw[:2] / uvw[2], [320, 200])
+    # wrist cameras look along the approach axis (x of the grasping frame)
+    for arm, cam in (("right", "right_wrist"), ("left", "left_wrist")):
+        T_cam = camera_pose(robot, data, q, cam)
+        T_ee = ee_pose(robot, data, q, arm)
+        assert T_cam[:3, 2] @ T_ee[:3, 0] > 0.9
+
+
+def test_jacobian_matches_finite_differences() -> None:
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    rng = np.random.default_rng(1)
+    q = robot.q((0.5, -0.2, 0.4), robot.random_joints(rng))
+    frame = robot.spec.arms["right"].ee_frame
+    J = frame_jacobian(robot, data, q, frame)
+    import pinocchio as pin
+
+    eps = 1e-6
+    p0 = frame_pose(robot, data, q, frame)[:3, 3]
+    for k in range(robot.model.nv):
+        dv = np.zeros(robot.model.nv)
+        dv[k] = eps
+        p1 = frame_pose(robot, data, pin.integrate(robot.model, q, dv), frame)[:3, 3]
+        assert np.allclose((p1 - p0) / eps, J[:3, k], atol=1e-4)
+
+
+def test_base_pose_matrix_matches_fk() -> None:
+    robot = load_robot("tiago_dual")
+    q = robot.q((1.5, -0.5, 2.0), robot.neutral_joints())
+    T = frame_pose(robot, robot.new_data(), q, robot.spec.base.frame)
+    assert np.allclose(T, base_pose_matrix(1.5, -0.5, 2.0), atol=1e-12)
+
+
+def _random_targets(robot: Robot, data, rng, n: int):
+    checker = SelfCollisionChecker(robot)
+    out = []
+    while len(out) < n:
+        joints = robot.random_joints(rng)
+        q = robot.q((0.0, 0.0, 0.0), joints)
+        if checker.in_collision(q):
+            continue
+        out.append((q, {a: ee_pose(robot, data, q, a) for a in robot.spec.arms}))
+    return out
+
+
+def test_dual_arm_ik_converges_within_limits() -> None:
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    rng = np.random.default_rng(7)
+    cfg = IKConfig()
+    n_ok = 0
+    cases = _random_targets(robot, data, rng, 30)
+    for _, targets in cases:
+        seed = robot.q((0.0, 0.0, 0.0), robot.neutral_joints())
+        res = solve_ik_multiseed(robot, data, targets, [seed], cfg, rng)
+        assert robot.within_limits(res.q[4:])
+        if res.success:
+            n_ok += 1
+            for arm, T in targets.items():
+                T_got = ee_pose(robot, data, res.q, arm)
+                assert np.linalg.norm(T_got[:3, 3] - T[:3, 3]) <= cfg.pos_tol_m + 1e-9
+                cos = (np.trace(T_got[:3, :3].T @ T[:3, :3]) - 1) / 2
+                assert np.arccos(np.clip(cos, -1, 1)) <= cfg.rot_tol_rad + 1e-9
+    assert n_ok >= 28
+
+
+def test_ik_respects_joint_limits_for_unreachable_target() -> None:
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    q0 = robot.q((0.0, 0.0, 0.0), robot.neutral_joints())
+    far = ee_pose(robot, data, q0, "right")
+    far[:3, 3] += [3.0, 0.0, 0.0]  # 3 m away: out of reach without the base
+    res = solve_ik(robot, data, {"right": far}, q0)
+    assert not res.success
+    assert robot.within_limits(res.q[4:])
+    # with the base free, the same target becomes reachable
+    res_base = solve_ik(robot, data, {"right": far}, q0, IKConfig(use_base=True, max_iters=300))
+    assert res_base.success
+    assert robot.within_limits(res_base.q[4:])
+
+
+def test_self_collision_detects_arm_through_torso() -> None:
+    robot = load_robot("tiago_dual")
+    checker = SelfCollisionChecker(robot)
+    assert not checker.in_collision(robot.q((0, 0, 0), robot.neutral_joints()))
+    assert not checker.in_collision(robot.q((0, 0, 0), robot.carried_joints()))
+    # swing the right arm down into the mobile base
+    joints = robot.carried_joints()
+    joints[robot.arm_joint_indices("right")] = [1.17, 1.19, 3.35, 0.9, -0.95, -1.39, 0.61]
+    bad = robot.q((0, 0, 0), joints)
+    assert checker.in_collision(bad)
+    assert ("base_link", "arm_right_5_link") in checker.colliding_pairs(bad)
+    # broadphase and narrow-phase agree on random postures
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        q = robot.q((0, 0, 0), robot.random_joints(rng))
+        assert checker.in_collision(q) == bool(checker.colliding_pairs(q))
