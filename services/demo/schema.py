@@ -21,11 +21,12 @@ the camera in the OpenCV optical convention (x right, y down, z forward).
 
 from __future__ import annotations
 
-from typing import Literal
+import re
+from typing import Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-FORMAT_NAME = "wanda-demo-bundle"
+FORMAT_NAME: Final = "wanda-demo-bundle"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 STATES = "states.parquet"
@@ -34,6 +35,9 @@ DEPTH_UNIT_M = 0.001  # depth PNGs hold millimetres
 # states.parquet columns besides one float64 column per joint (named as in Manifest.joint_names)
 # and one float64 column "gripper.<arm>" per arm in Manifest.arms (0 open .. 1 closed).
 STATE_COLUMNS = ("frame_index", "timestamp", "base_x", "base_y", "base_yaw")
+
+
+_NAME = re.compile(r"[A-Za-z0-9_\-]{1,64}")
 
 
 def rgb_frame_path(camera: str, frame: int) -> str:
@@ -60,6 +64,27 @@ def gripper_column(arm: str) -> str:
     return f"gripper.{arm}"
 
 
+def rgb_frames_dir(camera: str) -> str:
+    return f"cameras/{camera}/rgb"
+
+
+def depth_dir(camera: str) -> str:
+    return f"cameras/{camera}/depth"
+
+
+def masks_dir(camera: str) -> str:
+    return f"cameras/{camera}/masks"
+
+
+def mask_frames_dir(camera: str, obj: str) -> str:
+    return f"cameras/{camera}/masks/{obj}"
+
+
+def frame_file_name(frame: int) -> str:
+    """File name of frame ``frame`` inside an rgb/, depth/ or masks/<object>/ folder."""
+    return f"{frame:06d}.png"
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -83,6 +108,9 @@ class Mount(_Model):
 
 
 class CameraInfo(_Model):
+    """One camera. ``depth: false`` means the camera has no depth images at all (e.g. imported
+    LeRobot data): no ``depth/`` folder is expected and readers return no depth for it."""
+
     width: int = Field(gt=0, le=8192)
     height: int = Field(gt=0, le=8192)
     intrinsics: Intrinsics
@@ -90,6 +118,32 @@ class CameraInfo(_Model):
     rgb: Literal["video", "frames"] = "video"
     depth: bool = True
     mask_format: Literal["png", "rle"] = "png"
+
+
+class MaskRLE(_Model):
+    """Run-length masks of one object in one camera, ``cameras/<cam>/masks/<object>.rle.json``.
+
+    ``size`` is ``[height, width]``; ``frames`` maps a frame index (a JSON string key) to the
+    row-major run lengths of that frame's mask, starting with a run of background (possibly 0):
+    ``[bg, fg, bg, fg, ...]`` summing to ``height * width``. A frame absent from ``frames`` has no mask.
+    """
+
+    size: tuple[int, int]
+    frames: dict[int, list[int]] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _runs(self) -> MaskRLE:
+        h, w = self.size
+        if h <= 0 or w <= 0:
+            raise ValueError(f"size must be positive [height, width], got {list(self.size)}")
+        for frame, counts in self.frames.items():
+            if frame < 0:
+                raise ValueError(f"frame index {frame} is negative")
+            if any(c < 0 for c in counts):
+                raise ValueError(f"frame {frame}: run lengths must be non-negative")
+            if sum(counts) != h * w:
+                raise ValueError(f"frame {frame}: run lengths sum to {sum(counts)}, expected {h * w} (= h*w)")
+        return self
 
 
 class ObjectInfo(_Model):
@@ -130,7 +184,18 @@ class Manifest(_Model):
     head_camera: str
     objects: list[ObjectInfo] = Field(default_factory=list)
     segments: list[Segment] = Field(default_factory=list)
-    source: dict[str, str] = Field(default_factory=dict, description="free-form provenance (recorder, seed...)")
+    source: dict[str, str] = Field(
+        default_factory=dict, description="free-form provenance (recorder, seed...)"
+    )
+
+    @field_validator("cameras")
+    @classmethod
+    def _camera_names(cls, cameras: dict[str, CameraInfo]) -> dict[str, CameraInfo]:
+        # camera names become folder names under cameras/: nothing that could leave the bundle
+        for name in cameras:
+            if not _NAME.fullmatch(name):
+                raise ValueError(f"camera name {name!r} must match {_NAME.pattern} (it names a folder)")
+        return cameras
 
     def object_names(self) -> list[str]:
         return [o.name for o in self.objects]
