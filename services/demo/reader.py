@@ -257,7 +257,18 @@ class Bundle:
                         )
                     ]
                 )
-            return rle_decode(doc.frames[frame], h, w)
+            try:
+                return rle_decode(doc.frames[frame], h, w)
+            except ValueError as exc:
+                raise BundleError(
+                    [
+                        Problem(
+                            f"{schema.mask_rle_path(camera, obj)}:frames.{frame}",
+                            str(exc),
+                            "re-encode the mask",
+                        )
+                    ]
+                ) from exc
         relative = schema.mask_frame_path(camera, obj, frame)
         if not (self.root / relative).is_file():
             return None

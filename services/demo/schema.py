@@ -22,7 +22,7 @@ the camera in the OpenCV optical convention (x right, y down, z forward).
 from __future__ import annotations
 
 import re
-from typing import Final, Literal
+from typing import Annotated, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -125,25 +125,21 @@ class MaskRLE(_Model):
 
     ``size`` is ``[height, width]``; ``frames`` maps a frame index (a JSON string key) to the
     row-major run lengths of that frame's mask, starting with a run of background (possibly 0):
-    ``[bg, fg, bg, fg, ...]`` summing to ``height * width``. A frame absent from ``frames`` has no mask.
+    ``[bg, fg, bg, fg, ...]`` summing to ``height * width`` (see :meth:`bad_frames`). A frame
+    absent from ``frames`` has no mask.
     """
 
-    size: tuple[int, int]
-    frames: dict[int, list[int]] = Field(default_factory=dict)
+    size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
+    frames: dict[Annotated[int, Field(ge=0)], list[Annotated[int, Field(ge=0)]]] = Field(default_factory=dict)
 
-    @model_validator(mode="after")
-    def _runs(self) -> MaskRLE:
+    def bad_frames(self) -> list[tuple[int, str]]:
+        """``(frame, why)`` for every frame whose runs do not cover exactly ``height * width`` pixels."""
         h, w = self.size
-        if h <= 0 or w <= 0:
-            raise ValueError(f"size must be positive [height, width], got {list(self.size)}")
-        for frame, counts in self.frames.items():
-            if frame < 0:
-                raise ValueError(f"frame index {frame} is negative")
-            if any(c < 0 for c in counts):
-                raise ValueError(f"frame {frame}: run lengths must be non-negative")
-            if sum(counts) != h * w:
-                raise ValueError(f"frame {frame}: run lengths sum to {sum(counts)}, expected {h * w} (= h*w)")
-        return self
+        return [
+            (frame, f"run lengths sum to {sum(counts)}, expected {h * w} (= height * width)")
+            for frame, counts in self.frames.items()
+            if sum(counts) != h * w
+        ]
 
 
 class ObjectInfo(_Model):

@@ -247,6 +247,14 @@ def _check_mask_files(
         doc = _load_rle(out, root, rel)
         if doc is None:
             continue
+        bad = doc.bad_frames()
+        out.limited(
+            [(f"{rel}:frames.{f}", why) for f, why in bad[:3]],
+            len(bad),
+            "re-encode the mask",
+            rel,
+            _more("bad frames"),
+        )
         if tuple(doc.size) != (cam.height, cam.width):
             out.add(
                 f"{rel}:size",
