@@ -190,3 +190,42 @@ def solve_ik_multiseed(
     assert best is not None
     best.seeds_tried = n_total
     return best
+
+
+def look_at(
+    robot: Robot,
+    data: pin.Data,
+    q: FloatArray,
+    camera: str,
+    p_world: FloatArray,
+    joints: list[str] | None = None,
+    iters: int = 12,
+) -> FloatArray:
+    """Pinocchio configuration with the head joints turned so ``camera``'s optical axis points at ``p_world``.
+
+    Gauss-Newton on the angle between the camera's z axis (OpenCV optical frame) and
+    the direction to the point, over ``joints`` (the registry's head joints by default),
+    within joint limits. Other coordinates of ``q`` are unchanged.
+    """
+    from services.robots.kinematics import camera_pose
+
+    names = joints if joints is not None else robot.spec.head
+    idx_j = np.asarray(robot.joint_indices(names))
+    cols = BASE_NV + idx_j
+    frame = robot.camera(camera).frame
+    q = q.copy()
+    for _ in range(iters):
+        T = camera_pose(robot, data, q, camera)
+        d = np.asarray(p_world, dtype=float) - T[:3, 3]
+        d /= max(np.linalg.norm(d), 1e-9)
+        err = np.cross(T[:3, 2], d)
+        if np.linalg.norm(err) < 1e-4 and T[:3, 2] @ d > 0:
+            break
+        if T[:3, 2] @ d < 0:  # pointing away: rotate by a big step about any perpendicular axis
+            err = err / max(np.linalg.norm(err), 1e-9) * 1.0
+        J = pin.computeFrameJacobian(robot.model, data, q, robot.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)[3:, cols]
+        dq = np.linalg.lstsq(J, err, rcond=None)[0]
+        q[BASE_NQ + idx_j] = np.clip(
+            q[BASE_NQ + idx_j] + np.clip(dq, -0.5, 0.5), robot.lower_limits[idx_j], robot.upper_limits[idx_j]
+        )
+    return q

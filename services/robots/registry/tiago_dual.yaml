@@ -26,7 +26,7 @@ arms:
       joints: [hand_right_index_virtual_1_joint, hand_right_index_flex_1_joint, hand_right_index_virtual_2_joint, hand_right_index_flex_2_joint, hand_right_index_virtual_3_joint, hand_right_index_flex_3_joint, hand_right_middle_virtual_1_joint, hand_right_middle_flex_1_joint, hand_right_middle_virtual_2_joint, hand_right_middle_flex_2_joint, hand_right_middle_virtual_3_joint, hand_right_middle_flex_3_joint, hand_right_ring_virtual_1_joint, hand_right_ring_flex_1_joint, hand_right_ring_virtual_2_joint, hand_right_ring_flex_2_joint, hand_right_ring_virtual_3_joint, hand_right_ring_flex_3_joint, hand_right_little_virtual_1_joint, hand_right_little_flex_1_joint, hand_right_little_virtual_2_joint, hand_right_little_flex_2_joint, hand_right_little_virtual_3_joint, hand_right_little_flex_3_joint, hand_right_thumb_virtual_1_joint, hand_right_thumb_flex_1_joint, hand_right_thumb_virtual_2_joint, hand_right_thumb_flex_2_joint]
       open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
       closed: [0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70]
-    carried_posture: [-0.213, -0.747, 1.415, 2.1, 0.869, -0.395, -1.313]
+    carried_posture: [-0.003, -0.531, 0.969, 1.634, -1.209, 0.582, 0.405]
   left:
     joints: [arm_left_1_joint, arm_left_2_joint, arm_left_3_joint, arm_left_4_joint, arm_left_5_joint,
              arm_left_6_joint, arm_left_7_joint]
@@ -36,7 +36,7 @@ arms:
       joints: [hand_left_index_virtual_1_joint, hand_left_index_flex_1_joint, hand_left_index_virtual_2_joint, hand_left_index_flex_2_joint, hand_left_index_virtual_3_joint, hand_left_index_flex_3_joint, hand_left_middle_virtual_1_joint, hand_left_middle_flex_1_joint, hand_left_middle_virtual_2_joint, hand_left_middle_flex_2_joint, hand_left_middle_virtual_3_joint, hand_left_middle_flex_3_joint, hand_left_ring_virtual_1_joint, hand_left_ring_flex_1_joint, hand_left_ring_virtual_2_joint, hand_left_ring_flex_2_joint, hand_left_ring_virtual_3_joint, hand_left_ring_flex_3_joint, hand_left_little_virtual_1_joint, hand_left_little_flex_1_joint, hand_left_little_virtual_2_joint, hand_left_little_flex_2_joint, hand_left_little_virtual_3_joint, hand_left_little_flex_3_joint, hand_left_thumb_virtual_1_joint, hand_left_thumb_flex_1_joint, hand_left_thumb_virtual_2_joint, hand_left_thumb_flex_2_joint]
       open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
       closed: [0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70]
-    carried_posture: [0.148, -0.45, 1.537, 2.052, 0.942, 0.245, 0.786]
+    carried_posture: [-0.277, -0.469, 0.667, 1.747, 1.478, -0.627, 1.096]
 head_camera: head
 cameras:
   head:

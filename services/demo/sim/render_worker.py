@@ -1,0 +1,152 @@
+"""Render processes for the simulated recorder: world + robot in pybullet, one frame at a time.
+
+Each process owns one pybullet DIRECT client with the EGL plugin (TinyRenderer
+fallback), the spawned layout and the robot. A frame job carries the true
+state; the result holds, per camera, the noisy RGB (uint8), noisy depth
+(uint16 mm), and the segmentation (int32 body ids). Camera poses come from
+pinocchio FK (OpenCV optical frame) and are converted to OpenGL in
+services.rendering.gl, the one place that knows both conventions.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from services.demo.sim.layout import house_layout
+from services.demo.sim.sensors import simulate_depth, simulate_rgb
+from services.demo.sim.world import SpawnedWorld, enable_egl, render_kwargs, renderer, spawn_world
+from services.rendering.gl import linearize_depth, projection_matrix_gl, to_pybullet, view_matrix_gl
+from services.robots.kinematics import camera_pose
+from services.robots.model import Robot, camera_intrinsics, load_robot
+from services.robots.pybullet_urdf import pybullet_urdf
+from services.robots.spec import CameraMount
+
+
+@dataclass(frozen=True)
+class CameraSetup:
+    name: str
+    mount: CameraMount  # resolution already set to the recording's
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    robot_id: str
+    layout_id: int
+    layout_seed: int
+    asset_root: str
+    cameras: tuple[CameraSetup, ...]
+    noise_seed: int
+    sensor_noise: bool = True
+
+
+@dataclass(frozen=True)
+class FrameJob:
+    frame: int
+    base: NDArray[np.float64]
+    joints: NDArray[np.float64]
+    grippers: dict[str, float]
+    object_poses: dict[str, NDArray[np.float64]]
+    gains: NDArray[np.float64]  # (3,) RGB gains of this frame
+
+
+@dataclass
+class FrameResult:
+    frame: int
+    rgb: dict[str, NDArray[np.uint8]]
+    depth_mm: dict[str, NDArray[np.uint16]]
+    seg: dict[str, NDArray[np.int32]]
+
+
+class RobotScene:
+    """A pybullet client holding the layout and the robot, posed per frame."""
+
+    def __init__(self, cfg: WorkerConfig):
+        self.cfg = cfg
+        self.robot: Robot = load_robot(cfg.robot_id)
+        self.data = self.robot.new_data()
+        self.client = p.connect(p.DIRECT)
+        enable_egl(self.client)
+        layout = house_layout(cfg.layout_id, cfg.layout_seed)
+        asset_dir = Path(cfg.asset_root) / f"worker-{os.getpid()}-{self.client}"
+        self.world: SpawnedWorld = spawn_world(self.client, layout, asset_dir)
+        self.robot_body = p.loadURDF(
+            str(pybullet_urdf(self.robot.spec)), useFixedBase=True, physicsClientId=self.client
+        )
+        self.joint_index: dict[str, int] = {}
+        for j in range(p.getNumJoints(self.robot_body, physicsClientId=self.client)):
+            info = p.getJointInfo(self.robot_body, j, physicsClientId=self.client)
+            self.joint_index[info[1].decode()] = j
+        for name, value in self.robot.locked_values.items():
+            if name in self.joint_index:
+                p.resetJointState(self.robot_body, self.joint_index[name], value, physicsClientId=self.client)
+
+    def set_state(self, job: FrameJob) -> None:
+        c = self.client
+        x, y, yaw = job.base
+        p.resetBasePositionAndOrientation(
+            self.robot_body, [x, y, 0.0], p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c
+        )
+        values = dict(zip(self.robot.joint_names, job.joints, strict=True))
+        for arm, closure in job.grippers.items():
+            values.update(self.robot.gripper_joint_values(arm, closure))
+        for name, v in values.items():
+            if name in self.joint_index:
+                p.resetJointState(self.robot_body, self.joint_index[name], float(v), physicsClientId=c)
+        for name, T in job.object_poses.items():
+            if name in self.world.objects:
+                quat = Rotation.from_matrix(T[:3, :3]).as_quat()
+                p.resetBasePositionAndOrientation(
+                    self.world.objects[name], T[:3, 3].tolist(), quat.tolist(), physicsClientId=c
+                )
+
+    def render_camera(self, cam: CameraSetup, T_world_cam: NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = cam.mount
+        K = camera_intrinsics(m)
+        view = to_pybullet(view_matrix_gl(T_world_cam))
+        proj = to_pybullet(projection_matrix_gl(K, m.width, m.height, m.near_m, m.far_m))
+        _, _, rgba, zbuf, seg = p.getCameraImage(
+            m.width, m.height, viewMatrix=view, projectionMatrix=proj, physicsClientId=self.client,
+            **render_kwargs(renderer(self.client)),
+        )
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(m.height, m.width, 4)[..., :3]
+        depth = linearize_depth(np.asarray(zbuf).reshape(m.height, m.width), m.near_m, m.far_m)
+        return rgb, depth, np.asarray(seg, dtype=np.int32).reshape(m.height, m.width)
+
+    def render(self, job: FrameJob) -> FrameResult:
+        self.set_state(job)
+        q = self.robot.q(job.base, job.joints)
+        out = FrameResult(job.frame, {}, {}, {})
+        for k, cam in enumerate(self.cfg.cameras):
+            T = camera_pose(self.robot, self.data, q, cam.name)
+            rgb, depth, seg = self.render_camera(cam, T)
+            rng = np.random.default_rng([self.cfg.noise_seed, job.frame, k])
+            fx = float(camera_intrinsics(cam.mount)[0, 0])
+            if self.cfg.sensor_noise:
+                out.rgb[cam.name] = simulate_rgb(rgb, job.gains, rng)
+                out.depth_mm[cam.name] = simulate_depth(depth, fx, cam.mount.depth_min_m, cam.mount.depth_max_m, rng)
+            else:
+                out.rgb[cam.name] = rgb.copy()
+                ok = np.isfinite(depth) & (depth >= cam.mount.depth_min_m) & (depth <= cam.mount.depth_max_m)
+                out.depth_mm[cam.name] = np.where(ok, np.round(np.nan_to_num(depth) * 1000), 0).astype(np.uint16)
+            out.seg[cam.name] = seg
+        return out
+
+
+_scene: RobotScene | None = None
+
+
+def init_worker(cfg: WorkerConfig) -> None:
+    global _scene
+    _scene = RobotScene(cfg)
+
+
+def render_frame(job: FrameJob) -> FrameResult:
+    assert _scene is not None, "init_worker was not called in this process"
+    return _scene.render(job)

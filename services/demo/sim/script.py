@@ -1,0 +1,242 @@
+"""Scripted teleoperation: a builder that appends per-frame robot and object states.
+
+The builder keeps the *true* state of the demo (world frame, z up): base pose
+``(x, y, yaw)``, joint vector, gripper closures, object poses ``T_world_obj``
+and which arm holds which object. Motions are appended as whole primitives
+(drive along a path, move an arm in joint space or along a Cartesian line,
+close a gripper); the head tracks a look-at point with a first-order lag
+the way an operator's head-camera view follows the target.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.demo.schema import Segment
+from services.demo.sim.motion import interpolate_poses, min_jerk, smooth_noise, turn_drive_turn
+from services.robots.ik import IKConfig, IKResult, look_at, solve_ik, solve_ik_multiseed
+from services.robots.kinematics import ee_pose
+from services.robots.model import BASE_NQ, Robot
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+
+class ScriptError(RuntimeError):
+    """The scripted operator could not perform a motion (unreachable target, no path)."""
+
+
+@dataclass
+class Script:
+    """Per-frame true states of a recorded demo."""
+
+    fps: float
+    robot_id: str
+    base: FloatArray  # (N, 3) world x, y, yaw
+    joints: FloatArray  # (N, J)
+    grippers: dict[str, FloatArray]  # arm -> (N,) closure 0 open .. 1 closed
+    object_poses: dict[str, FloatArray]  # name -> (N, 4, 4) T_world_obj
+    segments: list[Segment]
+    releases: list[tuple[str, int]] = field(default_factory=list)  # (object, frame) dropped under gravity
+    look_targets: FloatArray | None = None  # (N, 3) where the operator looked
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.base)
+
+
+class ScriptBuilder:
+    def __init__(
+        self,
+        robot: Robot,
+        fps: float,
+        base: tuple[float, float, float],
+        joints: FloatArray,
+        objects: dict[str, FloatArray],
+        rng: np.random.Generator,
+        tremor_m: float = 0.0015,
+        head_lag_s: float = 0.25,
+    ):
+        self.robot = robot
+        self.data = robot.new_data()
+        self.fps = fps
+        self.rng = rng
+        self.tremor_m = tremor_m
+        self.head_alpha = 1.0 - math.exp(-1.0 / (head_lag_s * fps))
+        self.base = np.asarray(base, dtype=float)
+        self.joints = np.asarray(joints, dtype=float).copy()
+        self.grip = {arm: 0.0 for arm in robot.spec.arms}
+        self.objects = {k: np.asarray(v, dtype=float).copy() for k, v in objects.items()}
+        self.attached: dict[str, tuple[str, FloatArray]] = {}  # object -> (arm, T_ee_obj)
+        self.look: FloatArray = np.zeros(3)
+        self._frames_base: list[FloatArray] = []
+        self._frames_joints: list[FloatArray] = []
+        self._frames_grip: list[dict[str, float]] = []
+        self._frames_obj: list[dict[str, FloatArray]] = []
+        self._frames_look: list[FloatArray] = []
+        self.segments: list[Segment] = []
+        self.releases: list[tuple[str, int]] = []
+        self._segment_start = 0
+
+    # ---- state helpers -----------------------------------------------------
+    @property
+    def frame(self) -> int:
+        return len(self._frames_base)
+
+    def q(self, base: FloatArray | None = None, joints: FloatArray | None = None) -> FloatArray:
+        return self.robot.q(self.base if base is None else base, self.joints if joints is None else joints)
+
+    def ee(self, arm: str, joints: FloatArray | None = None, base: FloatArray | None = None) -> FloatArray:
+        return ee_pose(self.robot, self.data, self.q(base, joints), arm)
+
+    def look_at_point(self, p_world: FloatArray | tuple[float, float, float]) -> None:
+        self.look = np.asarray(p_world, dtype=float)
+
+    def _emit(self) -> None:
+        q = self.look_target_q()
+        # first-order lag on the head joints: the operator's view follows the target
+        head_idx = self.robot.joint_indices(self.robot.spec.head)
+        target_head = q[BASE_NQ:][head_idx]
+        if self._frames_joints:
+            self.joints[head_idx] += self.head_alpha * (target_head - self.joints[head_idx])
+        else:
+            self.joints[head_idx] = target_head
+        qf = self.q()
+        for obj, (arm, T_ee_obj) in self.attached.items():
+            self.objects[obj] = ee_pose(self.robot, self.data, qf, arm) @ T_ee_obj
+        self._frames_base.append(self.base.copy())
+        self._frames_joints.append(self.joints.copy())
+        self._frames_grip.append(dict(self.grip))
+        self._frames_obj.append({k: v.copy() for k, v in self.objects.items()})
+        self._frames_look.append(self.look.copy())
+
+    def look_target_q(self) -> FloatArray:
+        return look_at(self.robot, self.data, self.q(), self.robot.spec.head_camera, self.look)
+
+    # ---- segments --------------------------------------------------------------
+    def begin_segment(self) -> None:
+        self._segment_start = self.frame
+
+    def end_segment(self, kind: str, arms: list[str] | None = None, obj: str | None = None, label: str = "") -> None:
+        self.segments.append(
+            Segment(kind=kind, start=self._segment_start, end=self.frame, arms=arms or [], object=obj, label=label)  # type: ignore[arg-type]
+        )
+        self._segment_start = self.frame
+
+    # ---- primitives ------------------------------------------------------------
+    def hold(self, seconds: float) -> None:
+        for _ in range(max(1, int(round(seconds * self.fps)))):
+            self._emit()
+
+    def drive(self, waypoints: list[tuple[float, float]], end_yaw: float | None) -> None:
+        b = self.robot.spec.base
+        traj = turn_drive_turn(
+            [(float(self.base[0]), float(self.base[1])), *waypoints[1:]],
+            float(self.base[2]),
+            end_yaw,
+            self.fps,
+            b.max_linear_velocity * 0.8,
+            b.max_angular_velocity * 0.6,
+            b.max_linear_acceleration * 0.6,
+            b.max_angular_acceleration * 0.6,
+        )
+        for pose in traj:
+            self.base = pose.copy()
+            self._emit()
+
+    def move_joints(self, target: FloatArray, seconds: float, arms: list[str] | None = None) -> None:
+        """Min-jerk joint-space move of the given arms (all joints except the head if ``arms`` is None)."""
+        if arms is None:
+            idx = [i for i, n in enumerate(self.robot.joint_names) if n not in self.robot.spec.head]
+        else:
+            idx = [i for a in arms for i in self.robot.arm_joint_indices(a)] + self.robot.joint_indices(
+                self.robot.spec.torso
+            )
+        start = self.joints.copy()
+        n = max(1, int(round(seconds * self.fps)))
+        for k in range(1, n + 1):
+            s = float(min_jerk(np.array([k / n]))[0])
+            self.joints[idx] = start[idx] + s * (target[idx] - start[idx])
+            self._emit()
+
+    def move_cartesian(
+        self, targets: dict[str, FloatArray], seconds: float, tremor: bool = True, use_torso: bool = True
+    ) -> None:
+        """Straight-line (slerp) end-effector motion of one or more arms, per-frame IK warm-started."""
+        n = max(1, int(round(seconds * self.fps)))
+        starts = {arm: self.ee(arm) for arm in targets}
+        s = min_jerk(np.arange(1, n + 1) / n)
+        paths = {arm: interpolate_poses(starts[arm], T, s) for arm, T in targets.items()}
+        noise = {
+            arm: smooth_noise(self.rng, n, 3, self.tremor_m if tremor else 0.0, cutoff_frames=6.0)
+            * np.sin(np.pi * np.arange(1, n + 1) / n)[:, None]
+            for arm in targets
+        }
+        cfg = IKConfig(use_torso=use_torso, max_iters=40, stall_iters=10)
+        for k in range(n):
+            tg = {}
+            for arm in targets:
+                T = paths[arm][k].copy()
+                T[:3, 3] += noise[arm][k]
+                tg[arm] = T
+            res = solve_ik(self.robot, self.data, tg, self.q(), cfg)
+            if res.worst_pos_err_m > 0.01:
+                raise ScriptError(f"Cartesian move lost track: error {res.worst_pos_err_m:.3f} m at step {k}/{n}")
+            self.joints = res.q[BASE_NQ:].copy()
+            self._emit()
+
+    def set_gripper(self, arm: str, closure: float, seconds: float) -> None:
+        n = max(1, int(round(seconds * self.fps)))
+        start = self.grip[arm]
+        for k in range(1, n + 1):
+            self.grip[arm] = start + float(min_jerk(np.array([k / n]))[0]) * (closure - start)
+            self._emit()
+
+    def attach(self, obj: str, arm: str) -> None:
+        T_world_ee = self.ee(arm)
+        self.attached[obj] = (arm, np.linalg.inv(T_world_ee) @ self.objects[obj])
+
+    def detach(self, obj: str, drop: bool) -> None:
+        self.attached.pop(obj)
+        if drop:
+            self.releases.append((obj, self.frame))
+
+    # ---- IK for key poses ----------------------------------------------------
+    def solve_key_pose(
+        self, targets: dict[str, FloatArray], base: FloatArray | None = None, tries: int = 6
+    ) -> IKResult:
+        """Multi-seed whole-body IK (torso free); among solutions keep the one farthest from joint limits."""
+        seeds = [self.q(base), self.q(base, self.robot.carried_joints(self.joints))]
+        best: tuple[float, IKResult] | None = None
+        idx = [i for a in targets for i in self.robot.arm_joint_indices(a)]
+        lo, hi = self.robot.lower_limits[idx], self.robot.upper_limits[idx]
+        for _ in range(tries):
+            res = solve_ik_multiseed(self.robot, self.data, targets, seeds, IKConfig(), self.rng)
+            if not res.success:
+                continue
+            j = res.q[BASE_NQ:][idx]
+            score = float(np.min(np.minimum(j - lo, hi - j))) - 0.05 * float(np.linalg.norm(j - self.joints[idx]))
+            if best is None or score > best[0]:
+                best = (score, res)
+        if best is None:
+            raise ScriptError(f"no IK solution for {sorted(targets)} targets")
+        return best[1]
+
+    def build(self, robot_id: str) -> Script:
+        n = self.frame
+        return Script(
+            fps=self.fps,
+            robot_id=robot_id,
+            base=np.asarray(self._frames_base),
+            joints=np.asarray(self._frames_joints),
+            grippers={a: np.array([g[a] for g in self._frames_grip]) for a in self.robot.spec.arms},
+            object_poses={o: np.stack([f[o] for f in self._frames_obj]) for o in self.objects} if n else {},
+            segments=list(self.segments),
+            releases=list(self.releases),
+            look_targets=np.asarray(self._frames_look),
+        )
