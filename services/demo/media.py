@@ -144,13 +144,16 @@ def iter_video(path: Path) -> Generator[RGBImage, None, None]:
         raise MediaError(f"{path}: unreadable video ({exc})") from exc
 
 
-def iter_video_timed(path: Path) -> Iterator[tuple[float, RGBImage]]:
-    """Decode every frame in order as ``(presentation time in s from the stream start, RGB uint8)``."""
+def iter_video_timed(path: Path, start_s: float = 0.0) -> Generator[tuple[float, RGBImage], None, None]:
+    """Decode frames in order as ``(presentation time in s from the stream start, RGB uint8)``,
+    beginning at the keyframe at or before ``start_s`` (frames before ``start_s`` may be yielded)."""
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             start = stream.start_time or 0
             tb = stream.time_base
+            if start_s > 0 and tb is not None:
+                container.seek(start + int(start_s / tb), stream=stream, backward=True, any_frame=False)
             for i, frame in enumerate(container.decode(stream)):
                 if frame.pts is None or tb is None:
                     t = i / float(stream.average_rate or 1)

@@ -96,6 +96,25 @@ def _inside_convex(poly: FloatArray, X: FloatArray, Y: FloatArray) -> NDArray[np
     return inside
 
 
+def with_swept_radius(
+    grid: OccupancyGrid, swept_radius: float, start: tuple[float, float], goal: tuple[float, float],
+    endpoint_zone_m: float = 0.6,
+) -> OccupancyGrid:
+    """The grid for a robot whose arms (or load) sweep ``swept_radius`` around the base centre.
+
+    Within ``endpoint_zone_m`` of the start and the goal the grid keeps its own (base-only)
+    inflation: the robot parks close to furniture there and only turns away from it.
+    """
+    ys, xs = np.indices(grid.occupied.shape)
+    cx = grid.origin[0] + (xs + 0.5) * grid.resolution
+    cy = grid.origin[1] + (ys + 0.5) * grid.resolution
+    near = np.zeros_like(grid.occupied)
+    for px, py in (start, goal):
+        near |= np.hypot(cx - px, cy - py) < endpoint_zone_m
+    occupied = np.where(near, grid.occupied, grid.occupied | (grid.clearance_m < swept_radius))
+    return OccupancyGrid(grid.origin, grid.resolution, occupied, grid.clearance_m)
+
+
 def astar(grid: OccupancyGrid, start: tuple[float, float], goal: tuple[float, float]) -> list[tuple[float, float]]:
     """Shortest 8-connected grid path from ``start`` to ``goal`` (world xy), smoothed by line-of-sight shortcuts."""
     s, g = grid.cell(start), grid.cell(goal)

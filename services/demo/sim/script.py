@@ -73,6 +73,7 @@ class ScriptBuilder:
         self.grip = {arm: 0.0 for arm in robot.spec.arms}
         self.objects = {k: np.asarray(v, dtype=float).copy() for k, v in objects.items()}
         self.attached: dict[str, tuple[str, FloatArray]] = {}  # object -> (arm, T_ee_obj)
+        self.object_radii: dict[str, float] = {}  # horizontal bounding radius per object (m)
         self.look: FloatArray = np.zeros(3)
         self._frames_base: list[FloatArray] = []
         self._frames_joints: list[FloatArray] = []
@@ -93,6 +94,18 @@ class ScriptBuilder:
 
     def ee(self, arm: str, joints: FloatArray | None = None, base: FloatArray | None = None) -> FloatArray:
         return ee_pose(self.robot, self.data, self.q(base, joints), arm)
+
+    def swept_radius(self) -> float:
+        """Largest horizontal distance from the base centre of any robot frame or held object (metres)."""
+        from services.robots.kinematics import forward_kinematics
+
+        forward_kinematics(self.robot, self.data, self.q())
+        frames = sorted({g.parentFrame for g in self.robot.collision_model.geometryObjects})  # links with geometry
+        xy = np.array([self.data.oMf[i].translation[:2] for i in frames])
+        r = float(np.max(np.linalg.norm(xy - self.base[:2], axis=1)))
+        for obj in self.attached:
+            r = max(r, float(np.linalg.norm(self.objects[obj][:2, 3] - self.base[:2])) + self.object_radii.get(obj, 0.15))
+        return r
 
     def look_at_point(self, p_world: FloatArray | tuple[float, float, float]) -> None:
         self.look = np.asarray(p_world, dtype=float)

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from services.demo.sim.layout import BIN, BOX, CAN, WorldLayout, pose_matrix
-from services.demo.sim.nav2d import OccupancyGrid, astar, occupancy_grid
+from services.demo.sim.nav2d import OccupancyGrid, astar, occupancy_grid, with_swept_radius
 from services.demo.sim.script import Script, ScriptBuilder, ScriptError
 from services.robots.model import BASE_NQ, Robot
 
@@ -94,11 +94,23 @@ def _begin(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generat
     objects = {name: o.T_world_obj for name, o in layout.objects.items()}
     objects[BIN] = pose_matrix((layout.bin.center[0], layout.bin.center[1], layout.bin.rim_z / 2), layout.bin.yaw)
     b = ScriptBuilder(robot, fps, layout.robot_start, robot.carried_joints(), objects, rng)
+    b.object_radii = {name: 0.5 * math.hypot(o.extents[0], o.extents[1]) for name, o in layout.objects.items()}
     return b, occupancy_grid(layout, robot_radius(robot), margin=0.06)
 
 
+FINAL_APPROACH_M = 0.6
+
+
 def _drive_to(b: ScriptBuilder, grid: OccupancyGrid, xy: FloatArray, yaw: float) -> None:
-    path = astar(grid, (float(b.base[0]), float(b.base[1])), (float(xy[0]), float(xy[1])))
+    """Drive to ``xy`` arriving with heading ``yaw``: A* (inflated by what the arms sweep) to a point
+    ``FINAL_APPROACH_M`` before the goal, then straight in, the way an operator parks at furniture."""
+    start, goal = (float(b.base[0]), float(b.base[1])), (float(xy[0]), float(xy[1]))
+    pre = (goal[0] - FINAL_APPROACH_M * math.cos(yaw), goal[1] - FINAL_APPROACH_M * math.sin(yaw))
+    swept = with_swept_radius(grid, b.swept_radius() + 0.05, start, pre, endpoint_zone_m=0.4)
+    if swept.free(pre) and grid.segment_free(pre, goal):
+        path = [*astar(swept, start, pre), goal]
+    else:
+        path = astar(with_swept_radius(grid, b.swept_radius() + 0.05, start, goal), start, goal)
     b.drive(path, end_yaw=yaw)
 
 
@@ -173,7 +185,7 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
     b.look_at_point(p_box)
     b.hold(0.6)
     yaw_a = facing_yaw(layout, box.support, p_box[:2])
-    xy_a, yaw_a = base_pose_for(grid, p_box[:2], [yaw_a], [(0.62, 0.0), (0.66, 0.0), (0.70, 0.0)], r + 0.06)
+    xy_a, yaw_a = base_pose_for(grid, p_box[:2], [yaw_a], [(0.55, 0.0), (0.5, 0.0), (0.6, 0.0)], r + 0.06)
     _drive_to(b, grid, xy_a, yaw_a)
     b.hold(0.4)
     b.end_segment("navigation", label="approach side table")
@@ -214,6 +226,8 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
     b.move_cartesian(grasp_targets(lift_c, 0.0), 1.4, use_torso=False)
     carry_c = lift_c.copy()
     carry_c[:2] = b.base[:2] + rotate2d(float(b.base[2]), (0.45, 0.0))
+    # carry above every table top so the box clears the destination table's edge
+    carry_c[2] = max(lift_c[2], max(t.z for t in layout.tables.values()) + ext[2] / 2 + 0.08)
     b.move_cartesian(grasp_targets(carry_c, 0.0), 1.6)
     b.end_segment("contact", arms=["left", "right"], obj=BOX, label="lift box")
 
@@ -221,7 +235,7 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
     dining = [n for n in layout.tables if n != box.support][0]
     surf = layout.tables[dining]
     p_place = np.array([surf.center[0], surf.center[1], surf.z + ext[2] / 2])
-    yaw_place = facing_yaw(layout, dining, p_place[:2])
+    yaw_place = facing_yaw(layout, dining, b.base[:2])  # the edge on the robot's side
     # place near the edge the robot faces
     edge_dir = rotate2d(yaw_place, (1.0, 0.0))
     half_depth = 0.5 * min(surf.size)

@@ -10,7 +10,9 @@ so ``(u, v) = (0, 0)`` is the bottom-left corner: ``col = u * width``, ``row = (
 
 from __future__ import annotations
 
+import hashlib
 import os
+import shutil
 import tempfile
 import zlib
 from collections.abc import Callable
@@ -77,14 +79,16 @@ def periodic_noise(
 
     ``aniso`` stretches frequencies along (rows, cols): (1, 8) gives streaks along the columns' axis.
     """
-    fy = np.fft.fftfreq(n)[:, None] * n * aniso[0]
-    fx = np.fft.rfftfreq(n)[None, :] * n * aniso[1]
-    f = np.sqrt(fx**2 + fy**2)
-    f[0, 0] = 1.0
-    amp = f ** (-beta / 2.0)
+    fy = (np.fft.fftfreq(n)[:, None] * (n * aniso[0])).astype(np.float32)
+    fx = (np.fft.rfftfreq(n)[None, :] * (n * aniso[1])).astype(np.float32)
+    f2 = fx**2 + fy**2
+    f2[0, 0] = 1.0
+    amp = f2 ** np.float32(-beta / 4.0)
     amp[0, 0] = 0.0
-    spec = (rng.standard_normal(amp.shape) + 1j * rng.standard_normal(amp.shape)) * amp
-    out = np.fft.irfft2(spec, s=(n, n))
+    shape = amp.shape
+    re, im = rng.standard_normal(shape, dtype=np.float32), rng.standard_normal(shape, dtype=np.float32)
+    spec = (re + 1j * im) * amp
+    out = np.fft.irfft2(spec, s=(n, n)).astype(np.float64)
     return (out - out.mean()) / (out.std() + 1e-12)
 
 
@@ -131,7 +135,7 @@ def _wood_grain(rng: np.random.Generator, n: int, base: np.ndarray, rings: int, 
     pores = periodic_noise(rng, n, 0.2, (1.0, 4.0))
     phase = 2 * np.pi * (rings * rows + 0.35 * warp)
     grain = 0.5 + 0.5 * np.sin(phase)
-    dark = base * 0.55
+    dark = base * 0.5
     img = _mix(base, dark, 0.65 * grain**3 + 0.22 * fine)
     return img * (1.0 + 0.10 * np.tanh(pores))[..., None]
 
@@ -225,7 +229,7 @@ def wallpaper(m: Material, n: int) -> np.ndarray:
 def table_wood(m: Material, n: int) -> np.ndarray:
     """Table-top wood: 4 glued boards per metre with distinct grain and dark joints."""
     rng = _rng(m)
-    base = _palette(m, [(0.55, 0.33, 0.18), (0.75, 0.58, 0.40), (0.40, 0.24, 0.14), (0.68, 0.47, 0.30)])
+    base = _palette(m, [(0.55, 0.33, 0.18), (0.75, 0.58, 0.40), (0.52, 0.32, 0.19), (0.68, 0.47, 0.30)])
     img = _wood_grain(rng, n, base, rings=60, streak=14.0)
     rows_px = np.arange(n)[:, None] * np.ones((1, n), dtype=int)
     board = rows_px // (n // 4)
@@ -237,7 +241,7 @@ def table_wood(m: Material, n: int) -> np.ndarray:
 def shelf(m: Material, n: int) -> np.ndarray:
     """Laminated particle board: speckled chips under a light wood-print with printed lines."""
     rng = _rng(m)
-    base = _palette(m, [(0.80, 0.72, 0.58), (0.92, 0.92, 0.90), (0.35, 0.28, 0.22), (0.55, 0.62, 0.70)])
+    base = _palette(m, [(0.80, 0.72, 0.58), (0.92, 0.92, 0.90), (0.50, 0.40, 0.31), (0.55, 0.62, 0.70)])
     img = _wood_grain(rng, n, base, rings=40, streak=18.0)
     chips = periodic_noise(rng, n, 0.4)
     img *= (1.0 + 0.10 * np.tanh(chips))[..., None]
@@ -368,6 +372,8 @@ def cola_label(m: Material, n: int) -> np.ndarray:
     return np.clip(img, 0.0, 1.0)
 
 
+_GENERATOR_HASH = hashlib.sha1(Path(__file__).read_bytes()).hexdigest()[:12]
+
 GENERATORS: dict[str, Callable[[Material, int], np.ndarray]] = {
     "wood_floor": wood_floor,
     "tile_floor": tile_floor,
@@ -395,29 +401,43 @@ def texture_path(root: Path, material: Material) -> Path:
 def write_texture(root: Path, material: Material) -> Path:
     """Write ``material``'s PNG under ``root`` unless it is already there; returns its path.
 
-    The write is atomic (temp file + rename) so that concurrent writers never expose a partial file.
+    Images are generated once into ``default_texture_root()`` and copied from there. Writes are
+    atomic (temp file + rename) so that concurrent writers never expose a partial file.
     """
-    path = texture_path(root, material)
+    path = texture_path(Path(root), material)
     if path.exists():
         return path
-    root.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=root, suffix=".png.tmp")
-    os.close(fd)
-    Image.fromarray(make_texture(material)).save(tmp, format="PNG")
-    os.replace(tmp, path)
+    cached = texture_path(default_texture_root(), material)
+    if not cached.exists():
+        _atomic_write(cached, lambda tmp: Image.fromarray(make_texture(material)).save(tmp, format="PNG"))
+    if path != cached:
+        _atomic_write(path, lambda tmp: shutil.copyfile(cached, tmp))
     return path
 
 
+def _atomic_write(path: Path, write: Callable[[str], object]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def default_texture_root() -> Path:
-    """The shared texture cache folder, ``$TMPDIR/wanda-textures``."""
-    return Path(tempfile.gettempdir()) / "wanda-textures"
+    """The shared texture cache folder, ``$TMPDIR/wanda-textures/<hash of this module>``: a changed
+    generator never reads stale PNGs."""
+    return Path(tempfile.gettempdir()) / "wanda-textures" / _GENERATOR_HASH
 
 
 def texture_dir(layout: WorldLayout, root: Path | None = None) -> Path:
     """A folder holding the PNG of every material of ``layout`` (``<material.key>.png``).
 
-    ``root`` defaults to ``$TMPDIR/wanda-textures``; textures depend only on the material, so the
-    folder is shared between layouts and written once.
+    ``root`` defaults to ``default_texture_root()``; textures depend only on the material, so the
+    folder is shared between layouts and each PNG is written once.
     """
     folder = Path(root) if root is not None else default_texture_root()
     for material in layout.materials():
