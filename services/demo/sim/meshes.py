@@ -422,7 +422,7 @@ def scene_arrays(layout: WorldLayout, include_objects: bool = False) -> SceneArr
                     ),
                 )
             )
-    materials = layout.materials()
+    materials = [m for m in layout.materials() if m.key in {mesh.material.key for _, mesh in meshes}]
     mat_index = {m.key: i for i, m in enumerate(materials)}
     verts, faces, uvs, normals, fmat, fbody = [], [], [], [], [], []
     offset = 0
@@ -460,29 +460,38 @@ def layout_scene_mesh(
     layout: WorldLayout,
     include_objects: bool = False,
     texture_root: Path | None = None,
-    atlas_cell: int = 1024,
+    atlas_scale: float = 0.5,
 ) -> trimesh.Trimesh:
     """The static scene (optionally with objects at their initial poses) as one textured trimesh in
     the world frame (z up, metres).
 
-    All textures are packed into one atlas image (cells of ``atlas_cell`` px). ``mesh.metadata`` holds
+    All textures used are packed into one atlas image, each resized by ``atlas_scale`` (so metric
+    surfaces keep one texel density, ~3.9 mm at the default 0.5). ``mesh.metadata`` holds
     ``face_material`` / ``materials`` (keys) and ``face_body`` / ``body_names``.
     """
     arrays = scene_arrays(layout, include_objects)
     root = texture_dir(layout, texture_root)
-    k = len(arrays.materials)
-    ncol = math.ceil(math.sqrt(k))
-    nrow = math.ceil(k / ncol)
-    atlas = Image.new("RGB", (ncol * atlas_cell, nrow * atlas_cell))
-    for i, m in enumerate(arrays.materials):
-        img = Image.fromarray(load_texture(root, m)).resize(
-            (atlas_cell, atlas_cell), Image.Resampling.BILINEAR
-        )
-        atlas.paste(img, ((i % ncol) * atlas_cell, (i // ncol) * atlas_cell))
+    sizes = [max(1, round(texture_spec(m.texture).size * atlas_scale)) for m in arrays.materials]
+    cell = max(sizes)
+    ncol = math.ceil(math.sqrt(len(sizes)))
+    nrow = math.ceil(len(sizes) / ncol)
+    width, height = ncol * cell, nrow * cell
+    atlas = Image.new("RGB", (width, height))
+    origin = np.zeros((len(sizes), 2))  # top-left pixel of each texture in the atlas
+    for i, (m, size) in enumerate(zip(arrays.materials, sizes, strict=True)):
+        img = Image.fromarray(load_texture(root, m)).resize((size, size), Image.Resampling.BILINEAR)
+        origin[i] = ((i % ncol) * cell, (i // ncol) * cell)
+        atlas.paste(img, (int(origin[i, 0]), int(origin[i, 1])))
     vert_mat = np.zeros(len(arrays.vertices), dtype=np.int64)
     vert_mat[arrays.faces.ravel()] = np.repeat(arrays.face_material, 3)
-    col, row = vert_mat % ncol, vert_mat // ncol
-    uv = np.stack([(col + arrays.uv[:, 0]) / ncol, 1.0 - (row + 1 - arrays.uv[:, 1]) / nrow], axis=1)
+    px = np.asarray(sizes, dtype=float)[vert_mat]
+    uv = np.stack(
+        [
+            (origin[vert_mat, 0] + arrays.uv[:, 0] * px) / width,
+            1.0 - (origin[vert_mat, 1] + (1.0 - arrays.uv[:, 1]) * px) / height,
+        ],
+        axis=1,
+    )
     mesh = _trimesh_textured(arrays.vertices, arrays.faces, uv, arrays.normals, atlas)
     mesh.metadata.update(
         face_material=arrays.face_material,
