@@ -451,8 +451,12 @@ def import_lerobot(
                 "lerobot_codebase_version": episode.version,
                 "lerobot_dataset": Path(dataset_root).name,
                 "lerobot_episode_index": str(episode_index),
-                "lerobot_robot_type": str(episode.info.get("robot_type")),
-            },
+            }
+            | (
+                {"lerobot_robot_type": str(episode.info["robot_type"])}
+                if episode.info.get("robot_type")
+                else {}
+            ),
         )
     except ValidationError as exc:
         return problems_from_validation_error(exc, ann_path.name)
