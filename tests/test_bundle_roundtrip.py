@@ -213,6 +213,33 @@ def test_writer_input_checks(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+def test_writer_puts_states_in_manifest_order(tmp_path: Path) -> None:
+    fb = make_bundle(tmp_path / "a")
+    shuffled = StatesTable(
+        joint_names=fb.states.joint_names[::-1],
+        timestamps=fb.states.timestamps,
+        base=fb.states.base,
+        joints=fb.states.joints[:, ::-1],
+        grippers=dict(reversed(list(fb.states.grippers.items()))),
+    )
+    manifest = fb.manifest
+    with BundleWriter(tmp_path / "b", manifest) as w:
+        for cam in manifest.cameras:
+            for i in range(12):
+                w.write_rgb(cam, i, fb.rgb[cam][i])
+                w.write_depth(cam, i, fb.depth_mm[cam][i])
+        w.write_states(shuffled)
+    table = pq.read_table(tmp_path / "b" / schema.STATES)
+    assert table.column_names[5:] == [*manifest.joint_names, "gripper.right", "gripper.left"]
+    with open_bundle(tmp_path / "b") as b:
+        np.testing.assert_array_equal(b.states.joints, fb.states.joints)
+        np.testing.assert_array_equal(b.states.grippers["left"], fb.states.grippers["left"])
+    w2 = BundleWriter(tmp_path / "c", manifest)
+    with pytest.raises(BundleWriteError, match="must be manifest.joint_names"):
+        w2.write_states(StatesTable(["a"], np.arange(12.0), np.zeros((12, 3)), np.zeros((12, 1))))
+    w2.abort()
+
+
 def test_writer_overwrite_rules(tmp_path: Path) -> None:
     out = tmp_path / "b"
     first = make_bundle(out)

@@ -162,16 +162,27 @@ class BundleWriter:
             write_png(path, mask.astype(np.uint8) * 255)
 
     def write_states(self, states: StatesTable) -> None:
-        """The per-frame robot state; must match the manifest's joint names, arms and ``n_frames``."""
+        """The per-frame robot state; its joints and grippers must be the manifest's (any order: they
+        are written in manifest order) and it must have ``n_frames`` rows."""
         self._check_open()
         m = self.manifest
-        if states.joint_names != m.joint_names:
-            raise BundleWriteError("states.joint_names must equal manifest.joint_names (same order)")
-        if states.arms != m.arms:
-            raise BundleWriteError(f"states grippers {states.arms} must equal manifest.arms {m.arms}")
+        if sorted(states.joint_names) != sorted(m.joint_names):
+            raise BundleWriteError(
+                f"states joints {states.joint_names} must be manifest.joint_names {m.joint_names}"
+            )
+        if sorted(states.arms) != sorted(m.arms):
+            raise BundleWriteError(f"states grippers {states.arms} must be manifest.arms {m.arms}")
         if states.n_frames != m.n_frames:
             raise BundleWriteError(f"states has {states.n_frames} frames, manifest.n_frames is {m.n_frames}")
-        states.write_parquet(self._path(schema.STATES))
+        order = [states.joint_names.index(name) for name in m.joint_names]
+        ordered = StatesTable(
+            joint_names=list(m.joint_names),
+            timestamps=states.timestamps,
+            base=states.base,
+            joints=states.joints[:, order],
+            grippers={arm: states.grippers[arm] for arm in m.arms},
+        )
+        ordered.write_parquet(self._path(schema.STATES))
         self._states_written = True
 
     # ---- finish --------------------------------------------------------------
