@@ -252,11 +252,8 @@ class WorldLayout:
         return list(seen.values())
 
     def support_surfaces(self) -> dict[str, Surface]:
-        """Tables, shelf boards (named ``shelf/0`` ... bottom to top) and the top of the shelf."""
-        out = dict(self.tables)
-        for i, board in enumerate(self.shelf.boards):
-            out[board.name if board.name not in out else f"{board.name}/{i}"] = board
-        return out
+        """Tables by name and shelf boards (``shelf/0`` ... bottom to top; the last is the shelf's top)."""
+        return {**self.tables, **{board.name: board for board in self.shelf.boards}}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -554,7 +551,10 @@ def _try_room(rng: np.random.Generator, layout_id: int, seed: int) -> WorldLayou
     lx, ly = round(float(rng.uniform(5.0, 9.0)), 2), round(float(rng.uniform(4.2, 6.5)), 2)
     wall_h = round(float(rng.uniform(2.4, 2.9)), 2)
     bounds = (-lx / 2, -ly / 2, lx / 2, ly / 2)
-    variant = lambda: int(rng.integers(0, 1000))  # noqa: E731
+
+    def variant() -> int:
+        return int(rng.integers(0, 1000))
+
     floor_tex = str(rng.choice(["wood_floor", "tile_floor"]))
     wall_tex, part_tex = ("plaster", "wallpaper") if rng.random() < 0.5 else ("wallpaper", "plaster")
     static = make_room_shell(bounds, wall_h, Material(floor_tex, variant()), Material(wall_tex, variant()))
@@ -609,7 +609,9 @@ def _try_room(rng: np.random.Generator, layout_id: int, seed: int) -> WorldLayou
     )
     placed.append(shelf_fp)
 
-    yaw_jitter = lambda: float(rng.choice([0.0, math.pi / 2])) + float(rng.uniform(-0.25, 0.25))  # noqa: E731
+    def yaw_jitter() -> float:
+        return float(rng.choice([0.0, math.pi / 2])) + float(rng.uniform(-0.25, 0.25))
+
     a_size = (round(float(rng.uniform(1.0, 1.6)), 2), round(float(rng.uniform(0.7, 0.9)), 2))
     a_h, a_yaw = round(float(rng.uniform(0.70, 0.78)), 3), yaw_jitter()
     a_c = sample_free(a_size, a_yaw, 0.7)
@@ -662,7 +664,7 @@ def _try_room(rng: np.random.Generator, layout_id: int, seed: int) -> WorldLayou
     can = make_can(CAN, can_xy, a_h, DINING_TABLE, variant())
     box_xy = _local_to_world(b_c, b_yaw, float(rng.uniform(-0.05, 0.05)), float(rng.uniform(-0.05, 0.05)))
     box = make_box(BOX, box_xy, b_yaw + float(rng.choice([0.0, math.pi / 2])), b_h, SIDE_TABLE, variant())
-    if not (side_top.contains(_box_corners(box), inset=0.0).all()):
+    if not side_top.contains(_box_corners(box), inset=0.02).all():
         return None
 
     static += [dining, side, bin_body, shelf_body]

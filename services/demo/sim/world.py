@@ -12,9 +12,9 @@ axis (z-depth, metres).
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
-import pkgutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -162,20 +162,20 @@ def spawn_world(client: int, layout: WorldLayout, asset_dir: Path) -> SpawnedWor
 # Rendering.
 
 
+# Plugin id per client, so that ``renderer()`` knows which clients render with OpenGL. A stale entry
+# (a client disconnected without ``disable_egl``) is harmless: without the plugin pybullet renders
+# ER_BULLET_HARDWARE_OPENGL requests with TinyRenderer.
 _egl_plugins: dict[int, int] = {}
 
 
 def enable_egl(client: int) -> bool:
     """Load pybullet's EGL renderer plugin into ``client`` (headless OpenGL); False when unavailable,
-    in which case ``renderer()`` falls back to TinyRenderer."""
-    if client in _egl_plugins:
-        return _egl_plugins[client] >= 0
+    in which case ``renderer()`` falls back to TinyRenderer. Loading again is a no-op."""
     plugin = -1
     try:
-        loader = pkgutil.get_loader("eglRenderer")
-        filename = loader.get_filename() if loader is not None else None  # type: ignore[attr-defined]
-        if filename:
-            plugin = p.loadPlugin(filename, "_eglRendererPlugin", physicsClientId=client)
+        spec = importlib.util.find_spec("eglRenderer")
+        if spec is not None and spec.origin:
+            plugin = p.loadPlugin(spec.origin, "_eglRendererPlugin", physicsClientId=client)
     except Exception as exc:  # the plugin is optional: any failure means "use TinyRenderer"
         log.warning("EGL renderer plugin unavailable (%s); using TinyRenderer", exc)
         plugin = -1
