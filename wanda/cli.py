@@ -28,26 +28,35 @@ def _demo_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_problems(where: str, problems: list, as_json: bool = False) -> None:
+    if as_json:
+        print(json.dumps([p.as_dict() for p in problems], indent=2))
+        return
+    print(f"{where}: {len(problems)} problem(s)")
+    for p in problems:
+        print(f"  {p.where}: {p.problem}\n      hint: {p.hint}")
+
+
 def _demo_validate(args: argparse.Namespace) -> int:
     from services.demo.validate import validate_bundle
 
-    problems = validate_bundle(Path(args.dir))
+    problems = validate_bundle(Path(args.dir), full=args.full)
     if not problems:
         print(f"{args.dir}: valid")
         return 0
-    if args.json:
-        print(json.dumps([p.as_dict() for p in problems], indent=2))
-    else:
-        print(f"{args.dir}: {len(problems)} problem(s)")
-        for p in problems:
-            print(f"  {p.where}: {p.problem}\n      hint: {p.hint}")
+    _print_problems(args.dir, problems, args.json)
     return 1
 
 
 def _demo_info(args: argparse.Namespace) -> int:
+    from services.demo.problems import BundleError
     from services.demo.reader import bundle_info
 
-    print(json.dumps(bundle_info(Path(args.dir)), indent=2))
+    try:
+        print(json.dumps(bundle_info(Path(args.dir)), indent=2))
+    except BundleError as exc:
+        _print_problems(args.dir, exc.problems)
+        return 1
     return 0
 
 
@@ -57,8 +66,8 @@ def _demo_import_lerobot(args: argparse.Namespace) -> int:
     problems = import_lerobot(
         Path(args.dataset), Path(args.annotations), Path(args.out), episode_index=args.episode
     )
-    for p in problems:
-        print(f"  {p.where}: {p.problem}\n      hint: {p.hint}")
+    if problems:
+        _print_problems(args.out, problems)
     return 1 if problems else 0
 
 
@@ -92,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     val = demo_sub.add_parser("validate", help="check a bundle; exit 0 when valid, 1 with the problems")
     val.add_argument("dir")
     val.add_argument("--json", action="store_true", help="print problems as JSON")
+    val.add_argument("--full", action="store_true", help="decode every image and video frame (slow)")
     val.set_defaults(func=_demo_validate)
 
     info = demo_sub.add_parser("info", help="summarise a bundle as JSON")

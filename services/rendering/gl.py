@@ -20,7 +20,7 @@ CV_FROM_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 def view_matrix_gl(T_world_cam_cv: FloatArray) -> FloatArray:
     """4x4 OpenGL view matrix (world -> GL eye) from an OpenCV-convention camera pose ``T_world_cam``."""
     T_world_glcam = T_world_cam_cv @ CV_FROM_GL
-    return np.linalg.inv(T_world_glcam)
+    return np.asarray(np.linalg.inv(T_world_glcam), dtype=np.float64)
 
 
 def projection_matrix_gl(K: FloatArray, width: int, height: int, near: float, far: float) -> FloatArray:
@@ -57,7 +57,9 @@ def linearize_depth(zbuffer: NDArray[np.floating], near: float, far: float) -> N
     return depth.astype(np.float32)
 
 
-def project_points(K: FloatArray, T_world_cam: FloatArray, p_world: FloatArray) -> tuple[FloatArray, FloatArray]:
+def project_points(
+    K: FloatArray, T_world_cam: FloatArray, p_world: FloatArray
+) -> tuple[FloatArray, FloatArray]:
     """OpenCV pixel coordinates (N, 2) and depths (N,) of world points (N, 3)."""
     T_cam_world = np.linalg.inv(T_world_cam)
     p_cam = p_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]

@@ -31,6 +31,11 @@ class IKConfig:
     use_base: bool = False
     n_random_seeds: int = 40
     stall_iters: int = 8
+    # Secondary task in the null space of the end-effector targets: raise these frames (e.g. the
+    # elbows, keeping them off support surfaces) at ``lift_gain`` (m of height per unit step).
+    lift_frames: tuple[str, ...] = ()
+    lift_gain: float = 0.0
+    min_iters: int = 0  # iterations run even when already converged (lets the secondary task act)
 
 
 @dataclass
@@ -100,7 +105,7 @@ def _solve_from(robot: Robot, data: pin.Data, prob: _Problem, q0: FloatArray, cf
         pin.updateFramePlacements(model, data)
         iMds, pos, rot = _errors(robot, data, prob)
         converged = all(pos[a] <= cfg.pos_tol_m and rot[a] <= cfg.rot_tol_rad for a in prob.arms)
-        if converged or it >= cfg.max_iters:
+        if (converged and it >= cfg.min_iters) or it >= cfg.max_iters:
             return IKResult(converged, q, pos, rot, it)
         total = sum(pos.values()) + cfg.rot_weight * sum(rot.values())
         if total < best_err - 1e-6:
@@ -117,7 +122,14 @@ def _solve_from(robot: Robot, data: pin.Data, prob: _Problem, q0: FloatArray, cf
             J[6 * k : 6 * k + 6] = -pin.Jlog6(iMd.inverse()) @ Jf
         err *= w
         J *= w[:, None]
-        dv_active = -J.T @ np.linalg.solve(J @ J.T + cfg.damping * np.eye(n_rows), err)
+        JJt_inv = np.linalg.inv(J @ J.T + cfg.damping * np.eye(n_rows))
+        dv_active = -J.T @ (JJt_inv @ err)
+        if cfg.lift_frames and cfg.lift_gain > 0.0:
+            grad = np.zeros(prob.active_v.size)
+            for frame in cfg.lift_frames:
+                Jl = pin.getFrameJacobian(model, data, robot.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)
+                grad += Jl[2, prob.active_v]
+            dv_active += cfg.lift_gain * (grad - J.T @ (JJt_inv @ (J @ grad)))
         norm = np.linalg.norm(dv_active)
         if norm > cfg.max_step:
             dv_active *= cfg.max_step / norm
@@ -217,13 +229,15 @@ def look_at(
     for _ in range(iters):
         T = camera_pose(robot, data, q, camera)
         d = np.asarray(p_world, dtype=float) - T[:3, 3]
-        d /= max(np.linalg.norm(d), 1e-9)
+        d /= max(float(np.linalg.norm(d)), 1e-9)
         err = np.cross(T[:3, 2], d)
         if np.linalg.norm(err) < 1e-4 and T[:3, 2] @ d > 0:
             break
         if T[:3, 2] @ d < 0:  # pointing away: rotate by a big step about any perpendicular axis
-            err = err / max(np.linalg.norm(err), 1e-9) * 1.0
-        J = pin.computeFrameJacobian(robot.model, data, q, robot.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)[3:, cols]
+            err = err / max(float(np.linalg.norm(err)), 1e-9)
+        J = pin.computeFrameJacobian(robot.model, data, q, robot.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)[
+            3:, cols
+        ]
         dq = np.linalg.lstsq(J, err, rcond=None)[0]
         q[BASE_NQ + idx_j] = np.clip(
             q[BASE_NQ + idx_j] + np.clip(dq, -0.5, 0.5), robot.lower_limits[idx_j], robot.upper_limits[idx_j]

@@ -97,7 +97,7 @@ class Robot:
                     raise ValueError(
                         f"robot {self.spec.id}: arm {arm_name} joint {j} is not an actuated joint"
                     )
-            for f in (arm.ee_frame, arm.wrist_link):
+            for f in (arm.ee_frame, arm.wrist_link, *([arm.elbow_link] if arm.elbow_link else [])):
                 self.frame_id(f)
         for j in [*self.spec.torso, *self.spec.head]:
             if j not in self._joint_q_index:

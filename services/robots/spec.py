@@ -65,6 +65,7 @@ class Arm(_Strict):
     joints: list[str] = Field(min_length=1)
     ee_frame: str
     wrist_link: str
+    elbow_link: str | None = Field(default=None, description="kept high by IK's secondary task when set")
     gripper: Gripper
     carried_posture: list[float]
 

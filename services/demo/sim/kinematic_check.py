@@ -16,7 +16,12 @@ from services.robots.pybullet_urdf import pybullet_urdf
 
 
 def scene_collisions(
-    robot: Robot, layout: WorldLayout, script: Script, asset_dir: Path, stride: int = 3, tolerance_m: float = 0.002
+    robot: Robot,
+    layout: WorldLayout,
+    script: Script,
+    asset_dir: Path,
+    stride: int = 3,
+    tolerance_m: float = 0.002,
 ) -> dict[str, Any]:
     """Frames (every ``stride``-th) where a robot link penetrates a static body (floor excluded) deeper
     than ``tolerance_m``; also the smallest robot-scene distance seen."""
@@ -36,7 +41,9 @@ def scene_collisions(
         min_dist = np.inf
         for k in range(0, script.n_frames, stride):
             x, y, yaw = script.base[k]
-            p.resetBasePositionAndOrientation(body, [x, y, 0], p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=client)
+            p.resetBasePositionAndOrientation(
+                body, [x, y, 0], p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=client
+            )
             for name, v in zip(robot.joint_names, script.joints[k], strict=True):
                 p.resetJointState(body, index[name], float(v), physicsClientId=client)
             p.performCollisionDetection(physicsClientId=client)
@@ -48,7 +55,10 @@ def scene_collisions(
                         hit = True
             if hit:
                 colliding.append(k)
-        return {"checked_frames": len(range(0, script.n_frames, stride)), "colliding_frames": colliding,
-                "min_distance_m": float(min_dist) if np.isfinite(min_dist) else None}
+        return {
+            "checked_frames": len(range(0, script.n_frames, stride)),
+            "colliding_frames": colliding,
+            "min_distance_m": float(min_dist) if np.isfinite(min_dist) else None,
+        }
     finally:
         p.disconnect(client)

@@ -16,7 +16,7 @@ FloatArray = NDArray[np.float64]
 
 
 def min_jerk(s: FloatArray) -> FloatArray:
-    """Minimum-jerk time scaling 10s^3 - 15s^4 + 6s^5 on s in [0, 1] (zero velocity and acceleration at ends)."""
+    """Minimum-jerk time scaling 10s^3 - 15s^4 + 6s^5 on [0, 1] (zero velocity and acceleration at ends)."""
     s = np.clip(s, 0.0, 1.0)
     return s**3 * (10 - 15 * s + 6 * s**2)
 
@@ -31,7 +31,7 @@ def trapezoid_duration(distance: float, v_max: float, a_max: float) -> float:
     return d / v_max + v_max / a_max
 
 
-def trapezoid_progress(t: FloatArray, distance: float, v_max: float, a_max: float) -> FloatArray:
+def trapezoid_progress(t: NDArray[np.floating], distance: float, v_max: float, a_max: float) -> FloatArray:
     """Travelled fraction in [0, 1] at times ``t`` of the profile of :func:`trapezoid_duration`."""
     d = abs(distance)
     T = trapezoid_duration(d, v_max, a_max)
@@ -121,7 +121,9 @@ def interpolate_poses(T_a: FloatArray, T_b: FloatArray, s: FloatArray) -> FloatA
     return out
 
 
-def smooth_noise(rng: np.random.Generator, n: int, dim: int, sigma: float, cutoff_frames: float) -> FloatArray:
+def smooth_noise(
+    rng: np.random.Generator, n: int, dim: int, sigma: float, cutoff_frames: float
+) -> FloatArray:
     """Band-limited Gaussian noise (n, dim) with per-sample std ``sigma``: a teleoperator's tremor/drift.
 
     White noise filtered by a Gaussian kernel of std ``cutoff_frames`` and rescaled to ``sigma``.

@@ -57,11 +57,16 @@ class OccupancyGrid:
 
     def segment_free(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
         n = max(2, int(math.hypot(b[0] - a[0], b[1] - a[1]) / (0.5 * self.resolution)) + 1)
-        return all(self.free((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))) for t in np.linspace(0, 1, n))
+        return all(
+            self.free((a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))) for t in np.linspace(0, 1, n)
+        )
 
 
 def occupancy_grid(
-    layout: WorldLayout, robot_radius: float, margin: float = 0.05, resolution: float = 0.05,
+    layout: WorldLayout,
+    robot_radius: float,
+    margin: float = 0.05,
+    resolution: float = 0.05,
     max_obstacle_bottom_z: float = 1.6,
 ) -> OccupancyGrid:
     xmin, ymin, xmax, ymax = layout.room_bounds
@@ -82,7 +87,7 @@ def occupancy_grid(
                 continue
             poly = part.footprint()
             raw |= _inside_convex(poly, X, Y)
-    raw |= (X < xmin) | (X > xmax) | (Y < ymin) | (Y > ymax)
+    raw |= (xmin > X) | (xmax < X) | (ymin > Y) | (ymax < Y)
     dist = ndimage.distance_transform_edt(~raw) * resolution
     return OccupancyGrid(origin, resolution, dist < robot_radius + margin, dist)
 
@@ -97,7 +102,10 @@ def _inside_convex(poly: FloatArray, X: FloatArray, Y: FloatArray) -> NDArray[np
 
 
 def with_swept_radius(
-    grid: OccupancyGrid, swept_radius: float, start: tuple[float, float], goal: tuple[float, float],
+    grid: OccupancyGrid,
+    swept_radius: float,
+    start: tuple[float, float],
+    goal: tuple[float, float],
     endpoint_zone_m: float = 0.6,
 ) -> OccupancyGrid:
     """The grid for a robot whose arms (or load) sweep ``swept_radius`` around the base centre.
@@ -115,8 +123,10 @@ def with_swept_radius(
     return OccupancyGrid(grid.origin, grid.resolution, occupied, grid.clearance_m)
 
 
-def astar(grid: OccupancyGrid, start: tuple[float, float], goal: tuple[float, float]) -> list[tuple[float, float]]:
-    """Shortest 8-connected grid path from ``start`` to ``goal`` (world xy), smoothed by line-of-sight shortcuts."""
+def astar(
+    grid: OccupancyGrid, start: tuple[float, float], goal: tuple[float, float]
+) -> list[tuple[float, float]]:
+    """Shortest 8-connected grid path from ``start`` to ``goal`` (world xy), shortened by line of sight."""
     s, g = grid.cell(start), grid.cell(goal)
     for name, c in (("start", start), ("goal", goal)):
         if not grid.free(c):

@@ -31,7 +31,14 @@ from services.demo.schema import CameraInfo, Intrinsics, Manifest, Mount, Object
 from services.demo.sim.kinematic_check import scene_collisions
 from services.demo.sim.layout import BIN, BOX, CAN, house_layout, pose_matrix
 from services.demo.sim.meshes import layout_scene_mesh, object_mesh
-from services.demo.sim.render_worker import CameraSetup, FrameJob, FrameResult, WorkerConfig, init_worker, render_frame
+from services.demo.sim.render_worker import (
+    CameraSetup,
+    FrameJob,
+    FrameResult,
+    WorkerConfig,
+    init_worker,
+    render_frame,
+)
 from services.demo.sim.script import Script
 from services.demo.sim.sensors import camera_gains, simulate_odometry
 from services.demo.sim.tasks import TASK_INSTRUCTIONS, TASK_SCRIPTS
@@ -103,7 +110,8 @@ def _manifest(robot: Robot, cfg: RecordConfig, cams: tuple[CameraSetup, ...], sc
     for cam in cams:
         K = camera_intrinsics(cam.mount)
         cameras[cam.name] = CameraInfo(
-            width=cam.mount.width, height=cam.mount.height,
+            width=cam.mount.width,
+            height=cam.mount.height,
             intrinsics=Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]),
             mount=Mount(frame=cam.mount.frame, xyz=cam.mount.offset.xyz, rpy=cam.mount.offset.rpy),
             rgb="video" if cfg.rgb == "video" else "frames",
@@ -133,7 +141,9 @@ def record_demo(cfg: RecordConfig, out: Path, ground_truth_dir: Path | None = No
         raise ValueError(f"unknown task {cfg.task!r}; choose one of {sorted(TASK_SCRIPTS)}")
     t0 = time.perf_counter()
     out = Path(out)
-    gt_dir = Path(ground_truth_dir) if ground_truth_dir is not None else out.with_name(out.name + ".groundtruth")
+    gt_dir = (
+        Path(ground_truth_dir) if ground_truth_dir is not None else out.with_name(out.name + ".groundtruth")
+    )
     robot = load_robot(cfg.robot_id)
     layout = house_layout(cfg.layout, cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -147,11 +157,19 @@ def record_demo(cfg: RecordConfig, out: Path, ground_truth_dir: Path | None = No
 
         cams = _camera_setups(robot, cfg)
         manifest = _manifest(robot, cfg, cams, script)
-        gains = {c.name: camera_gains(script.n_frames, np.random.default_rng([cfg.seed, 7, k])) for k, c in enumerate(cams)}
-        wcfg = WorkerConfig(cfg.robot_id, cfg.layout, cfg.seed, str(tmp_assets), cams, cfg.seed, cfg.sensor_noise)
+        gains = {
+            c.name: camera_gains(script.n_frames, np.random.default_rng([cfg.seed, 7, k]))
+            for k, c in enumerate(cams)
+        }
+        wcfg = WorkerConfig(
+            cfg.robot_id, cfg.layout, cfg.seed, str(tmp_assets), cams, cfg.seed, cfg.sensor_noise
+        )
         jobs = (
             FrameJob(
-                k, script.base[k], script.joints[k], {a: float(g[k]) for a, g in script.grippers.items()},
+                k,
+                script.base[k],
+                script.joints[k],
+                {a: float(g[k]) for a, g in script.grippers.items()},
                 {o: T[k] for o, T in script.object_poses.items()},
                 gains[cams[0].name][k],
             )
@@ -190,7 +208,9 @@ def _render_all(
     # body ids are assigned in spawn order, identical in every process; read them from a probe client
     probe = p.connect(p.DIRECT)
     try:
-        world = spawn_world(probe, house_layout(wcfg.layout_id, wcfg.layout_seed), Path(wcfg.asset_root) / "probe")
+        world = spawn_world(
+            probe, house_layout(wcfg.layout_id, wcfg.layout_seed), Path(wcfg.asset_root) / "probe"
+        )
         body_ids = _object_body_ids(world.names_by_id(), mask_objects)
     finally:
         p.disconnect(probe)
@@ -202,7 +222,12 @@ def _render_all(
             for obj, bid in body_ids.items():
                 writer.write_mask(cam, obj, res.frame, res.seg[cam] == bid)
 
-    columns = [TextColumn("rendering"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"), TimeRemainingColumn()]
+    columns = [
+        TextColumn("rendering"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} frames"),
+        TimeRemainingColumn(),
+    ]
     with Progress(*columns, transient=True) as progress:
         task = progress.add_task("render", total=script.n_frames)
         if workers <= 1:
@@ -226,13 +251,21 @@ def _measured_states(robot: Robot, script: Script, seed: int) -> StatesTable:
     jitter = np.clip(rng.normal(size=n) * 0.0005, -0.004, 0.004) / script.fps * 30
     timestamps = np.arange(n) / script.fps + jitter
     return StatesTable(
-        joint_names=list(robot.joint_names), timestamps=timestamps, base=odom, joints=joints,
+        joint_names=list(robot.joint_names),
+        timestamps=timestamps,
+        base=odom,
+        joints=joints,
         grippers={a: np.clip(g, 0.0, 1.0) for a, g in script.grippers.items()},
     )
 
 
 def _write_ground_truth(
-    gt_dir: Path, robot: Robot, layout: Any, script: Script, cams: tuple[CameraSetup, ...], cfg: RecordConfig,
+    gt_dir: Path,
+    robot: Robot,
+    layout: Any,
+    script: Script,
+    cams: tuple[CameraSetup, ...],
+    cfg: RecordConfig,
     collisions: dict[str, Any],
 ) -> None:
     if gt_dir.exists():
@@ -252,7 +285,7 @@ def _write_ground_truth(
     }
     arrays.update({f"T_world_obj/{o}": T for o, T in script.object_poses.items()})
     arrays.update({f"T_world_cam/{c}": T for c, T in cam_poses.items()})
-    np.savez_compressed(gt_dir / "ground_truth.npz", **arrays)
+    np.savez_compressed(gt_dir / "ground_truth.npz", **arrays)  # type: ignore[arg-type]
     layout_scene_mesh(layout).export(gt_dir / "scene.glb")
     for name, obj in layout.objects.items():
         object_mesh(obj).export(gt_dir / "objects" / f"{name}.glb")
@@ -274,7 +307,7 @@ def _write_ground_truth(
 
 
 def load_ground_truth(gt_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """The sidecar's metadata and arrays (``T_world_obj/<name>``, ``T_world_cam/<cam>``, ``base_world``...)."""
+    """The sidecar's metadata and arrays (``T_world_obj/<name>``, ``T_world_cam/<cam>``, ``base_world``)."""
     meta = json.loads((Path(gt_dir) / "ground_truth.json").read_text())
     with np.load(Path(gt_dir) / "ground_truth.npz") as z:
         arrays = {k: z[k] for k in z.files}

@@ -106,13 +106,19 @@ class RobotScene:
                     self.world.objects[name], T[:3, 3].tolist(), quat.tolist(), physicsClientId=c
                 )
 
-    def render_camera(self, cam: CameraSetup, T_world_cam: NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def render_camera(
+        self, cam: CameraSetup, T_world_cam: NDArray[np.float64]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         m = cam.mount
         K = camera_intrinsics(m)
         view = to_pybullet(view_matrix_gl(T_world_cam))
         proj = to_pybullet(projection_matrix_gl(K, m.width, m.height, m.near_m, m.far_m))
         _, _, rgba, zbuf, seg = p.getCameraImage(
-            m.width, m.height, viewMatrix=view, projectionMatrix=proj, physicsClientId=self.client,
+            m.width,
+            m.height,
+            viewMatrix=view,
+            projectionMatrix=proj,
+            physicsClientId=self.client,
             **render_kwargs(renderer(self.client)),
         )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(m.height, m.width, 4)[..., :3]
@@ -130,11 +136,15 @@ class RobotScene:
             fx = float(camera_intrinsics(cam.mount)[0, 0])
             if self.cfg.sensor_noise:
                 out.rgb[cam.name] = simulate_rgb(rgb, job.gains, rng)
-                out.depth_mm[cam.name] = simulate_depth(depth, fx, cam.mount.depth_min_m, cam.mount.depth_max_m, rng)
+                out.depth_mm[cam.name] = simulate_depth(
+                    depth, fx, cam.mount.depth_min_m, cam.mount.depth_max_m, rng
+                )
             else:
                 out.rgb[cam.name] = rgb.copy()
                 ok = np.isfinite(depth) & (depth >= cam.mount.depth_min_m) & (depth <= cam.mount.depth_max_m)
-                out.depth_mm[cam.name] = np.where(ok, np.round(np.nan_to_num(depth) * 1000), 0).astype(np.uint16)
+                out.depth_mm[cam.name] = np.where(ok, np.round(np.nan_to_num(depth) * 1000), 0).astype(
+                    np.uint16
+                )
             out.seg[cam.name] = seg
         return out
 

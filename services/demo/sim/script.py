@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -100,11 +101,17 @@ class ScriptBuilder:
         from services.robots.kinematics import forward_kinematics
 
         forward_kinematics(self.robot, self.data, self.q())
-        frames = sorted({g.parentFrame for g in self.robot.collision_model.geometryObjects})  # links with geometry
+        frames = sorted(
+            {g.parentFrame for g in self.robot.collision_model.geometryObjects}
+        )  # links with geometry
         xy = np.array([self.data.oMf[i].translation[:2] for i in frames])
         r = float(np.max(np.linalg.norm(xy - self.base[:2], axis=1)))
         for obj in self.attached:
-            r = max(r, float(np.linalg.norm(self.objects[obj][:2, 3] - self.base[:2])) + self.object_radii.get(obj, 0.15))
+            r = max(
+                r,
+                float(np.linalg.norm(self.objects[obj][:2, 3] - self.base[:2]))
+                + self.object_radii.get(obj, 0.15),
+            )
         return r
 
     def look_at_point(self, p_world: FloatArray | tuple[float, float, float]) -> None:
@@ -132,12 +139,17 @@ class ScriptBuilder:
         return look_at(self.robot, self.data, self.q(), self.robot.spec.head_camera, self.look)
 
     # ---- segments --------------------------------------------------------------
-    def begin_segment(self) -> None:
-        self._segment_start = self.frame
-
-    def end_segment(self, kind: str, arms: list[str] | None = None, obj: str | None = None, label: str = "") -> None:
+    def end_segment(
+        self,
+        kind: Literal["navigation", "contact"],
+        arms: list[str] | None = None,
+        obj: str | None = None,
+        label: str = "",
+    ) -> None:
         self.segments.append(
-            Segment(kind=kind, start=self._segment_start, end=self.frame, arms=arms or [], object=obj, label=label)  # type: ignore[arg-type]
+            Segment(
+                kind=kind, start=self._segment_start, end=self.frame, arms=arms or [], object=obj, label=label
+            )
         )
         self._segment_start = self.frame
 
@@ -178,9 +190,18 @@ class ScriptBuilder:
             self._emit()
 
     def move_cartesian(
-        self, targets: dict[str, FloatArray], seconds: float, tremor: bool = True, use_torso: bool = True
+        self,
+        targets: dict[str, FloatArray],
+        seconds: float,
+        tremor: bool = True,
+        use_torso: bool = True,
+        elbows_up: bool = False,
     ) -> None:
-        """Straight-line (slerp) end-effector motion of one or more arms, per-frame IK warm-started."""
+        """Straight-line (slerp) end-effector motion of one or more arms, per-frame IK warm-started.
+
+        ``elbows_up`` raises the arms' elbow links in the null space of the targets, as an operator
+        keeps elbows off a table while putting something down on it.
+        """
         n = max(1, int(round(seconds * self.fps)))
         starts = {arm: self.ee(arm) for arm in targets}
         s = min_jerk(np.arange(1, n + 1) / n)
@@ -190,7 +211,15 @@ class ScriptBuilder:
             * np.sin(np.pi * np.arange(1, n + 1) / n)[:, None]
             for arm in targets
         }
-        cfg = IKConfig(use_torso=use_torso, max_iters=40, stall_iters=10)
+        elbows = tuple(e for a in targets if (e := self.robot.spec.arms[a].elbow_link)) if elbows_up else ()
+        cfg = IKConfig(
+            use_torso=use_torso,
+            max_iters=40,
+            stall_iters=10,
+            lift_frames=elbows,
+            lift_gain=0.06,
+            min_iters=1 if elbows else 0,
+        )
         for k in range(n):
             tg = {}
             for arm in targets:
@@ -199,7 +228,9 @@ class ScriptBuilder:
                 tg[arm] = T
             res = solve_ik(self.robot, self.data, tg, self.q(), cfg)
             if res.worst_pos_err_m > 0.01:
-                raise ScriptError(f"Cartesian move lost track: error {res.worst_pos_err_m:.3f} m at step {k}/{n}")
+                raise ScriptError(
+                    f"Cartesian move lost track: error {res.worst_pos_err_m:.3f} m at step {k}/{n}"
+                )
             self.joints = res.q[BASE_NQ:].copy()
             self._emit()
 
@@ -233,7 +264,9 @@ class ScriptBuilder:
             if not res.success:
                 continue
             j = res.q[BASE_NQ:][idx]
-            score = float(np.min(np.minimum(j - lo, hi - j))) - 0.05 * float(np.linalg.norm(j - self.joints[idx]))
+            score = float(np.min(np.minimum(j - lo, hi - j))) - 0.05 * float(
+                np.linalg.norm(j - self.joints[idx])
+            )
             if best is None or score > best[0]:
                 best = (score, res)
         if best is None:

@@ -53,7 +53,11 @@ class OdometryNoise:
 
 
 def simulate_depth(
-    depth_m: NDArray[np.floating], fx: float, min_m: float, max_m: float, rng: np.random.Generator,
+    depth_m: NDArray[np.floating],
+    fx: float,
+    min_m: float,
+    max_m: float,
+    rng: np.random.Generator,
     cfg: DepthNoise = DepthNoise(),
 ) -> NDArray[np.uint16]:
     """Realistic depth (uint16 mm, 0 = invalid) from ideal z-depth ``depth_m`` (inf = nothing hit)."""
@@ -88,7 +92,10 @@ def simulate_rgb(
     """Apply gains in linear light (sRGB gamma 2.2 approximation) and sensor read noise."""
     lin = (rgb.astype(np.float32) / 255.0) ** 2.2
     lin *= np.asarray(gains, dtype=np.float32)[None, None, :]
-    out = 255.0 * np.clip(lin, 0.0, 1.0) ** (1 / 2.2) + rng.normal(size=rgb.shape).astype(np.float32) * cfg.read_noise
+    out = (
+        255.0 * np.clip(lin, 0.0, 1.0) ** (1 / 2.2)
+        + rng.normal(size=rgb.shape).astype(np.float32) * cfg.read_noise
+    )
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
@@ -114,7 +121,11 @@ def simulate_odometry(
         moving = dist > 1e-6 or abs(dth) > 1e-6
         dx_b = dx_b * s_lin + (rng.normal() * cfg.linear_step_sigma_m if moving else 0.0)
         dy_b = dy_b * s_lin
-        dth = dth * s_ang + (rng.normal() * cfg.angular_step_sigma_rad if moving else 0.0) + dist * cfg.yaw_bias_rad_per_m
+        dth = (
+            dth * s_ang
+            + (rng.normal() * cfg.angular_step_sigma_rad if moving else 0.0)
+            + dist * cfg.yaw_bias_rad_per_m
+        )
         th = out[k - 1, 2]
         out[k, 0] = out[k - 1, 0] + math.cos(th) * dx_b - math.sin(th) * dy_b
         out[k, 1] = out[k - 1, 1] + math.sin(th) * dx_b + math.cos(th) * dy_b
@@ -126,4 +137,6 @@ def world_to_odom(base_world: FloatArray, start: FloatArray) -> FloatArray:
     """Express world base poses (N, 3) in the frame of the start pose ``start`` (x, y, yaw)."""
     c, s = math.cos(start[2]), math.sin(start[2])
     d = base_world[:, :2] - start[:2]
-    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], base_world[:, 2] - start[2]])
+    return np.column_stack(
+        [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], base_world[:, 2] - start[2]]
+    )

@@ -42,7 +42,7 @@ GRASP_RAISE_M = 0.03  # grasp above the object's centre, keeping the hand off th
 
 
 def heading_matrix(yaw: float, z_axis: tuple[float, float, float] | FloatArray, p: FloatArray) -> FloatArray:
-    """Pose with x along the horizontal heading ``yaw`` and z along ``z_axis`` (perpendicular to x), origin ``p``."""
+    """Pose at ``p``, x along the horizontal heading ``yaw``, z along ``z_axis`` (perpendicular to x)."""
     x = np.array([math.cos(yaw), math.sin(yaw), 0.0])
     z = np.asarray(z_axis, dtype=float)
     T = np.eye(4)
@@ -72,7 +72,10 @@ def base_pose_for(
     for off in offsets:
         for yaw in yaw_candidates:
             xy = p_target_xy - rotate2d(yaw, off)
-            if grid.free((float(xy[0]), float(xy[1]))) and grid.clearance((float(xy[0]), float(xy[1]))) >= min_clearance:
+            if (
+                grid.free((float(xy[0]), float(xy[1])))
+                and grid.clearance((float(xy[0]), float(xy[1]))) >= min_clearance
+            ):
                 return xy, yaw
     raise ScriptError(f"no free base pose near {p_target_xy.tolist()}")
 
@@ -83,18 +86,29 @@ def facing_yaw(layout: WorldLayout, surface_name: str, p_xy: FloatArray) -> floa
     c, sn = math.cos(s.yaw), math.sin(s.yaw)
     d = p_xy - np.asarray(s.center)
     lx, ly = d[0] * c + d[1] * sn, -d[0] * sn + d[1] * c
-    gaps = {"+x": s.size[0] / 2 - lx, "-x": s.size[0] / 2 + lx, "+y": s.size[1] / 2 - ly, "-y": s.size[1] / 2 + ly}
+    gaps = {
+        "+x": s.size[0] / 2 - lx,
+        "-x": s.size[0] / 2 + lx,
+        "+y": s.size[1] / 2 - ly,
+        "-y": s.size[1] / 2 + ly,
+    }
     edge = min(gaps, key=gaps.__getitem__)
     local_out = {"+x": (1.0, 0.0), "-x": (-1.0, 0.0), "+y": (0.0, 1.0), "-y": (0.0, -1.0)}[edge]
     out = rotate2d(s.yaw, local_out)
     return math.atan2(-out[1], -out[0])
 
 
-def _begin(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator) -> tuple[ScriptBuilder, OccupancyGrid]:
+def _begin(
+    layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator
+) -> tuple[ScriptBuilder, OccupancyGrid]:
     objects = {name: o.T_world_obj for name, o in layout.objects.items()}
-    objects[BIN] = pose_matrix((layout.bin.center[0], layout.bin.center[1], layout.bin.rim_z / 2), layout.bin.yaw)
+    objects[BIN] = pose_matrix(
+        (layout.bin.center[0], layout.bin.center[1], layout.bin.rim_z / 2), layout.bin.yaw
+    )
     b = ScriptBuilder(robot, fps, layout.robot_start, robot.carried_joints(), objects, rng)
-    b.object_radii = {name: 0.5 * math.hypot(o.extents[0], o.extents[1]) for name, o in layout.objects.items()}
+    b.object_radii = {
+        name: 0.5 * math.hypot(o.extents[0], o.extents[1]) for name, o in layout.objects.items()
+    }
     return b, occupancy_grid(layout, robot_radius(robot), margin=0.06)
 
 
@@ -126,8 +140,11 @@ def drop_trash(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Gen
     b.hold(0.6)
     yaw_a = facing_yaw(layout, can.support, p_can[:2])
     xy_a, yaw_a = base_pose_for(
-        grid, p_can[:2], [yaw_a, yaw_a + 0.15, yaw_a - 0.15],
-        [(0.62, -0.25), (0.66, -0.22), (0.70, -0.2), (0.62, -0.3)], r + 0.06,
+        grid,
+        p_can[:2],
+        [yaw_a, yaw_a + 0.15, yaw_a - 0.15],
+        [(0.62, -0.25), (0.66, -0.22), (0.70, -0.2), (0.62, -0.3)],
+        r + 0.06,
     )
     _drive_to(b, grid, xy_a, yaw_a)
     b.hold(0.4)
@@ -154,7 +171,9 @@ def drop_trash(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Gen
     b.look_at_point(p_bin)
     toward = math.atan2(p_bin[1] - b.base[1], p_bin[0] - b.base[0])
     yaws = [toward + d for d in (0.0, 0.4, -0.4, 0.8, -0.8, 1.2, -1.2)]
-    xy_b, yaw_b = base_pose_for(grid, p_bin[:2], yaws, [(0.55, -0.30), (0.60, -0.30), (0.55, -0.38)], r + 0.06)
+    xy_b, yaw_b = base_pose_for(
+        grid, p_bin[:2], yaws, [(0.55, -0.30), (0.60, -0.30), (0.55, -0.38)], r + 0.06
+    )
     _drive_to(b, grid, xy_b, yaw_b)
     b.hold(0.4)
     b.end_segment("navigation", label="carry to bin")
@@ -175,7 +194,9 @@ def drop_trash(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Gen
 
 def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator) -> Script:
     if not {"left", "right"} <= set(robot.spec.arms):
-        raise ScriptError(f"bimanual_box needs a left and a right arm; {robot.id} has {sorted(robot.spec.arms)}")
+        raise ScriptError(
+            f"bimanual_box needs a left and a right arm; {robot.id} has {sorted(robot.spec.arms)}"
+        )
     box = layout.objects[BOX]
     T_box = box.T_world_obj
     p_box = T_box[:3, 3].copy()
@@ -228,7 +249,7 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
     carry_c[:2] = b.base[:2] + rotate2d(float(b.base[2]), (0.45, 0.0))
     # carry above every table top so the box clears the destination table's edge
     carry_c[2] = max(lift_c[2], max(t.z for t in layout.tables.values()) + ext[2] / 2 + 0.08)
-    b.move_cartesian(grasp_targets(carry_c, 0.0), 1.6)
+    b.move_cartesian(grasp_targets(carry_c, 0.0), 1.6, elbows_up=True)
     b.end_segment("contact", arms=["left", "right"], obj=BOX, label="lift box")
 
     # carry to the dining table
@@ -239,9 +260,11 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
     # place near the edge the robot faces
     edge_dir = rotate2d(yaw_place, (1.0, 0.0))
     half_depth = 0.5 * min(surf.size)
-    p_place[:2] -= edge_dir * (half_depth - 0.2)
+    p_place[:2] -= edge_dir * (half_depth - 0.25)
     b.look_at_point(p_place)
-    xy_b, yaw_b = base_pose_for(grid, p_place[:2], [yaw_place], [(0.45, 0.0), (0.5, 0.0), (0.55, 0.0)], r + 0.06)
+    xy_b, yaw_b = base_pose_for(
+        grid, p_place[:2], [yaw_place], [(0.6, 0.0), (0.65, 0.0), (0.55, 0.0)], r + 0.06
+    )
     # the carried box sweeps the hands' span: drive with the arms holding the carry pose
     _drive_to(b, grid, xy_b, yaw_b)
     b.hold(0.4)
@@ -251,8 +274,8 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
     yaw_right_in = math.atan2(lateral[1], lateral[0])
     yaw_left_in = yaw_right_in + math.pi
     above = p_place + (0.0, 0.0, 0.06)
-    b.move_cartesian(grasp_targets(above, 0.0), 1.6)
-    b.move_cartesian(grasp_targets(p_place + (0.0, 0.0, 0.002), 0.0), 1.0)
+    b.move_cartesian(grasp_targets(above, 0.0), 1.6, elbows_up=True)
+    b.move_cartesian(grasp_targets(p_place + (0.0, 0.0, 0.002), 0.0), 1.0, elbows_up=True)
     b.detach(BOX, drop=True)
     b.set_gripper("left", 0.0, 0.5)
     b.set_gripper("right", 0.0, 0.5)

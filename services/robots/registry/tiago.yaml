@@ -20,6 +20,7 @@ arms:
     joints: [arm_1_joint, arm_2_joint, arm_3_joint, arm_4_joint, arm_5_joint, arm_6_joint, arm_7_joint]
     ee_frame: hand_grasping_frame
     wrist_link: wrist_ft_tool_link
+    elbow_link: arm_4_link
     gripper:
       joints: [hand_index_virtual_1_joint, hand_index_flex_1_joint, hand_index_virtual_2_joint, hand_index_flex_2_joint, hand_index_virtual_3_joint, hand_index_flex_3_joint, hand_middle_virtual_1_joint, hand_middle_flex_1_joint, hand_middle_virtual_2_joint, hand_middle_flex_2_joint, hand_middle_virtual_3_joint, hand_middle_flex_3_joint, hand_ring_virtual_1_joint, hand_ring_flex_1_joint, hand_ring_virtual_2_joint, hand_ring_flex_2_joint, hand_ring_virtual_3_joint, hand_ring_flex_3_joint, hand_little_virtual_1_joint, hand_little_flex_1_joint, hand_little_virtual_2_joint, hand_little_flex_2_joint, hand_little_virtual_3_joint, hand_little_flex_3_joint, hand_thumb_virtual_1_joint, hand_thumb_flex_1_joint, hand_thumb_virtual_2_joint, hand_thumb_flex_2_joint]
       open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]

@@ -22,6 +22,7 @@ arms:
              arm_right_6_joint, arm_right_7_joint]
     ee_frame: hand_right_grasping_frame
     wrist_link: wrist_right_ft_tool_link
+    elbow_link: arm_right_4_link
     gripper:
       joints: [hand_right_index_virtual_1_joint, hand_right_index_flex_1_joint, hand_right_index_virtual_2_joint, hand_right_index_flex_2_joint, hand_right_index_virtual_3_joint, hand_right_index_flex_3_joint, hand_right_middle_virtual_1_joint, hand_right_middle_flex_1_joint, hand_right_middle_virtual_2_joint, hand_right_middle_flex_2_joint, hand_right_middle_virtual_3_joint, hand_right_middle_flex_3_joint, hand_right_ring_virtual_1_joint, hand_right_ring_flex_1_joint, hand_right_ring_virtual_2_joint, hand_right_ring_flex_2_joint, hand_right_ring_virtual_3_joint, hand_right_ring_flex_3_joint, hand_right_little_virtual_1_joint, hand_right_little_flex_1_joint, hand_right_little_virtual_2_joint, hand_right_little_flex_2_joint, hand_right_little_virtual_3_joint, hand_right_little_flex_3_joint, hand_right_thumb_virtual_1_joint, hand_right_thumb_flex_1_joint, hand_right_thumb_virtual_2_joint, hand_right_thumb_flex_2_joint]
       open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -32,6 +33,7 @@ arms:
              arm_left_6_joint, arm_left_7_joint]
     ee_frame: hand_left_grasping_frame
     wrist_link: wrist_left_ft_tool_link
+    elbow_link: arm_left_4_link
     gripper:
       joints: [hand_left_index_virtual_1_joint, hand_left_index_flex_1_joint, hand_left_index_virtual_2_joint, hand_left_index_flex_2_joint, hand_left_index_virtual_3_joint, hand_left_index_flex_3_joint, hand_left_middle_virtual_1_joint, hand_left_middle_flex_1_joint, hand_left_middle_virtual_2_joint, hand_left_middle_flex_2_joint, hand_left_middle_virtual_3_joint, hand_left_middle_flex_3_joint, hand_left_ring_virtual_1_joint, hand_left_ring_flex_1_joint, hand_left_ring_virtual_2_joint, hand_left_ring_flex_2_joint, hand_left_ring_virtual_3_joint, hand_left_ring_flex_3_joint, hand_left_little_virtual_1_joint, hand_left_little_flex_1_joint, hand_left_little_virtual_2_joint, hand_left_little_flex_2_joint, hand_left_little_virtual_3_joint, hand_left_little_flex_3_joint, hand_left_thumb_virtual_1_joint, hand_left_thumb_flex_1_joint, hand_left_thumb_virtual_2_joint, hand_left_thumb_flex_2_joint]
       open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]

@@ -1,0 +1,45 @@
+# WANDA — two commands on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-$(shell sha256sum pyproject.toml | cut -c1-12)
+OUT ?= out
+TASK ?= drop_trash
+SEED ?= 0
+
+.PHONY: setup demo test lint typecheck services bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	rm -f $(VENV)/.installed-*
+	touch $@
+
+# Records a simulated source demo (the issue-8 pipeline will run on it end to end).
+demo: setup
+	$(PY) -m wanda demo record --task $(TASK) --seed $(SEED) --out $(OUT)/source_demo
+	$(PY) -m wanda demo validate $(OUT)/source_demo
+	$(PY) -m wanda demo info $(OUT)/source_demo > $(OUT)/source_demo_info.json
+	$(PY) -m wanda world export --layout 1 --out $(OUT)/world_layout1
+	@echo "wrote $(OUT)/source_demo (bundle), $(OUT)/source_demo.groundtruth, $(OUT)/world_layout1"
+
+services:
+	bash scripts/ensure_services.sh
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+typecheck: setup
+	$(VENV)/bin/mypy
+
+test: setup services lint typecheck
+	$(VENV)/bin/pytest -m "not slow" -q
+
+bench: setup
+	$(PY) bench/kinematics.py
+
+clean:
+	rm -rf $(OUT) .pytest_cache .mypy_cache .ruff_cache
