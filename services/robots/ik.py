@@ -65,6 +65,7 @@ class _Problem:
     arms: list[str]
     targets: list[pin.SE3]
     active_v: np.ndarray
+    arm_column_mask: np.ndarray  # 1.0 where an active column is an arm joint
 
 
 def active_tangent_columns(robot: Robot, arms: list[str], use_torso: bool, use_base: bool) -> np.ndarray:
@@ -124,11 +125,13 @@ def _solve_from(robot: Robot, data: pin.Data, prob: _Problem, q0: FloatArray, cf
         J *= w[:, None]
         JJt_inv = np.linalg.inv(J @ J.T + cfg.damping * np.eye(n_rows))
         dv_active = -J.T @ (JJt_inv @ err)
-        if cfg.lift_frames and cfg.lift_gain > 0.0:
+        if cfg.lift_frames and cfg.lift_gain > 0.0 and it < max(cfg.min_iters, 1):
+            # one secondary step per call; the primary iterations that follow remove what the
+            # damped null-space projection leaks into the end-effector error
             grad = np.zeros(prob.active_v.size)
             for frame in cfg.lift_frames:
                 Jl = pin.getFrameJacobian(model, data, robot.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)
-                grad += Jl[2, prob.active_v]
+                grad += Jl[2, prob.active_v] * prob.arm_column_mask  # arms only: not the base or torso
             dv_active += cfg.lift_gain * (grad - J.T @ (JJt_inv @ (J @ grad)))
         norm = np.linalg.norm(dv_active)
         if norm > cfg.max_step:
@@ -157,7 +160,8 @@ def solve_ik(
         frame_ids=[robot.frame_id(robot.spec.arms[a].ee_frame) for a in arms],
         arms=arms,
         targets=[pin.SE3(np.asarray(targets[a], dtype=float)) for a in arms],
-        active_v=active_tangent_columns(robot, arms, cfg.use_torso, cfg.use_base),
+        active_v=(active := active_tangent_columns(robot, arms, cfg.use_torso, cfg.use_base)),
+        arm_column_mask=np.isin(active, active_tangent_columns(robot, arms, False, False)).astype(float),
     )
     q0 = q_seed.copy()
     q0[BASE_NQ:] = np.clip(q0[BASE_NQ:], robot.lower_limits, robot.upper_limits)

@@ -69,6 +69,9 @@ class RecordConfig:
     rgb: str = "video"
     sensor_noise: bool = True
     cameras: tuple[str, ...] = field(default=())  # default: every camera of the robot
+    # cameras whose object masks go into the bundle (the head camera's are required); each costs a
+    # segmentation render pass per frame
+    mask_cameras: tuple[str, ...] = ("head",)
 
 
 def _camera_setups(robot: Robot, cfg: RecordConfig) -> tuple[CameraSetup, ...]:
@@ -77,7 +80,8 @@ def _camera_setups(robot: Robot, cfg: RecordConfig) -> tuple[CameraSetup, ...]:
     for name in names:
         mount = robot.camera(name)
         w, h = cfg.head_resolution if name == robot.spec.head_camera else cfg.wrist_resolution
-        out.append(CameraSetup(name, mount.model_copy(update={"width": int(w), "height": int(h)})))
+        segmentation = name in cfg.mask_cameras or name == robot.spec.head_camera
+        out.append(CameraSetup(name, mount.model_copy(update={"width": int(w), "height": int(h)}), segmentation))
     return tuple(out)
 
 
@@ -219,8 +223,9 @@ def _render_all(
         for cam, rgb in res.rgb.items():
             writer.write_rgb(cam, res.frame, rgb)
             writer.write_depth(cam, res.frame, res.depth_mm[cam])
-            for obj, bid in body_ids.items():
-                writer.write_mask(cam, obj, res.frame, res.seg[cam] == bid)
+            if cam in res.seg:
+                for obj, bid in body_ids.items():
+                    writer.write_mask(cam, obj, res.frame, res.seg[cam] == bid)
 
     columns = [
         TextColumn("rendering"),

@@ -33,6 +33,7 @@ from services.robots.spec import CameraMount
 class CameraSetup:
     name: str
     mount: CameraMount  # resolution already set to the recording's
+    segmentation: bool = True  # an extra render pass (~50 ms at 640x400 on llvmpipe): only where masks are kept
 
 
 @dataclass(frozen=True)
@@ -61,7 +62,7 @@ class FrameResult:
     frame: int
     rgb: dict[str, NDArray[np.uint8]]
     depth_mm: dict[str, NDArray[np.uint16]]
-    seg: dict[str, NDArray[np.int32]]
+    seg: dict[str, NDArray[np.int32]]  # only cameras with segmentation
 
 
 class RobotScene:
@@ -113,13 +114,11 @@ class RobotScene:
         K = camera_intrinsics(m)
         view = to_pybullet(view_matrix_gl(T_world_cam))
         proj = to_pybullet(projection_matrix_gl(K, m.width, m.height, m.near_m, m.far_m))
+        kwargs = render_kwargs(renderer(self.client))
+        if not cam.segmentation:
+            kwargs["flags"] = p.ER_NO_SEGMENTATION_MASK
         _, _, rgba, zbuf, seg = p.getCameraImage(
-            m.width,
-            m.height,
-            viewMatrix=view,
-            projectionMatrix=proj,
-            physicsClientId=self.client,
-            **render_kwargs(renderer(self.client)),
+            m.width, m.height, viewMatrix=view, projectionMatrix=proj, physicsClientId=self.client, **kwargs
         )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(m.height, m.width, 4)[..., :3]
         depth = linearize_depth(np.asarray(zbuf).reshape(m.height, m.width), m.near_m, m.far_m)
@@ -145,7 +144,8 @@ class RobotScene:
                 out.depth_mm[cam.name] = np.where(ok, np.round(np.nan_to_num(depth) * 1000), 0).astype(
                     np.uint16
                 )
-            out.seg[cam.name] = seg
+            if cam.segmentation:
+                out.seg[cam.name] = seg
         return out
 
 

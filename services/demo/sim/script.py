@@ -123,7 +123,9 @@ class ScriptBuilder:
         head_idx = self.robot.joint_indices(self.robot.spec.head)
         target_head = q[BASE_NQ:][head_idx]
         if self._frames_joints:
-            self.joints[head_idx] += self.head_alpha * (target_head - self.joints[head_idx])
+            step = self.head_alpha * (target_head - self.joints[head_idx])
+            v_max = 0.8 * self.robot.velocity_limits[head_idx] / self.fps
+            self.joints[head_idx] += np.clip(step, -v_max, v_max)
         else:
             self.joints[head_idx] = target_head
         qf = self.q()
@@ -174,8 +176,12 @@ class ScriptBuilder:
             self.base = pose.copy()
             self._emit()
 
+    # min-jerk peak velocity is 1.875 x the average: the duration a joint-space move needs
+    MIN_JERK_PEAK = 1.875
+
     def move_joints(self, target: FloatArray, seconds: float, arms: list[str] | None = None) -> None:
-        """Min-jerk joint-space move of the given arms (all joints except the head if ``arms`` is None)."""
+        """Min-jerk joint-space move of the given arms and the torso (all joints but the head if
+        ``arms`` is None); lengthened when ``seconds`` would exceed a joint's velocity limit."""
         if arms is None:
             idx = [i for i, n in enumerate(self.robot.joint_names) if n not in self.robot.spec.head]
         else:
@@ -183,10 +189,12 @@ class ScriptBuilder:
                 self.robot.spec.torso
             )
         start = self.joints.copy()
-        n = max(1, int(round(seconds * self.fps)))
+        delta = target[idx] - start[idx]
+        needed = float(np.max(self.MIN_JERK_PEAK * np.abs(delta) / self.robot.velocity_limits[idx]))
+        n = max(1, int(math.ceil(max(seconds, needed) * self.fps)))
         for k in range(1, n + 1):
             s = float(min_jerk(np.array([k / n]))[0])
-            self.joints[idx] = start[idx] + s * (target[idx] - start[idx])
+            self.joints[idx] = start[idx] + s * delta
             self._emit()
 
     def move_cartesian(
@@ -199,10 +207,36 @@ class ScriptBuilder:
     ) -> None:
         """Straight-line (slerp) end-effector motion of one or more arms, per-frame IK warm-started.
 
-        ``elbows_up`` raises the arms' elbow links in the null space of the targets, as an operator
-        keeps elbows off a table while putting something down on it.
+        The duration is stretched until no joint exceeds its velocity limit. ``elbows_up`` raises
+        the arms' elbow links in the null space of the targets, as an operator keeps elbows off a
+        table while putting something down on it.
         """
+        elbows = tuple(e for a in targets if (e := self.robot.spec.arms[a].elbow_link)) if elbows_up else ()
+        cfg = IKConfig(
+            use_torso=use_torso and not elbows,  # the torso would absorb the lift at its slow speed limit
+            max_iters=40,
+            stall_iters=10,
+            lift_frames=elbows,
+            lift_gain=0.06 * 30.0 / self.fps,  # the same lift per second at any frame rate
+            min_iters=1 if elbows else 0,
+        )
         n = max(1, int(round(seconds * self.fps)))
+        for _ in range(4):
+            joints = self._cartesian_joints(targets, n, tremor, cfg)
+            steps = np.abs(np.diff(np.vstack([self.joints, joints]), axis=0)) * self.fps
+            ratio = float(np.max(steps / self.robot.velocity_limits))
+            if ratio <= 1.0:
+                break
+            n = int(math.ceil(n * ratio * 1.1))
+        else:
+            raise ScriptError(f"Cartesian move needs joint speeds {ratio:.2f}x the limits")
+        for q in joints:
+            self.joints = q.copy()
+            self._emit()
+
+    def _cartesian_joints(
+        self, targets: dict[str, FloatArray], n: int, tremor: bool, cfg: IKConfig
+    ) -> FloatArray:
         starts = {arm: self.ee(arm) for arm in targets}
         s = min_jerk(np.arange(1, n + 1) / n)
         paths = {arm: interpolate_poses(starts[arm], T, s) for arm, T in targets.items()}
@@ -211,28 +245,22 @@ class ScriptBuilder:
             * np.sin(np.pi * np.arange(1, n + 1) / n)[:, None]
             for arm in targets
         }
-        elbows = tuple(e for a in targets if (e := self.robot.spec.arms[a].elbow_link)) if elbows_up else ()
-        cfg = IKConfig(
-            use_torso=use_torso,
-            max_iters=40,
-            stall_iters=10,
-            lift_frames=elbows,
-            lift_gain=0.06,
-            min_iters=1 if elbows else 0,
-        )
+        out = np.empty((n, self.robot.n_joints))
+        current = self.joints.copy()
         for k in range(n):
             tg = {}
             for arm in targets:
                 T = paths[arm][k].copy()
                 T[:3, 3] += noise[arm][k]
                 tg[arm] = T
-            res = solve_ik(self.robot, self.data, tg, self.q(), cfg)
+            res = solve_ik(self.robot, self.data, tg, self.q(joints=current), cfg)
             if res.worst_pos_err_m > 0.01:
                 raise ScriptError(
                     f"Cartesian move lost track: error {res.worst_pos_err_m:.3f} m at step {k}/{n}"
                 )
-            self.joints = res.q[BASE_NQ:].copy()
-            self._emit()
+            current = res.q[BASE_NQ:].copy()
+            out[k] = current
+        return out
 
     def set_gripper(self, arm: str, closure: float, seconds: float) -> None:
         n = max(1, int(round(seconds * self.fps)))

@@ -89,14 +89,17 @@ def camera_gains(n_frames: int, rng: np.random.Generator, cfg: RGBNoise = RGBNoi
 def simulate_rgb(
     rgb: NDArray[np.uint8], gains: FloatArray, rng: np.random.Generator, cfg: RGBNoise = RGBNoise()
 ) -> NDArray[np.uint8]:
-    """Apply gains in linear light (sRGB gamma 2.2 approximation) and sensor read noise."""
-    lin = (rgb.astype(np.float32) / 255.0) ** 2.2
-    lin *= np.asarray(gains, dtype=np.float32)[None, None, :]
-    out = (
-        255.0 * np.clip(lin, 0.0, 1.0) ** (1 / 2.2)
-        + rng.normal(size=rgb.shape).astype(np.float32) * cfg.read_noise
-    )
-    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+    """Apply per-channel gains in linear light (sRGB approximated by gamma 2.2) and sensor read noise.
+
+    The tone change is a 256-entry lookup table per channel (exact for 8-bit input).
+    """
+    levels = np.arange(256, dtype=np.float64) / 255.0
+    lut = 255.0 * np.clip(levels[:, None] ** 2.2 * np.asarray(gains)[None, :], 0.0, 1.0) ** (1 / 2.2)
+    out = np.empty(rgb.shape, dtype=np.float32)
+    for c in range(3):
+        out[..., c] = lut[:, c].astype(np.float32)[rgb[..., c]]
+    out += rng.standard_normal(size=rgb.shape, dtype=np.float32) * np.float32(cfg.read_noise)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 def simulate_odometry(
