@@ -23,8 +23,9 @@ demo: setup
 	$(PY) -m wanda demo record --task $(TASK) --seed $(SEED) --out $(OUT)/source_demo
 	$(PY) -m wanda demo validate $(OUT)/source_demo
 	$(PY) -m wanda demo info $(OUT)/source_demo > $(OUT)/source_demo_info.json
+	$(PY) -m wanda demo preview $(OUT)/source_demo --out $(OUT)/source_demo_preview.png
 	$(PY) -m wanda world export --layout 1 --out $(OUT)/world_layout1
-	@echo "wrote $(OUT)/source_demo (bundle), $(OUT)/source_demo.groundtruth, $(OUT)/world_layout1"
+	@echo "wrote $(OUT)/source_demo (bundle, preview PNG), $(OUT)/source_demo.groundtruth, $(OUT)/world_layout1"
 
 services:
 	bash scripts/ensure_services.sh

@@ -24,7 +24,9 @@ FPS = 10.0
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
     root = tmp_path_factory.mktemp("rec")
-    cfg = RecordConfig(task="drop_trash", fps=FPS, head_resolution=(160, 100), wrist_resolution=(96, 64), workers=2)
+    cfg = RecordConfig(
+        task="drop_trash", fps=FPS, head_resolution=(160, 100), wrist_resolution=(96, 64), workers=2
+    )
     summary = record_demo(cfg, root / "bundle")
     return root / "bundle", Path(summary["ground_truth"]), summary
 
@@ -99,7 +101,9 @@ def test_images_agree_with_ground_truth_camera_poses(recorded) -> None:
     _, arrays = load_ground_truth(gt)
     b = open_bundle(bundle)
     cam = b.manifest.cameras["head"]
-    K = np.array([[cam.intrinsics.fx, 0, cam.intrinsics.cx], [0, cam.intrinsics.fy, cam.intrinsics.cy], [0, 0, 1]])
+    K = np.array(
+        [[cam.intrinsics.fx, 0, cam.intrinsics.cx], [0, cam.intrinsics.fy, cam.intrinsics.cy], [0, 0, 1]]
+    )
     nav, grasp = b.manifest.segments[0], b.manifest.segments[1]
     checked = 0
     for k in range(nav.start, nav.end, 6):  # before the hand reaches in and occludes part of the can
@@ -197,9 +201,12 @@ def test_gl_projection_matches_opencv_projection(tmp_path: Path) -> None:
         shape = pb.createVisualShape(pb.GEOM_SPHERE, radius=0.05, physicsClientId=c)
         pb.createMultiBody(0, -1, shape, basePosition=p_world.tolist(), physicsClientId=c)
         _, _, _, zbuf, seg = pb.getCameraImage(
-            120, 80, to_pybullet(view_matrix_gl(T_world_cam)),
+            120,
+            80,
+            to_pybullet(view_matrix_gl(T_world_cam)),
             to_pybullet(projection_matrix_gl(K, 120, 80, 0.05, 8.0)),
-            renderer=pb.ER_TINY_RENDERER, physicsClientId=c,
+            renderer=pb.ER_TINY_RENDERER,
+            physicsClientId=c,
         )
     finally:
         pb.disconnect(c)

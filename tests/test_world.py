@@ -160,13 +160,23 @@ def test_static_bodies_do_not_interpenetrate(layouts: dict[int, WorldLayout], la
     # furniture stands inside the room and on the floor
     xmin, ymin, xmax, ymax = L.room_bounds
     for b in bodies:
-        if b.kind == "wall":
+        if b.kind in ("wall", "ceiling"):
             continue
         for p in b.parts:
             fp = p.footprint()
             assert (fp[:, 0] >= xmin - 1e-9).all() and (fp[:, 0] <= xmax + 1e-9).all(), b.name
             assert (fp[:, 1] >= ymin - 1e-9).all() and (fp[:, 1] <= ymax + 1e-9).all(), b.name
         assert min(p.z_range()[0] for p in b.parts) == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("layout_id", LAYOUTS)
+def test_ceiling_rests_on_the_walls(layouts: dict[int, WorldLayout], layout_id: int) -> None:
+    L = layouts[layout_id]
+    (ceiling,) = [b for b in L.static if b.kind == "ceiling"]
+    assert min(p.z_range()[0] for p in ceiling.parts) == pytest.approx(L.wall_height, abs=1e-9)
+    xmin, ymin, xmax, ymax = L.room_bounds
+    fp = ceiling.parts[0].footprint()
+    assert np.allclose(fp.min(axis=0), (xmin, ymin)) and np.allclose(fp.max(axis=0), (xmax, ymax))
 
 
 @pytest.mark.parametrize("layout_id", LAYOUTS)
@@ -199,7 +209,7 @@ def test_robot_start_has_free_space(layouts: dict[int, WorldLayout], layout_id: 
     free_radius = 0.28 + 0.5  # base disc plus room to unfold the arms
     square = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * free_radius + (x, y)
     for body in L.static:
-        if body.kind == "floor":
+        if body.kind in ("floor", "ceiling"):
             continue
         for p in body.parts:
             assert _area(_clip(p.footprint(), square)) == 0.0, body.name

@@ -60,6 +60,13 @@ def _demo_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo_preview(args: argparse.Namespace) -> int:
+    from services.demo.preview import contact_sheet
+
+    print(contact_sheet(Path(args.dir), Path(args.out), per_segment=args.per_segment))
+    return 0
+
+
 def _demo_import_lerobot(args: argparse.Namespace) -> int:
     from services.demo.lerobot_import import import_lerobot
 
@@ -107,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     info = demo_sub.add_parser("info", help="summarise a bundle as JSON")
     info.add_argument("dir")
     info.set_defaults(func=_demo_info)
+
+    prev = demo_sub.add_parser("preview", help="contact sheet PNG of a bundle (RGB + masks, depth, wrists)")
+    prev.add_argument("dir")
+    prev.add_argument("--out", required=True, help="PNG file to write")
+    prev.add_argument("--per-segment", type=int, default=2, help="frames sampled per segment")
+    prev.set_defaults(func=_demo_preview)
 
     imp = demo_sub.add_parser("import-lerobot", help="convert one episode of a LeRobot dataset into a bundle")
     imp.add_argument("dataset", help="LeRobot dataset root (v2.1 or v3.0 layout)")

@@ -19,9 +19,10 @@ from typing import Literal
 import numpy as np
 
 PartShape = Literal["box", "cylinder"]
-BodyKind = Literal["floor", "wall", "table", "bin", "shelf"]
+BodyKind = Literal["floor", "ceiling", "wall", "table", "bin", "shelf"]
 
 FLOOR_THICKNESS = 0.05
+CEILING_THICKNESS = 0.05
 WALL_THICKNESS = 0.10
 TABLE_TOP_THICKNESS = 0.04
 TABLE_LEG_SIZE = 0.05
@@ -396,8 +397,9 @@ def make_room_shell(
     floor_material: Material,
     wall_material: Material,
 ) -> list[StaticBody]:
-    """Floor slab (top at z = 0) and four outer walls enclosing ``bounds``; the north/south walls run
-    over the corners so that no two walls overlap."""
+    """Floor slab (top at z = 0), four outer walls enclosing ``bounds`` and a ceiling slab resting on
+    them (so upward-looking cameras see a room, not the void); the north/south walls run over the
+    corners so that no two walls overlap."""
     xmin, ymin, xmax, ymax = bounds
     t = WALL_THICKNESS
     cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
@@ -429,7 +431,13 @@ def make_room_shell(
             "wall_east", "wall", (_box((t, ly, h), (xmax + t / 2, cy, h / 2), hidden="+x -z"),), wall_material
         ),
     ]
-    return [floor, *walls]
+    ceiling = StaticBody(
+        "ceiling",
+        "ceiling",
+        (_box((lx, ly, CEILING_THICKNESS), (cx, cy, h + CEILING_THICKNESS / 2), hidden="+z +x -x +y -y"),),
+        Material("plaster", 9),
+    )
+    return [floor, *walls, ceiling]
 
 
 def make_partition(

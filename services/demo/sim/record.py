@@ -81,7 +81,9 @@ def _camera_setups(robot: Robot, cfg: RecordConfig) -> tuple[CameraSetup, ...]:
         mount = robot.camera(name)
         w, h = cfg.head_resolution if name == robot.spec.head_camera else cfg.wrist_resolution
         segmentation = name in cfg.mask_cameras or name == robot.spec.head_camera
-        out.append(CameraSetup(name, mount.model_copy(update={"width": int(w), "height": int(h)}), segmentation))
+        out.append(
+            CameraSetup(name, mount.model_copy(update={"width": int(w), "height": int(h)}), segmentation)
+        )
     return tuple(out)
 
 

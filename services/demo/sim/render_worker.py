@@ -33,7 +33,8 @@ from services.robots.spec import CameraMount
 class CameraSetup:
     name: str
     mount: CameraMount  # resolution already set to the recording's
-    segmentation: bool = True  # an extra render pass (~50 ms at 640x400 on llvmpipe): only where masks are kept
+    # segmentation is an extra render pass (~50 ms at 640x400 on llvmpipe): only where masks are kept
+    segmentation: bool = True
 
 
 @dataclass(frozen=True)

@@ -98,6 +98,33 @@ def facing_yaw(layout: WorldLayout, surface_name: str, p_xy: FloatArray) -> floa
     return math.atan2(-out[1], -out[0])
 
 
+def free_spot_near_edge(
+    layout: WorldLayout,
+    surface: str,
+    yaw_face: float,
+    depth_from_edge: float,
+    radius: float,
+    others: dict[str, tuple[FloatArray, float]],
+    clearance: float = 0.03,
+) -> FloatArray:
+    """A point ``depth_from_edge`` in from the table edge faced with heading ``yaw_face``, as central
+    as possible, whose disc of ``radius`` stays on the table and clear of the ``others`` (xy, radius)."""
+    s = layout.tables[surface]
+    into = rotate2d(yaw_face, (1.0, 0.0))
+    lateral = rotate2d(yaw_face, (0.0, 1.0))
+    local = rotate2d(-s.yaw, (float(into[0]), float(into[1])))
+    half_along = 0.5 * (abs(local[0]) * s.size[0] + abs(local[1]) * s.size[1])
+    half_lat = 0.5 * (abs(local[1]) * s.size[0] + abs(local[0]) * s.size[1])
+    line = np.asarray(s.center) - into * (half_along - depth_from_edge)
+    limit = half_lat - radius
+    offsets = sorted(np.arange(-limit, limit + 1e-9, 0.02), key=abs)
+    for off in offsets:
+        xy = line + off * lateral
+        if all(np.linalg.norm(xy - o) >= radius + r + clearance for o, r in others.values()):
+            return xy
+    raise ScriptError(f"no free spot for a {radius:.2f} m object on {surface}")
+
+
 def _begin(
     layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator
 ) -> tuple[ScriptBuilder, OccupancyGrid]:
@@ -255,12 +282,17 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
     # carry to the dining table
     dining = [n for n in layout.tables if n != box.support][0]
     surf = layout.tables[dining]
-    p_place = np.array([surf.center[0], surf.center[1], surf.z + ext[2] / 2])
     yaw_place = facing_yaw(layout, dining, b.base[:2])  # the edge on the robot's side
-    # place near the edge the robot faces
-    edge_dir = rotate2d(yaw_place, (1.0, 0.0))
-    half_depth = 0.5 * min(surf.size)
-    p_place[:2] -= edge_dir * (half_depth - 0.25)
+    others = {n: T[:2, 3] for n, T in b.objects.items() if n not in (BOX, BIN)}
+    xy_place = free_spot_near_edge(
+        layout,
+        dining,
+        yaw_place,
+        0.25,
+        b.object_radii[BOX],
+        {n: (xy, b.object_radii.get(n, 0.1)) for n, xy in others.items()},
+    )
+    p_place = np.array([xy_place[0], xy_place[1], surf.z + ext[2] / 2])
     b.look_at_point(p_place)
     xy_b, yaw_b = base_pose_for(
         grid, p_place[:2], [yaw_place], [(0.6, 0.0), (0.65, 0.0), (0.55, 0.0)], r + 0.06

@@ -35,11 +35,12 @@ cameras:
     hfov_deg: 58.0
   right_wrist:
     frame: wrist_ft_tool_link
-    offset: {xyz: [0.0, 0.0, -0.07], rpy: [1.22173, 0.0, 1.570796]}
+    offset: {xyz: [-0.04, 0.10, 0.0], rpy: [2.792527, -1.570796, 0.0]}
     width: 400
     height: 240
     hfov_deg: 80.0
     depth_min_m: 0.07
+pybullet_drop_links: ["hand_safety_box"]  # no visual: pybullet would draw its collision box
 neutral:
   torso_lift_joint: 0.15
   head_2_joint: -0.35

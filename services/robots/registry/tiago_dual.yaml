@@ -46,18 +46,20 @@ cameras:
     width: 640
     height: 400
     hfov_deg: 58.0
-  # Wrist cameras: fixed offsets from the wrist force-torque tool link, on the back of the
-  # hand, optical axis along the approach direction tilted 20 deg toward the grasp point.
+  # Wrist cameras: fixed offsets from the wrist force-torque tool link, 10 cm off the hand on the
+  # side opposite the thumb (link +y; above the hand in the rolled side grasp), 4 cm back, optical
+  # axis along the approach direction (link x) tilted 20 deg toward the fingers. The arms are
+  # mirrored, and so is this mount: both use the same offset.
   right_wrist:
     frame: wrist_right_ft_tool_link
-    offset: {xyz: [0.0, 0.0, -0.07], rpy: [1.22173, 0.0, 1.570796]}
+    offset: {xyz: [-0.04, 0.10, 0.0], rpy: [2.792527, -1.570796, 0.0]}
     width: 400
     height: 240
     hfov_deg: 80.0
     depth_min_m: 0.07
   left_wrist:
     frame: wrist_left_ft_tool_link
-    offset: {xyz: [0.0, 0.0, 0.07], rpy: [-1.919862, 0.0, -1.570796]}
+    offset: {xyz: [-0.04, 0.10, 0.0], rpy: [2.792527, -1.570796, 0.0]}
     width: 400
     height: 240
     hfov_deg: 80.0
@@ -66,5 +68,5 @@ neutral:
   torso_lift_joint: 0.15
   head_2_joint: -0.35
 joint_velocity_scale: 1.0
-pybullet_drop_links: ["caster_*"]
+pybullet_drop_links: ["caster_*", "hand_*_safety_box"]  # the safety boxes have no visual: pybullet would draw their collision box
 joint_acceleration_limit: 2.0
