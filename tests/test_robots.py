@@ -11,7 +11,7 @@ from services.robots.collision import SelfCollisionChecker
 from services.robots.ik import IKConfig, solve_ik, solve_ik_multiseed
 from services.robots.kinematics import base_pose_matrix, camera_pose, ee_pose, frame_jacobian, frame_pose
 from services.robots.model import Robot, camera_intrinsics, load_robot
-from services.robots.pybullet_urdf import pybullet_urdf
+from services.robots.pybullet_urdf import load_pybullet_robot, set_pybullet_state
 from services.robots.registry import UnknownRobotError, get_robot_spec, known_robots
 
 ROBOTS = ["tiago_dual", "tiago"]
@@ -47,22 +47,11 @@ def test_reduced_model_locks_hands_and_wheels(robot_id: str) -> None:
 def _pybullet_link_poses(robot: Robot, base_xyyaw, joints) -> dict[str, np.ndarray]:
     cid = p.connect(p.DIRECT)
     try:
-        body = p.loadURDF(str(pybullet_urdf(robot.spec)), useFixedBase=True, physicsClientId=cid)
-        x, y, yaw = base_xyyaw
-        p.resetBasePositionAndOrientation(
-            body, [x, y, 0], p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=cid
-        )
-        values = dict(robot.locked_values)
-        values.update(zip(robot.joint_names, joints, strict=True))
-        link_index = {}
-        for j in range(p.getNumJoints(body, physicsClientId=cid)):
-            info = p.getJointInfo(body, j, physicsClientId=cid)
-            name, link = info[1].decode(), info[12].decode()
-            link_index[link] = j
-            if name in values:
-                p.resetJointState(body, j, values[name], physicsClientId=cid)
+        body, index = load_pybullet_robot(cid, robot)
+        set_pybullet_state(cid, body, index, base_xyyaw, dict(zip(robot.joint_names, joints, strict=True)))
         out = {}
-        for link, j in link_index.items():
+        for j in range(p.getNumJoints(body, physicsClientId=cid)):
+            link = p.getJointInfo(body, j, physicsClientId=cid)[12].decode()
             st = p.getLinkState(body, j, computeForwardKinematics=True, physicsClientId=cid)
             T = np.eye(4)
             T[:3, :3] = np.asarray(p.getMatrixFromQuaternion(st[5])).reshape(3, 3)

@@ -81,7 +81,8 @@ def _demo_import_lerobot(args: argparse.Namespace) -> int:
 def _world_export(args: argparse.Namespace) -> int:
     from services.demo.sim.world_export import export_world
 
-    print(json.dumps(export_world(args.layout, Path(args.out), seed=args.seed), indent=2))
+    info = export_world(args.layout, Path(args.out), seed=args.seed, splats_per_m2=args.splats_per_m2)
+    print(json.dumps(info, indent=2))
     return 0
 
 
@@ -134,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--layout", type=int, default=1)
     exp.add_argument("--out", required=True)
     exp.add_argument("--seed", type=int, default=0)
+    exp.add_argument("--splats-per-m2", type=float, default=2000.0, help="Gaussian density on surfaces")
     exp.set_defaults(func=_world_export)
     return parser
 

@@ -15,6 +15,9 @@ import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import pybullet as p
+
+from services.robots.model import FloatArray, Robot
 from services.robots.registry import example_robot_data_share, urdf_path
 from services.robots.spec import RobotSpec
 
@@ -64,3 +67,33 @@ def pybullet_urdf(spec: RobotSpec) -> Path:
     tmp.write_text(ET.tostring(root, encoding="unicode"))
     tmp.replace(out)
     return out
+
+
+def load_pybullet_robot(client: int, robot: Robot) -> tuple[int, dict[str, int]]:
+    """Load ``robot`` into pybullet client ``client`` with a fixed base, locked joints at their values.
+
+    Returns the body id and the joint-name -> pybullet joint index map. The base link is the
+    URDF root (``base_footprint``): pose it with ``resetBasePositionAndOrientation``.
+    """
+    body = p.loadURDF(str(pybullet_urdf(robot.spec)), useFixedBase=True, physicsClientId=client)
+    index = {
+        p.getJointInfo(body, j, physicsClientId=client)[1].decode(): j
+        for j in range(p.getNumJoints(body, physicsClientId=client))
+    }
+    for name, value in robot.locked_values.items():
+        if name in index:
+            p.resetJointState(body, index[name], value, physicsClientId=client)
+    return body, index
+
+
+def set_pybullet_state(
+    client: int, body: int, index: dict[str, int], base_xyyaw: FloatArray, joint_values: dict[str, float]
+) -> None:
+    """Pose the robot body: planar base ``(x, y, yaw)`` in the world frame and the named joints."""
+    x, y, yaw = (float(v) for v in base_xyyaw)
+    p.resetBasePositionAndOrientation(
+        body, [x, y, 0.0], p.getQuaternionFromEuler([0.0, 0.0, yaw]), physicsClientId=client
+    )
+    for name, value in joint_values.items():
+        if name in index:
+            p.resetJointState(body, index[name], float(value), physicsClientId=client)

@@ -12,7 +12,7 @@ from services.demo.sim.layout import WorldLayout
 from services.demo.sim.script import Script
 from services.demo.sim.world import spawn_world
 from services.robots.model import Robot
-from services.robots.pybullet_urdf import pybullet_urdf
+from services.robots.pybullet_urdf import load_pybullet_robot, set_pybullet_state
 
 
 def scene_collisions(
@@ -28,24 +28,18 @@ def scene_collisions(
     client = p.connect(p.DIRECT)
     try:
         world = spawn_world(client, layout, asset_dir)
-        body = p.loadURDF(str(pybullet_urdf(robot.spec)), useFixedBase=True, physicsClientId=client)
-        index = {
-            p.getJointInfo(body, j, physicsClientId=client)[1].decode(): j
-            for j in range(p.getNumJoints(body, physicsClientId=client))
-        }
-        for name, v in robot.locked_values.items():
-            if name in index:
-                p.resetJointState(body, index[name], v, physicsClientId=client)
+        body, index = load_pybullet_robot(client, robot)
         statics = [bid for name, bid in world.static.items() if name != "floor"]
         colliding: list[int] = []
         min_dist = np.inf
         for k in range(0, script.n_frames, stride):
-            x, y, yaw = script.base[k]
-            p.resetBasePositionAndOrientation(
-                body, [x, y, 0], p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=client
+            set_pybullet_state(
+                client,
+                body,
+                index,
+                script.base[k],
+                dict(zip(robot.joint_names, script.joints[k], strict=True)),
             )
-            for name, v in zip(robot.joint_names, script.joints[k], strict=True):
-                p.resetJointState(body, index[name], float(v), physicsClientId=client)
             p.performCollisionDetection(physicsClientId=client)
             hit = False
             for sid in statics:

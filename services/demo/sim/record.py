@@ -177,7 +177,7 @@ def record_demo(cfg: RecordConfig, out: Path, ground_truth_dir: Path | None = No
                 script.joints[k],
                 {a: float(g[k]) for a, g in script.grippers.items()},
                 {o: T[k] for o, T in script.object_poses.items()},
-                gains[cams[0].name][k],
+                {c: g[k] for c, g in gains.items()},
             )
             for k in range(script.n_frames)
         )
@@ -204,10 +204,6 @@ def record_demo(cfg: RecordConfig, out: Path, ground_truth_dir: Path | None = No
     }
 
 
-def _object_body_ids(names_by_id: dict[int, str], objects: list[str]) -> dict[str, int]:
-    return {name: bid for bid, name in names_by_id.items() if name in objects}
-
-
 def _render_all(
     writer: BundleWriter, wcfg: WorkerConfig, jobs: Any, script: Script, mask_objects: list[str], workers: int
 ) -> None:
@@ -217,7 +213,7 @@ def _render_all(
         world = spawn_world(
             probe, house_layout(wcfg.layout_id, wcfg.layout_seed), Path(wcfg.asset_root) / "probe"
         )
-        body_ids = _object_body_ids(world.names_by_id(), mask_objects)
+        body_ids = {name: bid for bid, name in world.names_by_id().items() if name in mask_objects}
     finally:
         p.disconnect(probe)
 
@@ -290,6 +286,8 @@ def _write_ground_truth(
         "joints_true": script.joints,
         "T_world_odom": pose_matrix((float(start[0]), float(start[1]), 0.0), float(start[2])),
     }
+    if script.look_targets is not None:
+        arrays["look_target_world"] = script.look_targets  # where the operator pointed the head camera
     arrays.update({f"T_world_obj/{o}": T for o, T in script.object_poses.items()})
     arrays.update({f"T_world_cam/{c}": T for c, T in cam_poses.items()})
     np.savez_compressed(gt_dir / "ground_truth.npz", **arrays)  # type: ignore[arg-type]

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from services.demo.sim.layout import house_layout
 from services.demo.sim.sensors import simulate_depth, simulate_rgb
@@ -25,7 +24,7 @@ from services.demo.sim.world import SpawnedWorld, enable_egl, render_kwargs, ren
 from services.rendering.gl import linearize_depth, projection_matrix_gl, to_pybullet, view_matrix_gl
 from services.robots.kinematics import camera_pose
 from services.robots.model import Robot, camera_intrinsics, load_robot
-from services.robots.pybullet_urdf import pybullet_urdf
+from services.robots.pybullet_urdf import load_pybullet_robot, set_pybullet_state
 from services.robots.spec import CameraMount
 
 
@@ -55,7 +54,7 @@ class FrameJob:
     joints: NDArray[np.float64]
     grippers: dict[str, float]
     object_poses: dict[str, NDArray[np.float64]]
-    gains: NDArray[np.float64]  # (3,) RGB gains of this frame
+    gains: dict[str, NDArray[np.float64]]  # camera -> (3,) RGB gains of this frame (its own auto exposure)
 
 
 @dataclass
@@ -78,35 +77,16 @@ class RobotScene:
         layout = house_layout(cfg.layout_id, cfg.layout_seed)
         asset_dir = Path(cfg.asset_root) / f"worker-{os.getpid()}-{self.client}"
         self.world: SpawnedWorld = spawn_world(self.client, layout, asset_dir)
-        self.robot_body = p.loadURDF(
-            str(pybullet_urdf(self.robot.spec)), useFixedBase=True, physicsClientId=self.client
-        )
-        self.joint_index: dict[str, int] = {}
-        for j in range(p.getNumJoints(self.robot_body, physicsClientId=self.client)):
-            info = p.getJointInfo(self.robot_body, j, physicsClientId=self.client)
-            self.joint_index[info[1].decode()] = j
-        for name, value in self.robot.locked_values.items():
-            if name in self.joint_index:
-                p.resetJointState(self.robot_body, self.joint_index[name], value, physicsClientId=self.client)
+        self.robot_body, self.joint_index = load_pybullet_robot(self.client, self.robot)
 
     def set_state(self, job: FrameJob) -> None:
-        c = self.client
-        x, y, yaw = job.base
-        p.resetBasePositionAndOrientation(
-            self.robot_body, [x, y, 0.0], p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c
-        )
         values = dict(zip(self.robot.joint_names, job.joints, strict=True))
         for arm, closure in job.grippers.items():
             values.update(self.robot.gripper_joint_values(arm, closure))
-        for name, v in values.items():
-            if name in self.joint_index:
-                p.resetJointState(self.robot_body, self.joint_index[name], float(v), physicsClientId=c)
+        set_pybullet_state(self.client, self.robot_body, self.joint_index, job.base, values)
         for name, T in job.object_poses.items():
             if name in self.world.objects:
-                quat = Rotation.from_matrix(T[:3, :3]).as_quat()
-                p.resetBasePositionAndOrientation(
-                    self.world.objects[name], T[:3, 3].tolist(), quat.tolist(), physicsClientId=c
-                )
+                self.world.set_object_pose(name, T)
 
     def render_camera(
         self, cam: CameraSetup, T_world_cam: NDArray[np.float64]
@@ -135,7 +115,7 @@ class RobotScene:
             rng = np.random.default_rng([self.cfg.noise_seed, job.frame, k])
             fx = float(camera_intrinsics(cam.mount)[0, 0])
             if self.cfg.sensor_noise:
-                out.rgb[cam.name] = simulate_rgb(rgb, job.gains, rng)
+                out.rgb[cam.name] = simulate_rgb(rgb, job.gains[cam.name], rng)
                 out.depth_mm[cam.name] = simulate_depth(
                     depth, fx, cam.mount.depth_min_m, cam.mount.depth_max_m, rng
                 )
