@@ -35,6 +35,7 @@ class IKConfig:
     # elbows, keeping them off support surfaces) at ``lift_gain`` (m of height per unit step).
     lift_frames: tuple[str, ...] = ()
     lift_gain: float = 0.0
+    lift_max_step: float = 0.03  # rad: bound on the secondary step per call
     min_iters: int = 0  # iterations run even when already converged (lets the secondary task act)
 
 
@@ -90,6 +91,22 @@ def _errors(
     return iMds, pos, rot
 
 
+def _blocked_columns(
+    q: FloatArray, dv_active: FloatArray, active_v: np.ndarray, lo: FloatArray, hi: FloatArray
+) -> np.ndarray:
+    """Active tangent columns of 1-DoF joints at a limit whose step points out of the range."""
+    joint = active_v - BASE_NV  # index into the joint vector; negative for base columns
+    blocked = np.zeros(active_v.size, dtype=bool)
+    is_joint = joint >= 0
+    qj = q[BASE_NQ + joint[is_joint]]
+    step = dv_active[is_joint]
+    eps = 1e-9
+    at_lo = (qj <= lo[joint[is_joint]] + eps) & (step < 0)
+    at_hi = (qj >= hi[joint[is_joint]] - eps) & (step > 0)
+    blocked[is_joint] = at_lo | at_hi
+    return blocked
+
+
 def _solve_from(robot: Robot, data: pin.Data, prob: _Problem, q0: FloatArray, cfg: IKConfig) -> IKResult:
     model = robot.model
     q = q0.copy()
@@ -125,6 +142,13 @@ def _solve_from(robot: Robot, data: pin.Data, prob: _Problem, q0: FloatArray, cf
         J *= w[:, None]
         JJt_inv = np.linalg.inv(J @ J.T + cfg.damping * np.eye(n_rows))
         dv_active = -J.T @ (JJt_inv @ err)
+        # joints resting on a limit that the step would push further are dropped from this step's
+        # Jacobian (an active set), so the other joints take up the motion instead of stalling
+        blocked = _blocked_columns(q, dv_active, prob.active_v, lo, hi)
+        if blocked.any():
+            J[:, blocked] = 0.0
+            JJt_inv = np.linalg.inv(J @ J.T + cfg.damping * np.eye(n_rows))
+            dv_active = -J.T @ (JJt_inv @ err)
         if cfg.lift_frames and cfg.lift_gain > 0.0 and it < max(cfg.min_iters, 1):
             # one secondary step per call; the primary iterations that follow remove what the
             # damped null-space projection leaks into the end-effector error
@@ -132,7 +156,11 @@ def _solve_from(robot: Robot, data: pin.Data, prob: _Problem, q0: FloatArray, cf
             for frame in cfg.lift_frames:
                 Jl = pin.getFrameJacobian(model, data, robot.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)
                 grad += Jl[2, prob.active_v] * prob.arm_column_mask  # arms only: not the base or torso
-            dv_active += cfg.lift_gain * (grad - J.T @ (JJt_inv @ (J @ grad)))
+            lift = cfg.lift_gain * (grad - J.T @ (JJt_inv @ (J @ grad)))
+            lift_norm = float(np.linalg.norm(lift))
+            if lift_norm > cfg.lift_max_step:
+                lift *= cfg.lift_max_step / lift_norm
+            dv_active += lift
         norm = np.linalg.norm(dv_active)
         if norm > cfg.max_step:
             dv_active *= cfg.max_step / norm

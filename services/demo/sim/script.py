@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -75,6 +76,8 @@ class ScriptBuilder:
         self.objects = {k: np.asarray(v, dtype=float).copy() for k, v in objects.items()}
         self.attached: dict[str, tuple[str, FloatArray]] = {}  # object -> (arm, T_ee_obj)
         self.object_radii: dict[str, float] = {}  # horizontal bounding radius per object (m)
+        # (base, joints) -> True when the robot would hit the scene; key poses that do are rejected
+        self.scene_collides: Callable[[FloatArray, FloatArray], bool] | None = None
         self.look: FloatArray = np.zeros(3)
         self._frames_base: list[FloatArray] = []
         self._frames_joints: list[FloatArray] = []
@@ -218,6 +221,7 @@ class ScriptBuilder:
             stall_iters=10,
             lift_frames=elbows,
             lift_gain=0.06 * 30.0 / self.fps,  # the same lift per second at any frame rate
+            lift_max_step=0.8 / self.fps,  # rad per frame: well inside every joint's velocity limit
             min_iters=1 if elbows else 0,
         )
         n = max(1, int(round(seconds * self.fps)))
@@ -280,10 +284,19 @@ class ScriptBuilder:
 
     # ---- IK for key poses ----------------------------------------------------
     def solve_key_pose(
-        self, targets: dict[str, FloatArray], base: FloatArray | None = None, tries: int = 6
+        self,
+        targets: dict[str, FloatArray],
+        base: FloatArray | None = None,
+        tries: int = 12,
+        near: FloatArray | None = None,
     ) -> IKResult:
-        """Multi-seed whole-body IK (torso free); among solutions keep the one farthest from joint limits."""
+        """Multi-seed whole-body IK (torso free); among the solutions clear of the scene (when
+        ``scene_collides`` is set) keep the one farthest from joint limits and closest to ``near``
+        (a joint vector; the current joints by default, weighted more when given)."""
         seeds = [self.q(base), self.q(base, self.robot.carried_joints(self.joints))]
+        if near is not None:
+            seeds.insert(0, self.q(base, near))
+        ref, weight = (self.joints, 0.05) if near is None else (near, 1.0)
         best: tuple[float, IKResult] | None = None
         idx = [i for a in targets for i in self.robot.arm_joint_indices(a)]
         lo, hi = self.robot.lower_limits[idx], self.robot.upper_limits[idx]
@@ -291,10 +304,11 @@ class ScriptBuilder:
             res = solve_ik_multiseed(self.robot, self.data, targets, seeds, IKConfig(), self.rng)
             if not res.success:
                 continue
+            base_xyyaw, joints = self.robot.split(res.q)
+            if self.scene_collides is not None and self.scene_collides(base_xyyaw, joints):
+                continue
             j = res.q[BASE_NQ:][idx]
-            score = float(np.min(np.minimum(j - lo, hi - j))) - 0.05 * float(
-                np.linalg.norm(j - self.joints[idx])
-            )
+            score = float(np.min(np.minimum(j - lo, hi - j))) - weight * float(np.linalg.norm(j - ref[idx]))
             if best is None or score > best[0]:
                 best = (score, res)
         if best is None:

@@ -20,6 +20,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from services.demo.sim.kinematic_check import SceneCollisionChecker
 from services.demo.sim.layout import BIN, BOX, CAN, WorldLayout, pose_matrix
 from services.demo.sim.nav2d import OccupancyGrid, astar, occupancy_grid, with_swept_radius
 from services.demo.sim.script import Script, ScriptBuilder, ScriptError
@@ -126,13 +127,14 @@ def free_spot_near_edge(
 
 
 def _begin(
-    layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator
+    layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator, check: SceneCollisionChecker
 ) -> tuple[ScriptBuilder, OccupancyGrid]:
     objects = {name: o.T_world_obj for name, o in layout.objects.items()}
     objects[BIN] = pose_matrix(
         (layout.bin.center[0], layout.bin.center[1], layout.bin.rim_z / 2), layout.bin.yaw
     )
     b = ScriptBuilder(robot, fps, layout.robot_start, robot.carried_joints(), objects, rng)
+    b.scene_collides = check.in_collision
     b.object_radii = {
         name: 0.5 * math.hypot(o.extents[0], o.extents[1]) for name, o in layout.objects.items()
     }
@@ -156,10 +158,22 @@ def _drive_to(b: ScriptBuilder, grid: OccupancyGrid, xy: FloatArray, yaw: float)
 
 
 def drop_trash(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator) -> Script:
+    with SceneCollisionChecker(robot, layout) as check:
+        return _drop_trash(layout, robot, fps, rng, check)
+
+
+def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator) -> Script:
+    with SceneCollisionChecker(robot, layout) as check:
+        return _bimanual_box(layout, robot, fps, rng, check)
+
+
+def _drop_trash(
+    layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator, check: SceneCollisionChecker
+) -> Script:
     arm = "right" if "right" in robot.spec.arms else next(iter(robot.spec.arms))
     can = layout.objects[CAN]
     p_can = can.T_world_obj[:3, 3].copy()
-    b, grid = _begin(layout, robot, fps, rng)
+    b, grid = _begin(layout, robot, fps, rng, check)
     r = robot_radius(robot)
 
     # navigation 1: to the table, the head camera on the can
@@ -219,7 +233,9 @@ def drop_trash(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Gen
     return b.build(robot.id)
 
 
-def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator) -> Script:
+def _bimanual_box(
+    layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator, check: SceneCollisionChecker
+) -> Script:
     if not {"left", "right"} <= set(robot.spec.arms):
         raise ScriptError(
             f"bimanual_box needs a left and a right arm; {robot.id} has {sorted(robot.spec.arms)}"
@@ -227,7 +243,7 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
     box = layout.objects[BOX]
     T_box = box.T_world_obj
     p_box = T_box[:3, 3].copy()
-    b, grid = _begin(layout, robot, fps, rng)
+    b, grid = _begin(layout, robot, fps, rng, check)
     r = robot_radius(robot)
 
     b.look_at_point(p_box)
@@ -257,21 +273,24 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
             "left": heading_matrix(yaw_left_in, -forward, c + (grip_off + back) * lateral),
         }
 
+    # the grasp posture first (clear of the table), then a pre-grasp posture near it, so the final
+    # approach is a short joint-space move between two checked postures
     for roll in (1.0, -1.0):
         try:
-            pre = b.solve_key_pose(grasp_targets(p_box, 0.10))
+            grasp = b.solve_key_pose(grasp_targets(p_box, 0.0))
+            pre = b.solve_key_pose(grasp_targets(p_box, 0.10), near=grasp.q[BASE_NQ:])
             break
         except ScriptError:
             if roll < 0:
                 raise
     b.move_joints(pre.q[BASE_NQ:], 2.6, arms=["left", "right"])
-    b.move_cartesian(grasp_targets(p_box, 0.0), 1.5)
+    b.move_joints(grasp.q[BASE_NQ:], 1.5, arms=["left", "right"])
     b.hold(0.2)
     b.set_gripper("left", 0.6, 0.6)
     b.set_gripper("right", 0.6, 0.6)
     b.attach(BOX, "right")
     lift_c = p_box + (0.0, 0.0, 0.12)
-    b.move_cartesian(grasp_targets(lift_c, 0.0), 1.4, use_torso=False)
+    b.move_cartesian(grasp_targets(lift_c, 0.0), 1.4, elbows_up=True)
     carry_c = lift_c.copy()
     carry_c[:2] = b.base[:2] + rotate2d(float(b.base[2]), (0.45, 0.0))
     # carry above every table top so the box clears the destination table's edge
@@ -311,7 +330,9 @@ def bimanual_box(layout: WorldLayout, robot: Robot, fps: float, rng: np.random.G
     b.detach(BOX, drop=True)
     b.set_gripper("left", 0.0, 0.5)
     b.set_gripper("right", 0.0, 0.5)
-    b.move_cartesian(grasp_targets(p_place + (0.0, 0.0, 0.002), 0.10), 1.0, tremor=False)
+    # hands free again: back off and up to a checked posture near the current one, then tuck the arms
+    away = b.solve_key_pose(grasp_targets(p_place + (0.0, 0.0, 0.12), 0.10), near=b.joints)
+    b.move_joints(away.q[BASE_NQ:], 1.5, arms=["left", "right"])
     b.move_joints(robot.carried_joints(b.joints), 2.4, arms=["left", "right"])
     b.hold(0.5)
     b.end_segment("contact", arms=["left", "right"], obj=BOX, label="place box")
