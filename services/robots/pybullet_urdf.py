@@ -34,11 +34,41 @@ def _joint_link(joint: ET.Element, tag: str) -> str:
     return "" if el is None else el.get("link", "")
 
 
+def _is_visual(root: ET.Element, mesh: ET.Element) -> bool:
+    return any(mesh in list(visual.iter("mesh")) for visual in root.iter("visual"))
+
+
+def _decimated(path: Path, max_faces: int) -> Path:
+    """A copy of STL mesh ``path`` with at most ``max_faces`` triangles (quadric decimation), cached.
+
+    Only rendering sees it: the software rasterisers here spend most of a robot render on
+    its ~150k visual triangles. Other formats (which may carry textures) are kept as they are.
+    """
+    if path.suffix.lower() != ".stl" or not path.is_file():
+        return path
+    key = hashlib.sha256(f"{path}:{path.stat().st_size}:{max_faces}".encode()).hexdigest()[:12]
+    out = _cache_dir() / "meshes" / f"{path.stem}-{key}.stl"
+    if out.is_file():
+        return out
+    import trimesh
+
+    mesh = trimesh.load(str(path), force="mesh")
+    if len(mesh.faces) <= max_faces:
+        return path
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(f".tmp{os.getpid()}.stl")
+    mesh.simplify_quadric_decimation(face_count=max_faces).export(str(tmp))
+    tmp.replace(out)
+    return out
+
+
 def pybullet_urdf(spec: RobotSpec) -> Path:
     """Path of a pybullet-loadable URDF for ``spec`` (absolute mesh paths, dropped links removed)."""
     share = str(example_robot_data_share())
     text = urdf_path(spec).read_text().replace("package://", share + "/")
-    key = hashlib.sha256((text + repr(spec.pybullet_drop_links)).encode()).hexdigest()[:16]
+    key = hashlib.sha256(
+        (text + repr(spec.pybullet_drop_links) + repr(spec.pybullet_visual_max_faces)).encode()
+    ).hexdigest()[:16]
     out = _cache_dir() / f"{spec.id}-{key}.urdf"
     if out.is_file():
         return out
@@ -63,6 +93,13 @@ def pybullet_urdf(spec: RobotSpec) -> Path:
     for link in root.findall("link"):
         if link.get("name") in drop:
             root.remove(link)
+    if spec.pybullet_visual_max_faces:
+        for mesh in root.iter("mesh"):
+            if _is_visual(root, mesh):
+                mesh.set(
+                    "filename",
+                    str(_decimated(Path(mesh.get("filename", "")), spec.pybullet_visual_max_faces)),
+                )
     tmp = out.with_suffix(f".tmp{os.getpid()}")
     tmp.write_text(ET.tostring(root, encoding="unicode"))
     tmp.replace(out)

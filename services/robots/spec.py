@@ -109,6 +109,11 @@ class RobotSpec(_Strict):
         description="link-name globs removed (with their subtrees) from the URDF given to pybullet, "
         "whose shared-memory state holds at most ~121 joints",
     )
+    pybullet_visual_max_faces: int | None = Field(
+        default=3000,
+        ge=100,
+        description="visual STL meshes given to pybullet are decimated to this many faces",
+    )
     self_collision_skip_pairs: list[tuple[str, str]] = Field(
         default_factory=list, description="extra link pairs (beyond adjacent ones) never checked"
     )
