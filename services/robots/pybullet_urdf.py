@@ -53,7 +53,7 @@ def _decimated(path: Path, max_faces: int) -> Path:
     import trimesh
 
     mesh = trimesh.load(str(path), force="mesh")
-    if len(mesh.faces) <= max_faces:
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) <= max_faces:
         return path
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(f".tmp{os.getpid()}.stl")
