@@ -71,3 +71,11 @@ def test_world_export(tmp_path: Path) -> None:
 def test_bad_arguments_exit_nonzero(argv: list[str]) -> None:
     res = wanda(*argv)
     assert res.returncode == 2 and "usage:" in res.stderr
+
+
+def test_record_with_unknown_robot_is_a_clear_error(tmp_path: Path) -> None:
+    res = wanda("demo", "record", "--robot", "no_such_robot", "--out", str(tmp_path / "b"))
+    assert res.returncode == 1
+    assert "unknown robot 'no_such_robot'" in res.stderr and "tiago_dual" in res.stderr
+    assert "Traceback" not in res.stderr
+    assert not (tmp_path / "b").exists()

@@ -10,10 +10,14 @@ from pathlib import Path
 
 
 def _demo_record(args: argparse.Namespace) -> int:
+    from services.demo.sim.nav2d import NoPathError
     from services.demo.sim.record import RecordConfig, record_demo
+    from services.demo.sim.script import ScriptError
+    from services.robots.registry import UnknownRobotError
 
     cfg = RecordConfig(
         task=args.task,
+        robot_id=args.robot,
         seed=args.seed,
         layout=args.layout,
         head_resolution=tuple(args.head_resolution),
@@ -21,9 +25,12 @@ def _demo_record(args: argparse.Namespace) -> int:
         fps=args.fps,
         workers=args.workers,
     )
-    result = record_demo(
-        cfg, Path(args.out), ground_truth_dir=Path(args.ground_truth) if args.ground_truth else None
-    )
+    gt = Path(args.ground_truth) if args.ground_truth else None
+    try:
+        result = record_demo(cfg, Path(args.out), ground_truth_dir=gt)
+    except (UnknownRobotError, ScriptError, NoPathError) as exc:
+        print(f"cannot record {args.task} with {args.robot}: {exc}", file=sys.stderr)
+        return 1
     print(json.dumps(result, indent=2))
     return 0
 
@@ -98,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--task", default="drop_trash", choices=["drop_trash", "bimanual_box"])
     rec.add_argument("--out", required=True, help="bundle directory to write")
     rec.add_argument("--ground-truth", help="ground-truth sidecar directory (default: <out>.groundtruth)")
+    rec.add_argument("--robot", default="tiago_dual", help="robot registry id (tiago_dual, tiago, ...)")
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--layout", type=int, default=0, help="house layout (0 = the demo house)")
     rec.add_argument("--fps", type=float, default=30.0)

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from services.demo.schema import Segment
 from services.demo.sim.motion import interpolate_poses, min_jerk, smooth_noise, turn_drive_turn
 from services.robots.ik import IKConfig, IKResult, look_at, solve_ik, solve_ik_multiseed
-from services.robots.kinematics import ee_pose
+from services.robots.kinematics import ee_pose, forward_kinematics
 from services.robots.model import BASE_NQ, Robot
 
 FloatArray = NDArray[np.float64]
@@ -100,28 +100,22 @@ class ScriptBuilder:
         return ee_pose(self.robot, self.data, self.q(base, joints), arm)
 
     def swept_radius(self) -> float:
-        """Largest horizontal distance from the base centre of any robot frame or held object (metres)."""
-        from services.robots.kinematics import forward_kinematics
-
+        """Largest horizontal distance (m) from the base centre of any robot link with collision
+        geometry, or of a held object's bounding circle."""
         forward_kinematics(self.robot, self.data, self.q())
-        frames = sorted(
-            {g.parentFrame for g in self.robot.collision_model.geometryObjects}
-        )  # links with geometry
+        frames = sorted({g.parentFrame for g in self.robot.collision_model.geometryObjects})
         xy = np.array([self.data.oMf[i].translation[:2] for i in frames])
         r = float(np.max(np.linalg.norm(xy - self.base[:2], axis=1)))
         for obj in self.attached:
-            r = max(
-                r,
-                float(np.linalg.norm(self.objects[obj][:2, 3] - self.base[:2]))
-                + self.object_radii.get(obj, 0.15),
-            )
+            reach = float(np.linalg.norm(self.objects[obj][:2, 3] - self.base[:2]))
+            r = max(r, reach + self.object_radii.get(obj, 0.15))
         return r
 
     def look_at_point(self, p_world: FloatArray | tuple[float, float, float]) -> None:
         self.look = np.asarray(p_world, dtype=float)
 
     def _emit(self) -> None:
-        q = self.look_target_q()
+        q = self._head_target_q()
         # first-order lag on the head joints: the operator's view follows the target
         head_idx = self.robot.joint_indices(self.robot.spec.head)
         target_head = q[BASE_NQ:][head_idx]
@@ -140,7 +134,7 @@ class ScriptBuilder:
         self._frames_obj.append({k: v.copy() for k, v in self.objects.items()})
         self._frames_look.append(self.look.copy())
 
-    def look_target_q(self) -> FloatArray:
+    def _head_target_q(self) -> FloatArray:
         return look_at(self.robot, self.data, self.q(), self.robot.spec.head_camera, self.look)
 
     # ---- segments --------------------------------------------------------------

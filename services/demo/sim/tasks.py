@@ -171,6 +171,7 @@ def _drop_trash(
     layout: WorldLayout, robot: Robot, fps: float, rng: np.random.Generator, check: SceneCollisionChecker
 ) -> Script:
     arm = "right" if "right" in robot.spec.arms else next(iter(robot.spec.arms))
+    side = 1.0 if arm == "left" else -1.0  # the object sits on the acting arm's side of the base
     can = layout.objects[CAN]
     p_can = can.T_world_obj[:3, 3].copy()
     b, grid = _begin(layout, robot, fps, rng, check)
@@ -184,7 +185,7 @@ def _drop_trash(
         grid,
         p_can[:2],
         [yaw_a, yaw_a + 0.15, yaw_a - 0.15],
-        [(0.62, -0.25), (0.66, -0.22), (0.70, -0.2), (0.62, -0.3)],
+        [(0.62, side * 0.25), (0.66, side * 0.22), (0.70, side * 0.2), (0.62, side * 0.3)],
         r + 0.06,
     )
     _drive_to(b, grid, xy_a, yaw_a)
@@ -213,7 +214,7 @@ def _drop_trash(
     toward = math.atan2(p_bin[1] - b.base[1], p_bin[0] - b.base[0])
     yaws = [toward + d for d in (0.0, 0.4, -0.4, 0.8, -0.8, 1.2, -1.2)]
     xy_b, yaw_b = base_pose_for(
-        grid, p_bin[:2], yaws, [(0.55, -0.30), (0.60, -0.30), (0.55, -0.38)], r + 0.06
+        grid, p_bin[:2], yaws, [(0.55, side * 0.30), (0.60, side * 0.30), (0.55, side * 0.38)], r + 0.06
     )
     _drive_to(b, grid, xy_b, yaw_b)
     b.hold(0.4)
