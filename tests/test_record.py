@@ -216,3 +216,16 @@ def test_gl_projection_matches_opencv_projection(tmp_path: Path) -> None:
     assert np.linalg.norm([us.mean() + 0.5 - uv[0, 0], vs.mean() + 0.5 - uv[0, 1]]) < 0.75
     depth = linearize_depth(np.asarray(zbuf).reshape(80, 120), 0.05, 8.0)
     assert depth[vs, us].min() == pytest.approx(z[0] - 0.05, abs=0.01)
+
+
+def test_single_arm_robot_performs_drop_trash(tmp_path: Path) -> None:
+    """Another registry entry runs the same scripted task with no code change."""
+    robot = load_robot("tiago")
+    layout = house_layout(0)
+    script = drop_trash(layout, robot, FPS, np.random.default_rng(0))
+    assert set(script.grippers) == {"right"}
+    assert [s.object for s in script.segments if s.kind == "contact"] == [CAN, BIN]
+    assert scene_collisions(robot, layout, script, tmp_path, stride=2)["colliding_frames"] == []
+    simulate_releases(script, 0, 0, tmp_path / "assets")
+    final = script.object_poses[CAN][-1, :3, 3]
+    assert layout.bin.opening().contains(final[:2]) and final[2] < layout.bin.rim_z

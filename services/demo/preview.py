@@ -66,10 +66,28 @@ def frame_row(bundle: Bundle, frame: int, height: int = ROW_HEIGHT) -> NDArray[n
     return np.hstack(tiles)
 
 
+def _legend(bundle: Bundle, width: int) -> NDArray[np.uint8]:
+    """A header strip: the task, and which tint marks which object's mask."""
+    m = bundle.manifest
+    strip = np.full((28, width, 3), 255, dtype=np.uint8)
+    cv2.putText(
+        strip, m.task_instruction[:80], (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA
+    )
+    x = min(width - 10, 12 + 8 * min(len(m.task_instruction), 80))
+    for k, obj in enumerate(m.object_names()):
+        if x + 120 > width:
+            break
+        cv2.rectangle(strip, (x, 8), (x + 14, 22), MASK_TINTS[k % len(MASK_TINTS)], -1)
+        cv2.putText(strip, obj, (x + 18, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 30 + 9 * len(obj)
+    return strip
+
+
 def contact_sheet(bundle_dir: Path, out_png: Path, per_segment: int = 2) -> Path:
     """Write the contact sheet of the bundle at ``bundle_dir`` to ``out_png``."""
     bundle = open_bundle(Path(bundle_dir))
     rows = [frame_row(bundle, f) for f in sample_frames(bundle, per_segment)]
+    rows.insert(0, _legend(bundle, max(r.shape[1] for r in rows)))
     width = max(r.shape[1] for r in rows)
     rows = [np.pad(r, ((0, 2), (0, width - r.shape[1]), (0, 0))) for r in rows]
     out_png = Path(out_png)
