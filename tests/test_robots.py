@@ -195,3 +195,50 @@ def test_self_collision_detects_arm_through_torso() -> None:
     for _ in range(50):
         q = robot.q((0, 0, 0), robot.random_joints(rng))
         assert checker.in_collision(q) == bool(checker.colliding_pairs(q))
+
+
+def test_look_at_points_the_head_camera() -> None:
+    from services.robots.ik import look_at
+
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    q0 = robot.q((0.5, 0.2, 0.7), robot.carried_joints())
+    for target in ([2.0, 1.5, 0.8], [1.4, 0.9, 0.3], [0.9, 1.4, 1.6]):
+        q = look_at(robot, data, q0, "head", np.asarray(target))
+        T = camera_pose(robot, data, q, "head")
+        d = np.asarray(target) - T[:3, 3]
+        angle = np.degrees(np.arccos(T[:3, 2] @ d / np.linalg.norm(d)))
+        assert angle < 0.5, target
+        assert robot.within_limits(q[4:])
+        assert np.array_equal(
+            np.delete(q, robot.joint_indices(robot.spec.head) + np.array(4)),
+            np.delete(q0, robot.joint_indices(robot.spec.head) + np.array(4)),
+        )
+
+
+def test_null_space_lift_raises_elbows_and_keeps_the_target() -> None:
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    # reach low in front of the base: the elbow has room to rise while the hand stays put
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([(1.0, 0, 0), (0, 0, 1.0), (0, -1.0, 0)])
+    T[:3, 3] = (0.6, -0.25, 0.65)
+    elbow = robot.spec.arms["right"].elbow_link
+    assert elbow is not None
+    rng = np.random.default_rng(0)
+    solutions = []
+    for _ in range(10):  # the arm is redundant: start from the solution with the lowest elbow
+        seed = robot.q((0.0, 0.0, 0.0), robot.random_joints(rng))
+        res = solve_ik_multiseed(robot, data, {"right": T}, [seed], IKConfig(use_torso=False), rng)
+        if res.success:
+            solutions.append((frame_pose(robot, data, res.q, elbow)[2, 3], res.q))
+    q = min(solutions, key=lambda s: s[0])[1]
+    target = {"right": T}
+    z0 = frame_pose(robot, data, q, elbow)[2, 3]
+    cfg = IKConfig(use_torso=False, lift_frames=(elbow,), lift_gain=0.06, min_iters=1)
+    for _ in range(60):
+        res = solve_ik(robot, data, target, q, cfg)
+        assert res.success
+        q = res.q
+    assert frame_pose(robot, data, q, elbow)[2, 3] > z0 + 0.02
+    assert np.linalg.norm(ee_pose(robot, data, q, "right")[:3, 3] - target["right"][:3, 3]) <= cfg.pos_tol_m
