@@ -229,3 +229,15 @@ def test_single_arm_robot_performs_drop_trash(tmp_path: Path) -> None:
     simulate_releases(script, 0, 0, tmp_path / "assets")
     final = script.object_poses[CAN][-1, :3, 3]
     assert layout.bin.opening().contains(final[:2]) and final[2] < layout.bin.rim_z
+
+
+@pytest.mark.parametrize(("task", "layout_id"), [("drop_trash", 4), ("bimanual_box", 2)])
+def test_scripted_tasks_in_generated_rooms(task: str, layout_id: int, tmp_path: Path) -> None:
+    """The scripted operator is not tuned to the demo house: other rooms work collision-free too."""
+    robot = load_robot("tiago_dual")
+    layout = house_layout(layout_id)
+    script = (drop_trash if task == "drop_trash" else bimanual_box)(
+        layout, robot, FPS, np.random.default_rng(0)
+    )
+    assert [s.kind for s in script.segments] == ["navigation", "contact", "navigation", "contact"]
+    assert scene_collisions(robot, layout, script, tmp_path, stride=2)["colliding_frames"] == []

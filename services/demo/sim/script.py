@@ -294,13 +294,21 @@ class ScriptBuilder:
         best: tuple[float, IKResult] | None = None
         idx = [i for a in targets for i in self.robot.arm_joint_indices(a)]
         lo, hi = self.robot.lower_limits[idx], self.robot.upper_limits[idx]
-        for _ in range(tries):
-            res = solve_ik_multiseed(self.robot, self.data, targets, seeds, IKConfig(), self.rng)
+        for k in range(tries):
+            if k == 0:
+                tried = seeds
+            else:  # later tries start from random arm postures: distinct solutions of the redundant arms
+                q_rand = seeds[-1].copy()
+                q_rand[BASE_NQ + np.asarray(idx)] = self.robot.random_joints(self.rng)[idx]
+                tried = [q_rand]
+            res = solve_ik_multiseed(self.robot, self.data, targets, tried, IKConfig(), self.rng)
             if not res.success:
                 continue
-            base_xyyaw, joints = self.robot.split(res.q)
-            if self.scene_collides is not None and self.scene_collides(base_xyyaw, joints):
-                continue
+            if self.scene_collides is not None and self.scene_collides(*self.robot.split(res.q)):
+                lifted = self._lift_elbows(targets, res)
+                if lifted is None:
+                    continue
+                res = lifted
             j = res.q[BASE_NQ:][idx]
             score = float(np.min(np.minimum(j - lo, hi - j))) - weight * float(np.linalg.norm(j - ref[idx]))
             if best is None or score > best[0]:
@@ -308,6 +316,22 @@ class ScriptBuilder:
         if best is None:
             raise ScriptError(f"no IK solution for {sorted(targets)} targets")
         return best[1]
+
+    def _lift_elbows(self, targets: dict[str, FloatArray], res: IKResult, steps: int = 40) -> IKResult | None:
+        """Raise the elbows of a solution that hits the scene, hands fixed; None if still colliding."""
+        elbows = tuple(e for a in targets if (e := self.robot.spec.arms[a].elbow_link))
+        if not elbows or self.scene_collides is None:
+            return None
+        cfg = IKConfig(use_torso=False, lift_frames=elbows, lift_gain=0.1, lift_max_step=0.05, min_iters=1)
+        q = res.q
+        for _ in range(steps):
+            step = solve_ik(self.robot, self.data, targets, q, cfg)
+            if not step.success:
+                return None
+            q = step.q
+            if not self.scene_collides(*self.robot.split(q)):
+                return step
+        return None
 
     def build(self, robot_id: str) -> Script:
         n = self.frame

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from services.demo.sim.kinematic_check import SceneCollisionChecker
 from services.demo.sim.layout import BIN, BOX, CAN, WorldLayout, pose_matrix
+from services.demo.sim.motion import wrap_angle
 from services.demo.sim.nav2d import OccupancyGrid, astar, occupancy_grid, with_swept_radius
 from services.demo.sim.script import Script, ScriptBuilder, ScriptError
 from services.robots.model import BASE_NQ, Robot
@@ -249,8 +250,23 @@ def _bimanual_box(
 
     b.look_at_point(p_box)
     b.hold(0.6)
-    yaw_a = facing_yaw(layout, box.support, p_box[:2])
-    xy_a, yaw_a = base_pose_for(grid, p_box[:2], [yaw_a], [(0.55, 0.0), (0.5, 0.0), (0.6, 0.0)], r + 0.06)
+    # face the box square to one of its sides (the hands take the two faces left and right of the
+    # robot), preferring the long side and headings close to facing the nearest table edge
+    yaw_edge = facing_yaw(layout, box.support, p_box[:2])
+    box_yaw = math.atan2(T_box[1, 0], T_box[0, 0])
+    long_x = box.extents[0] >= box.extents[1]  # long axis along the box's x: face along its y
+    headings = [box_yaw + k * math.pi / 2 for k in range(4)]
+    yaw_a_candidates = sorted(
+        headings,
+        key=lambda y: (
+            abs(float(wrap_angle(y - yaw_edge))) > math.pi / 4 + 1e-6,
+            (round(abs(math.sin(y - box_yaw))) == 1) != long_x,
+            abs(float(wrap_angle(y - yaw_edge))),
+        ),
+    )
+    xy_a, yaw_a = base_pose_for(
+        grid, p_box[:2], yaw_a_candidates, [(0.55, 0.0), (0.5, 0.0), (0.6, 0.0)], r + 0.06
+    )
     _drive_to(b, grid, xy_a, yaw_a)
     b.hold(0.4)
     b.end_segment("navigation", label="approach side table")
