@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 
 # Records a simulated source demo (the issue-8 pipeline will run on it end to end).
 demo: setup
-	$(PY) -m wanda demo record --task $(TASK) --seed $(SEED) --out $(OUT)/source_demo
+	$(PY) -m wanda demo record --task $(TASK) --seed $(SEED) --out $(OUT)/source_demo --overwrite
 	$(PY) -m wanda demo validate $(OUT)/source_demo
 	$(PY) -m wanda demo info $(OUT)/source_demo > $(OUT)/source_demo_info.json
 	$(PY) -m wanda demo preview $(OUT)/source_demo --out $(OUT)/source_demo_preview.png

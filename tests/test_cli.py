@@ -79,3 +79,20 @@ def test_record_with_unknown_robot_is_a_clear_error(tmp_path: Path) -> None:
     assert "unknown robot 'no_such_robot'" in res.stderr and "tiago_dual" in res.stderr
     assert "Traceback" not in res.stderr
     assert not (tmp_path / "b").exists()
+
+
+def test_record_never_clobbers_an_existing_folder(tmp_path: Path) -> None:
+    keep = tmp_path / "thesis"
+    keep.mkdir()
+    (keep / "chapter1.tex").write_text("precious")
+    res = wanda("demo", "record", "--out", str(keep))
+    assert res.returncode == 1 and "exists and is not empty" in res.stderr
+    res = wanda("demo", "record", "--out", str(keep), "--overwrite")  # not a previous bundle either
+    assert res.returncode == 1 and "not a previous demo bundle" in res.stderr
+    assert (keep / "chapter1.tex").read_text() == "precious"
+
+
+@pytest.mark.parametrize("argv", [["--fps", "0"], ["--head-resolution", "0", "10"], ["--workers", "-1"]])
+def test_record_rejects_nonpositive_numbers(argv: list[str], tmp_path: Path) -> None:
+    res = wanda("demo", "record", "--out", str(tmp_path / "b"), *argv)
+    assert res.returncode == 2 and "must be" in res.stderr

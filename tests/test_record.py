@@ -114,7 +114,7 @@ def test_images_agree_with_ground_truth_camera_poses(recorded) -> None:
         p_can = arrays[f"T_world_obj/{CAN}"][k][None, :3, 3]
         uv, z = project_points(K, arrays["T_world_cam/head"][k], p_can)
         vs, us = np.nonzero(mask)
-        centroid = np.array([us.mean() + 0.5, vs.mean() + 0.5])
+        centroid = np.array([us.mean(), vs.mean()])  # OpenCV pixel coordinates
         assert np.linalg.norm(centroid - uv[0]) < 2.5, k
         depth = b.depth_m("head", k)[vs, us]
         depth = depth[np.isfinite(depth)]
@@ -185,35 +185,42 @@ def test_odometry_drift_grows_with_distance() -> None:
     assert err[-1] > err[60] and err[-1] < 0.3
 
 
-def test_gl_projection_matches_opencv_projection(tmp_path: Path) -> None:
-    """A marker rendered through the GL matrices lands on the OpenCV pixel of its projection."""
+@pytest.mark.parametrize("camera_point", [(0.0, 0.0, 2.0), (0.3, -0.2, 2.0), (-0.4, 0.25, 2.5)])
+def test_gl_projection_matches_opencv_projection(camera_point: tuple[float, float, float]) -> None:
+    """A marker rendered through the GL matrices (with the recorder's renderer) lands on the OpenCV
+    pixel of its projection, and its depth buffer linearises to metres."""
     import pybullet as pb
 
+    from services.demo.sim.world import disable_egl, enable_egl, renderer
     from services.rendering.gl import linearize_depth, projection_matrix_gl, to_pybullet, view_matrix_gl
 
     robot = load_robot("tiago_dual")
     mount = robot.camera("head").model_copy(update={"width": 120, "height": 80})
     K = camera_intrinsics(mount)
     T_world_cam = camera_pose(robot, robot.new_data(), robot.q((0, 0, 0.3), robot.neutral_joints()), "head")
-    p_world = T_world_cam[:3, :3] @ np.array([0.3, -0.2, 2.0]) + T_world_cam[:3, 3]
+    p_world = T_world_cam[:3, :3] @ np.asarray(camera_point) + T_world_cam[:3, 3]
     c = pb.connect(pb.DIRECT)
     try:
+        egl = enable_egl(c)
         shape = pb.createVisualShape(pb.GEOM_SPHERE, radius=0.05, physicsClientId=c)
-        pb.createMultiBody(0, -1, shape, basePosition=p_world.tolist(), physicsClientId=c)
+        body = pb.createMultiBody(0, -1, shape, basePosition=p_world.tolist(), physicsClientId=c)
         _, _, _, zbuf, seg = pb.getCameraImage(
             120,
             80,
             to_pybullet(view_matrix_gl(T_world_cam)),
             to_pybullet(projection_matrix_gl(K, 120, 80, 0.05, 8.0)),
-            renderer=pb.ER_TINY_RENDERER,
+            renderer=renderer(c),
             physicsClientId=c,
         )
     finally:
+        disable_egl(c)
         pb.disconnect(c)
     seg = np.asarray(seg).reshape(80, 120)
-    vs, us = np.nonzero(seg == 0)
+    vs, us = np.nonzero(seg == body)
     uv, z = project_points(K, T_world_cam, p_world[None])
-    assert np.linalg.norm([us.mean() + 0.5 - uv[0, 0], vs.mean() + 0.5 - uv[0, 1]]) < 0.75
+    # EGL follows GL's pixel-centre rule exactly; TinyRenderer (the fallback) is half a pixel off
+    tolerance = 0.3 if egl else 0.8
+    assert np.linalg.norm([us.mean() - uv[0, 0], vs.mean() - uv[0, 1]]) < tolerance
     depth = linearize_depth(np.asarray(zbuf).reshape(80, 120), 0.05, 8.0)
     assert depth[vs, us].min() == pytest.approx(z[0] - 0.05, abs=0.01)
 

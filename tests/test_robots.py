@@ -94,11 +94,11 @@ def test_camera_pose_is_optical_and_intrinsics() -> None:
     assert T[:3, 1] @ np.array([0, 0, -1.0]) > 0.3
     assert np.isclose(np.linalg.det(T[:3, :3]), 1.0)
     K = camera_intrinsics(robot.camera("head"))
-    assert K[0, 2] == 320 and K[1, 2] == 200
+    assert K[0, 2] == 319.5 and K[1, 2] == 199.5  # OpenCV: pixel centres at integers
     # a point on the optical axis 2 m ahead projects to the principal point
     p_cam = np.array([0.0, 0.0, 2.0])
     uvw = K @ p_cam
-    assert np.allclose(uvw[:2] / uvw[2], [320, 200])
+    assert np.allclose(uvw[:2] / uvw[2], [319.5, 199.5])
     # wrist cameras look along the approach axis (x of the grasping frame)
     for arm, cam in (("right", "right_wrist"), ("left", "left_wrist")):
         T_cam = camera_pose(robot, data, q, cam)

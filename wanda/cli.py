@@ -13,7 +13,7 @@ def _demo_record(args: argparse.Namespace) -> int:
     from services.demo.sim.nav2d import NoPathError
     from services.demo.sim.record import RecordConfig, record_demo
     from services.demo.sim.script import ScriptError
-    from services.robots.registry import UnknownRobotError
+    from services.robots.registry import RegistryEntryError, UnknownRobotError
 
     cfg = RecordConfig(
         task=args.task,
@@ -27,8 +27,8 @@ def _demo_record(args: argparse.Namespace) -> int:
     )
     gt = Path(args.ground_truth) if args.ground_truth else None
     try:
-        result = record_demo(cfg, Path(args.out), ground_truth_dir=gt)
-    except (UnknownRobotError, ScriptError, NoPathError) as exc:
+        result = record_demo(cfg, Path(args.out), ground_truth_dir=gt, overwrite=args.overwrite)
+    except (UnknownRobotError, RegistryEntryError, ScriptError, NoPathError, FileExistsError) as exc:
         print(f"cannot record {args.task} with {args.robot}: {exc}", file=sys.stderr)
         return 1
     print(json.dumps(result, indent=2))
@@ -69,8 +69,13 @@ def _demo_info(args: argparse.Namespace) -> int:
 
 def _demo_preview(args: argparse.Namespace) -> int:
     from services.demo.preview import contact_sheet
+    from services.demo.problems import BundleError
 
-    print(contact_sheet(Path(args.dir), Path(args.out), per_segment=args.per_segment))
+    try:
+        print(contact_sheet(Path(args.dir), Path(args.out), per_segment=args.per_segment))
+    except BundleError as exc:
+        _print_problems(args.dir, exc.problems)
+        return 1
     return 0
 
 
@@ -93,6 +98,20 @@ def _world_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="wanda", description="WANDA synthetic data engine")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -108,10 +127,13 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--robot", default="tiago_dual", help="robot registry id (tiago_dual, tiago, ...)")
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--layout", type=int, default=0, help="house layout (0 = the demo house)")
-    rec.add_argument("--fps", type=float, default=30.0)
-    rec.add_argument("--head-resolution", type=int, nargs=2, default=(640, 400), metavar=("W", "H"))
-    rec.add_argument("--wrist-resolution", type=int, nargs=2, default=(400, 240), metavar=("W", "H"))
-    rec.add_argument("--workers", type=int, default=2, help="render processes")
+    rec.add_argument("--fps", type=_positive_float, default=30.0)
+    rec.add_argument("--head-resolution", type=_positive_int, nargs=2, default=(640, 400), metavar=("W", "H"))
+    rec.add_argument(
+        "--wrist-resolution", type=_positive_int, nargs=2, default=(400, 240), metavar=("W", "H")
+    )
+    rec.add_argument("--workers", type=_positive_int, default=2, help="render processes")
+    rec.add_argument("--overwrite", action="store_true", help="replace a previous recording at --out")
     rec.set_defaults(func=_demo_record)
 
     val = demo_sub.add_parser("validate", help="check a bundle; exit 0 when valid, 1 with the problems")
@@ -127,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     prev = demo_sub.add_parser("preview", help="contact sheet PNG of a bundle (RGB + masks, depth, wrists)")
     prev.add_argument("dir")
     prev.add_argument("--out", required=True, help="PNG file to write")
-    prev.add_argument("--per-segment", type=int, default=2, help="frames sampled per segment")
+    prev.add_argument("--per-segment", type=_positive_int, default=2, help="frames sampled per segment")
     prev.set_defaults(func=_demo_preview)
 
     imp = demo_sub.add_parser("import-lerobot", help="convert one episode of a LeRobot dataset into a bundle")

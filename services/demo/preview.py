@@ -1,6 +1,6 @@
 """Contact sheet of a demo bundle: what a person looks at first.
 
-One row per sampled frame (segment starts, middles and the last frame): the
+One row per sampled frame (``per_segment`` evenly spaced frames inside each segment): the
 head RGB with the object masks tinted, the head depth (turbo colour map,
 0-5 m, black = no reading) and every other camera's RGB.
 """
@@ -92,5 +92,6 @@ def contact_sheet(bundle_dir: Path, out_png: Path, per_segment: int = 2) -> Path
     rows = [np.pad(r, ((0, 2), (0, width - r.shape[1]), (0, 0))) for r in rows]
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out_png), np.vstack(rows)[..., ::-1])
+    if not cv2.imwrite(str(out_png), np.vstack(rows)[..., ::-1]):
+        raise OSError(f"could not write {out_png} (use a .png path in a writable folder)")
     return out_png

@@ -24,17 +24,20 @@ def view_matrix_gl(T_world_cam_cv: FloatArray) -> FloatArray:
 
 
 def projection_matrix_gl(K: FloatArray, width: int, height: int, near: float, far: float) -> FloatArray:
-    """4x4 OpenGL projection for pinhole ``K`` (OpenCV pixels, origin top-left, pixel centres at +0.5).
+    """4x4 OpenGL projection for pinhole ``K`` in the OpenCV convention (pixel centres at integer
+    coordinates, (0, 0) the centre of the top-left pixel).
 
-    Row 0 of the rendered image is the top row, as pybullet returns it, so a point projecting
-    to OpenCV pixel (u, v) lands at column u, row v of the returned image.
+    GL's viewport puts pixel centres at +0.5, hence the half-pixel shift (pybullet's EGL renderer
+    follows it; its TinyRenderer fallback rasterises about half a pixel off). Row 0 of the rendered
+    image is the top row, as pybullet returns it, so a point projecting to OpenCV pixel (u, v)
+    lands at column u, row v of the returned image.
     """
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     P = np.zeros((4, 4))
     P[0, 0] = 2.0 * fx / width
-    P[0, 2] = 1.0 - 2.0 * cx / width
+    P[0, 2] = 1.0 - 2.0 * (cx + 0.5) / width
     P[1, 1] = 2.0 * fy / height
-    P[1, 2] = 2.0 * cy / height - 1.0
+    P[1, 2] = 2.0 * (cy + 0.5) / height - 1.0
     P[2, 2] = -(far + near) / (far - near)
     P[2, 3] = -2.0 * far * near / (far - near)
     P[3, 2] = -1.0

@@ -208,7 +208,9 @@ def load_robot(robot_id: str) -> Robot:
 
 
 def camera_intrinsics(mount: CameraMount) -> FloatArray:
-    """3x3 pinhole K (OpenCV convention, pixel centres at integer+0.5 mapped to cx = W/2)."""
+    """3x3 pinhole K of a centred camera in the OpenCV convention: pixel centres at integer
+    coordinates, (0, 0) the centre of the top-left pixel, so the principal point is
+    ((W - 1) / 2, (H - 1) / 2). ``hfov_deg`` spans the full image width."""
     fx = 0.5 * mount.width / np.tan(np.deg2rad(mount.hfov_deg) / 2)
-    K = np.array([[fx, 0.0, mount.width / 2.0], [0.0, fx, mount.height / 2.0], [0.0, 0.0, 1.0]])
-    return K
+    cx, cy = (mount.width - 1) / 2.0, (mount.height - 1) / 2.0
+    return np.array([[fx, 0.0, cx], [0.0, fx, cy], [0.0, 0.0, 1.0]])

@@ -32,8 +32,13 @@ class SceneCollisionChecker:
         self.margin_m = margin_m
         self._tmp = None if asset_dir is not None else tempfile.TemporaryDirectory(prefix="wanda-check-")
         self.client = p.connect(p.DIRECT)
-        world = spawn_world(self.client, layout, Path(asset_dir) if asset_dir else Path(self._tmp.name))  # type: ignore[union-attr]
-        self.body, self.index = load_pybullet_robot(self.client, robot)
+        try:
+            root = Path(asset_dir) if asset_dir is not None else Path(self._tmp.name)  # type: ignore[union-attr]
+            world = spawn_world(self.client, layout, root)
+            self.body, self.index = load_pybullet_robot(self.client, robot)
+        except BaseException:
+            self.close()
+            raise
         self.statics = [bid for name, bid in world.static.items() if name != "floor"]
 
     def min_distance(self, base_xyyaw: FloatArray, joints: FloatArray) -> float:

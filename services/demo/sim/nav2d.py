@@ -137,20 +137,24 @@ def astar(
     penalty = 0.5 * np.exp(-grid.clearance_m / 0.25)
     best = {s: 0.0}
     parent: dict[tuple[int, int], tuple[int, int]] = {}
-    heap = [(0.0, s)]
+    heap = [(math.hypot(s[0] - g[0], s[1] - g[1]), 0.0, s)]
     while heap:
-        _, cur = heapq.heappop(heap)
+        _, cost_so_far, cur = heapq.heappop(heap)
+        if cost_so_far > best[cur]:
+            continue  # a stale entry: cur was reached more cheaply since
         if cur == g:
             break
         for di, dj, cost in moves:
             nb = (cur[0] + di, cur[1] + dj)
             if not (0 <= nb[0] < ny and 0 <= nb[1] < nx) or grid.occupied[nb]:
                 continue
+            if di and dj and (grid.occupied[cur[0] + di, cur[1]] or grid.occupied[cur[0], cur[1] + dj]):
+                continue  # no corner cutting between two blocked cells
             nc = best[cur] + cost * (1.0 + penalty[nb])
             if nc < best.get(nb, math.inf):
                 best[nb] = nc
                 parent[nb] = cur
-                heapq.heappush(heap, (nc + math.hypot(nb[0] - g[0], nb[1] - g[1]), nb))
+                heapq.heappush(heap, (nc + math.hypot(nb[0] - g[0], nb[1] - g[1]), nc, nb))
     if g not in best:
         raise NoPathError(f"no collision-free path from {start} to {goal}")
     cells = [g]

@@ -36,6 +36,7 @@ from services.demo.sim.render_worker import (
     FrameJob,
     FrameResult,
     WorkerConfig,
+    close_worker,
     init_worker,
     render_frame,
 )
@@ -53,6 +54,9 @@ log = logging.getLogger(__name__)
 TASK_OBJECTS = {"drop_trash": [CAN, BIN], "bimanual_box": [BOX]}
 SYMMETRIC = {CAN: True, BIN: False, BOX: False}
 ENCODER_NOISE_RAD = 2e-4
+# Leading tags of the seeded random streams: numpy treats [5] and [5, 0, 0] as one seed, so every
+# consumer starts its seed list with its own tag (the render workers use RNG_RENDER).
+RNG_SCRIPT, RNG_GAINS, RNG_STATES = 101, 102, 103
 PHYSICS_HZ = 240
 
 
@@ -138,10 +142,23 @@ def _manifest(robot: Robot, cfg: RecordConfig, cams: tuple[CameraSetup, ...], sc
     )
 
 
-def record_demo(cfg: RecordConfig, out: Path, ground_truth_dir: Path | None = None) -> dict[str, Any]:
+def _check_target(path: Path, what: str, marker: str, overwrite: bool) -> None:
+    """Refuse a non-empty ``path`` unless ``overwrite`` and it holds a previous ``what`` (has ``marker``)."""
+    if not path.exists() or (path.is_dir() and not any(path.iterdir())):
+        return
+    if not overwrite:
+        raise FileExistsError(f"{path} exists and is not empty; pass overwrite (--overwrite) to replace it")
+    if not (path / marker).is_file():
+        raise FileExistsError(f"{path} is not a previous {what} (no {marker}); refusing to replace it")
+
+
+def record_demo(
+    cfg: RecordConfig, out: Path, ground_truth_dir: Path | None = None, overwrite: bool = False
+) -> dict[str, Any]:
     """Record ``cfg.task`` into the bundle ``out`` and its ground truth into ``ground_truth_dir``.
 
-    Returns a summary (frames, duration, timings, collision check, paths).
+    Existing folders are replaced only with ``overwrite`` and only if they hold a previous bundle
+    or ground truth. Returns a summary (frames, duration, timings, collision check, paths).
     """
     if cfg.task not in TASK_SCRIPTS:
         raise ValueError(f"unknown task {cfg.task!r}; choose one of {sorted(TASK_SCRIPTS)}")
@@ -150,9 +167,11 @@ def record_demo(cfg: RecordConfig, out: Path, ground_truth_dir: Path | None = No
     gt_dir = (
         Path(ground_truth_dir) if ground_truth_dir is not None else out.with_name(out.name + ".groundtruth")
     )
+    _check_target(out, "demo bundle", "manifest.json", overwrite)
+    _check_target(gt_dir, "ground-truth folder", "ground_truth.json", overwrite)
     robot = load_robot(cfg.robot_id)
     layout = house_layout(cfg.layout, cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    rng = np.random.default_rng([RNG_SCRIPT, cfg.seed])
     script = TASK_SCRIPTS[cfg.task](layout, robot, cfg.fps, rng)
     log.info("scripted %s: %d frames (%.1f s)", cfg.task, script.n_frames, script.n_frames / cfg.fps)
     tmp_assets = Path(tempfile.mkdtemp(prefix="wanda-sim-assets-"))
@@ -164,7 +183,7 @@ def record_demo(cfg: RecordConfig, out: Path, ground_truth_dir: Path | None = No
         cams = _camera_setups(robot, cfg)
         manifest = _manifest(robot, cfg, cams, script)
         gains = {
-            c.name: camera_gains(script.n_frames, np.random.default_rng([cfg.seed, 7, k]))
+            c.name: camera_gains(script.n_frames, np.random.default_rng([RNG_GAINS, cfg.seed, k]))
             for k, c in enumerate(cams)
         }
         wcfg = WorkerConfig(
@@ -235,9 +254,12 @@ def _render_all(
         task = progress.add_task("render", total=script.n_frames)
         if workers <= 1:
             init_worker(wcfg)
-            for job in jobs:
-                consume(render_frame(job))
-                progress.advance(task)
+            try:
+                for job in jobs:
+                    consume(render_frame(job))
+                    progress.advance(task)
+            finally:
+                close_worker()
         else:
             ctx = mp.get_context("spawn")
             with ctx.Pool(workers, initializer=init_worker, initargs=(wcfg,)) as pool:
@@ -247,7 +269,7 @@ def _render_all(
 
 
 def _measured_states(robot: Robot, script: Script, seed: int) -> StatesTable:
-    rng = np.random.default_rng([seed, 11])
+    rng = np.random.default_rng([RNG_STATES, seed])
     n = script.n_frames
     odom = simulate_odometry(script.base, rng)
     joints = robot.clip_to_limits(script.joints + rng.normal(size=script.joints.shape) * ENCODER_NOISE_RAD)
@@ -271,7 +293,7 @@ def _write_ground_truth(
     cfg: RecordConfig,
     collisions: dict[str, Any],
 ) -> None:
-    if gt_dir.exists():
+    if gt_dir.exists():  # record_demo checked it holds a previous ground truth
         shutil.rmtree(gt_dir)
     (gt_dir / "objects").mkdir(parents=True)
     data = robot.new_data()

@@ -20,12 +20,21 @@ from numpy.typing import NDArray
 
 from services.demo.sim.layout import house_layout
 from services.demo.sim.sensors import simulate_depth, simulate_rgb
-from services.demo.sim.world import SpawnedWorld, enable_egl, render_kwargs, renderer, spawn_world
+from services.demo.sim.world import (
+    SpawnedWorld,
+    disable_egl,
+    enable_egl,
+    render_kwargs,
+    renderer,
+    spawn_world,
+)
 from services.rendering.gl import linearize_depth, projection_matrix_gl, to_pybullet, view_matrix_gl
 from services.robots.kinematics import camera_pose
 from services.robots.model import Robot, camera_intrinsics, load_robot
 from services.robots.pybullet_urdf import load_pybullet_robot, set_pybullet_state
 from services.robots.spec import CameraMount
+
+RNG_RENDER = 104  # leading tag of the per-frame sensor-noise streams (see record.RNG_SCRIPT)
 
 
 @dataclass(frozen=True)
@@ -73,11 +82,19 @@ class RobotScene:
         self.robot: Robot = load_robot(cfg.robot_id)
         self.data = self.robot.new_data()
         self.client = p.connect(p.DIRECT)
-        enable_egl(self.client)
-        layout = house_layout(cfg.layout_id, cfg.layout_seed)
-        asset_dir = Path(cfg.asset_root) / f"worker-{os.getpid()}-{self.client}"
-        self.world: SpawnedWorld = spawn_world(self.client, layout, asset_dir)
-        self.robot_body, self.joint_index = load_pybullet_robot(self.client, self.robot)
+        try:
+            enable_egl(self.client)
+            layout = house_layout(cfg.layout_id, cfg.layout_seed)
+            asset_dir = Path(cfg.asset_root) / f"worker-{os.getpid()}-{self.client}"
+            self.world: SpawnedWorld = spawn_world(self.client, layout, asset_dir)
+            self.robot_body, self.joint_index = load_pybullet_robot(self.client, self.robot)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        disable_egl(self.client)
+        p.disconnect(self.client)
 
     def set_state(self, job: FrameJob) -> None:
         values = dict(zip(self.robot.joint_names, job.joints, strict=True))
@@ -112,7 +129,7 @@ class RobotScene:
         for k, cam in enumerate(self.cfg.cameras):
             T = camera_pose(self.robot, self.data, q, cam.name)
             rgb, depth, seg = self.render_camera(cam, T)
-            rng = np.random.default_rng([self.cfg.noise_seed, job.frame, k])
+            rng = np.random.default_rng([RNG_RENDER, self.cfg.noise_seed, job.frame, k])
             fx = float(camera_intrinsics(cam.mount)[0, 0])
             if self.cfg.sensor_noise:
                 out.rgb[cam.name] = simulate_rgb(rgb, job.gains[cam.name], rng)
@@ -136,6 +153,13 @@ _scene: RobotScene | None = None
 def init_worker(cfg: WorkerConfig) -> None:
     global _scene
     _scene = RobotScene(cfg)
+
+
+def close_worker() -> None:
+    global _scene
+    if _scene is not None:
+        _scene.close()
+        _scene = None
 
 
 def render_frame(job: FrameJob) -> FrameResult:

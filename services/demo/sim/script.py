@@ -69,6 +69,8 @@ class ScriptBuilder:
         self.fps = fps
         self.rng = rng
         self.tremor_m = tremor_m
+        if fps <= 0:
+            raise ScriptError(f"fps must be positive, got {fps}")
         self.head_alpha = 1.0 - math.exp(-1.0 / (head_lag_s * fps))
         self.base = np.asarray(base, dtype=float)
         self.joints = np.asarray(joints, dtype=float).copy()
@@ -228,8 +230,9 @@ class ScriptBuilder:
             n = int(math.ceil(n * ratio * 1.1))
         else:
             raise ScriptError(f"Cartesian move needs joint speeds {ratio:.2f}x the limits")
+        body = [i for i, name in enumerate(self.robot.joint_names) if name not in self.robot.spec.head]
         for q in joints:
-            self.joints = q.copy()
+            self.joints[body] = q[body]  # the head keeps tracking its look target in _emit
             self._emit()
 
     def _cartesian_joints(

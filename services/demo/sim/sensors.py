@@ -63,7 +63,7 @@ def simulate_depth(
     """Realistic depth (uint16 mm, 0 = invalid) from ideal z-depth ``depth_m`` (inf = nothing hit)."""
     z = np.asarray(depth_m, dtype=np.float64).copy()
     valid = np.isfinite(z) & (z >= min_m) & (z <= max_m)
-    zc = np.where(valid, z, 1.0)
+    zc = np.where(valid, z, 1.0)  # placeholder where there is no reading (masked out below)
     # stereo disparity quantisation: d = f b / z quantised to 1/8 px
     disp = fx * cfg.baseline_m / zc
     disp = np.round(disp / cfg.subpixel) * cfg.subpixel
@@ -71,8 +71,10 @@ def simulate_depth(
     sigma = cfg.sigma_a_m + cfg.sigma_b * (zc - cfg.sigma_z0_m) ** 2
     zn = zq + rng.normal(size=z.shape) * sigma
     # dropouts at depth discontinuities (occlusion shadows, flying pixels removed)
-    zmax = ndimage.maximum_filter(zc, size=3)
-    zmin = ndimage.minimum_filter(zc, size=3)
+    # no-reading pixels count as far away, so borders with them are depth edges too
+    zedge = np.where(valid, z, max_m + 1.0)
+    zmax = ndimage.maximum_filter(zedge, size=3)
+    zmin = ndimage.minimum_filter(zedge, size=3)
     edge = (zmax - zmin) > cfg.edge_jump_m
     drop = (edge & (rng.random(z.shape) < cfg.edge_dropout_p)) | (rng.random(z.shape) < cfg.random_dropout_p)
     out = np.where(valid & ~drop, np.round(zn * 1000.0), 0.0)
