@@ -19,7 +19,7 @@ import pybullet as p
 from numpy.typing import NDArray
 
 from services.demo.sim.layout import house_layout
-from services.demo.sim.sensors import simulate_depth, simulate_rgb
+from services.demo.sim.sensors import ideal_depth_mm, simulate_depth, simulate_rgb
 from services.demo.sim.world import (
     SpawnedWorld,
     disable_egl,
@@ -138,10 +138,7 @@ class RobotScene:
                 )
             else:
                 out.rgb[cam.name] = rgb.copy()
-                ok = np.isfinite(depth) & (depth >= cam.mount.depth_min_m) & (depth <= cam.mount.depth_max_m)
-                out.depth_mm[cam.name] = np.where(ok, np.round(np.nan_to_num(depth) * 1000), 0).astype(
-                    np.uint16
-                )
+                out.depth_mm[cam.name] = ideal_depth_mm(depth, cam.mount.depth_min_m, cam.mount.depth_max_m)
             if cam.segmentation:
                 out.seg[cam.name] = seg
         return out

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from services.demo.sim.motion import smooth_noise
+from services.demo.sim.motion import smooth_noise, wrap_angle
 
 FloatArray = NDArray[np.float64]
 
@@ -52,6 +52,20 @@ class OdometryNoise:
     yaw_bias_rad_per_m: float = 0.004
 
 
+def depth_in_range(depth_m: NDArray[np.floating], min_m: float, max_m: float) -> NDArray[np.bool_]:
+    """Pixels a sensor with range ``[min_m, max_m]`` reads (inf = nothing hit)."""
+    z = np.asarray(depth_m)
+    return np.isfinite(z) & (z >= min_m) & (z <= max_m)
+
+
+def ideal_depth_mm(depth_m: NDArray[np.floating], min_m: float, max_m: float) -> NDArray[np.uint16]:
+    """Noise-free depth as uint16 millimetres, 0 outside the sensor range."""
+    ok = depth_in_range(depth_m, min_m, max_m)
+    return np.where(
+        ok, np.round(np.nan_to_num(np.asarray(depth_m, dtype=np.float64), posinf=0.0) * 1000), 0
+    ).astype(np.uint16)
+
+
 def simulate_depth(
     depth_m: NDArray[np.floating],
     fx: float,
@@ -62,7 +76,7 @@ def simulate_depth(
 ) -> NDArray[np.uint16]:
     """Realistic depth (uint16 mm, 0 = invalid) from ideal z-depth ``depth_m`` (inf = nothing hit)."""
     z = np.asarray(depth_m, dtype=np.float64).copy()
-    valid = np.isfinite(z) & (z >= min_m) & (z <= max_m)
+    valid = depth_in_range(z, min_m, max_m)
     zc = np.where(valid, z, 1.0)  # placeholder where there is no reading (masked out below)
     # stereo disparity quantisation: d = f b / z quantised to 1/8 px
     disp = fx * cfg.baseline_m / zc
@@ -121,7 +135,7 @@ def simulate_odometry(
         th_prev = base_world[k - 1, 2]
         c, s = math.cos(th_prev), math.sin(th_prev)
         dx_b, dy_b = c * dxw + s * dyw, -s * dxw + c * dyw
-        dth = float(np.angle(np.exp(1j * (base_world[k, 2] - th_prev))))
+        dth = float(wrap_angle(base_world[k, 2] - th_prev))
         dist = math.hypot(dx_b, dy_b)
         moving = dist > 1e-6 or abs(dth) > 1e-6
         dx_b = dx_b * s_lin + (rng.normal() * cfg.linear_step_sigma_m if moving else 0.0)

@@ -91,6 +91,36 @@ def _collision_shape(client: int, parts: tuple[Part, ...], T_body_world: np.ndar
     )
 
 
+def _textured_body(
+    client: int,
+    obj_file: Path,
+    parts: tuple[Part, ...],
+    texture_id: int,
+    mass: float,
+    T_world_body: np.ndarray,
+    specular: float,
+) -> int:
+    """A body with the primitive ``parts`` as collision shape and the textured OBJ as visual."""
+    visual = p.createVisualShape(p.GEOM_MESH, fileName=str(obj_file), physicsClientId=client)
+    body_id = p.createMultiBody(
+        baseMass=mass,
+        baseCollisionShapeIndex=_collision_shape(client, parts),
+        baseVisualShapeIndex=visual,
+        basePosition=T_world_body[:3, 3].tolist(),
+        baseOrientation=Rotation.from_matrix(T_world_body[:3, :3]).as_quat().tolist(),
+        physicsClientId=client,
+    )
+    p.changeVisualShape(
+        body_id,
+        -1,
+        textureUniqueId=texture_id,
+        rgbaColor=[1, 1, 1, 1],
+        specularColor=[specular] * 3,
+        physicsClientId=client,
+    )
+    return int(body_id)
+
+
 def spawn_world(client: int, layout: WorldLayout, asset_dir: Path) -> SpawnedWorld:
     """Create every static body (mass 0) and object of ``layout`` in pybullet client ``client``.
 
@@ -104,47 +134,27 @@ def spawn_world(client: int, layout: WorldLayout, asset_dir: Path) -> SpawnedWor
     }
     static: dict[str, int] = {}
     for body in layout.static:
-        visual = p.createVisualShape(
-            p.GEOM_MESH, fileName=str(assets.static_obj[body.name]), physicsClientId=client
-        )
-        body_id = p.createMultiBody(
-            baseMass=0.0,
-            baseCollisionShapeIndex=_collision_shape(client, body.parts),
-            baseVisualShapeIndex=visual,
-            basePosition=[0, 0, 0],
-            physicsClientId=client,
-        )
-        p.changeVisualShape(
-            body_id,
-            -1,
-            textureUniqueId=textures[body.material.key],
-            rgbaColor=[1, 1, 1, 1],
-            specularColor=[0.05, 0.05, 0.05],
-            physicsClientId=client,
+        body_id = _textured_body(
+            client,
+            assets.static_obj[body.name],
+            body.parts,
+            textures[body.material.key],
+            0.0,
+            np.eye(4),
+            0.05,
         )
         p.changeDynamics(body_id, -1, lateralFriction=0.8, physicsClientId=client)
         static[body.name] = body_id
     objects: dict[str, int] = {}
     for obj in layout.objects.values():
-        visual = p.createVisualShape(
-            p.GEOM_MESH, fileName=str(assets.object_obj[obj.name]), physicsClientId=client
-        )
-        T = obj.T_world_obj
-        body_id = p.createMultiBody(
-            baseMass=obj.mass,
-            baseCollisionShapeIndex=_collision_shape(client, obj.parts),
-            baseVisualShapeIndex=visual,
-            basePosition=T[:3, 3].tolist(),
-            baseOrientation=Rotation.from_matrix(T[:3, :3]).as_quat().tolist(),
-            physicsClientId=client,
-        )
-        p.changeVisualShape(
-            body_id,
-            -1,
-            textureUniqueId=textures[obj.material.key],
-            rgbaColor=[1, 1, 1, 1],
-            specularColor=[0.2, 0.2, 0.2],
-            physicsClientId=client,
+        body_id = _textured_body(
+            client,
+            assets.object_obj[obj.name],
+            obj.parts,
+            textures[obj.material.key],
+            obj.mass,
+            obj.T_world_obj,
+            0.2,
         )
         p.changeDynamics(
             body_id,
