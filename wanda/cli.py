@@ -98,6 +98,106 @@ def _world_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from api.app import create_app
+    from shared.settings import get_settings
+
+    settings = get_settings()
+    if settings.embedded:
+        from shared.dispatch import sweep
+        from workers.embedded import embedded_context
+
+        ctx, executor = embedded_context(settings)
+        # Work that was queued when a previous embedded server stopped is picked up again.
+        sweep(ctx.factory, executor, outbox_age_s=0.0, stale_shard_s=0.0)
+        executor.start(settings.embedded_workers)
+        app = create_app(ctx, on_shutdown=executor.stop)
+        logging.getLogger("wanda").info("embedded mode: %s, storage %s", settings.resolved_database_url(),
+                                        settings.resolved_storage_url())
+    else:
+        app = create_app()
+    uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=args.access_log)
+    return 0
+
+
+def _worker(args: argparse.Namespace) -> int:
+    from shared.settings import get_settings
+
+    settings = get_settings()
+    if settings.embedded:
+        print("wanda worker needs WANDA_BROKER_URL (e.g. redis://127.0.0.1:6379/0); "
+              "without one, `wanda serve` and `wanda run` execute jobs in-process", file=sys.stderr)
+        return 2
+    from workers.celery_app import app, start_sweeper
+
+    queues = ",".join(q.strip() for q in args.queues.split(",") if q.strip())
+    start_sweeper(settings.sweep_interval_s)
+    argv = ["worker", "-Q", queues, "-c", str(args.concurrency), "-P", args.pool, "--loglevel", "INFO",
+            "-n", args.name or f"wanda-{queues.replace(',', '-')}@%h", "--without-gossip", "--without-mingle"]
+    app.worker_main(argv)
+    return 0
+
+
+def _admin_create_key(args: argparse.Namespace) -> int:
+    from shared.auth import create_key
+    from shared.db import create_schema, make_engine, make_session_factory
+    from shared.settings import get_settings
+
+    url = get_settings().resolved_database_url()
+    engine = make_engine(url)
+    if url.startswith("sqlite"):
+        create_schema(engine)
+    try:
+        key = create_key(make_session_factory(engine), args.tenant)
+    except ValueError as exc:
+        print(f"cannot create key: {exc}", file=sys.stderr)
+        return 2
+    print(key)
+    print(f"(key for tenant {args.tenant!r}; it is shown once and stored only as a hash)", file=sys.stderr)
+    return 0
+
+
+def _load_spec(path: str | None) -> dict:
+    from pydantic import ValidationError
+
+    from shared.spec import TaskSpec
+
+    if path is None:
+        return TaskSpec().model_dump(mode="json")
+    try:
+        return TaskSpec.model_validate_json(Path(path).read_text()).model_dump(mode="json")
+    except ValidationError as exc:
+        from services.demo.problems import format_loc
+
+        lines = [f"  {format_loc(e['loc'])}: {e['msg']}" for e in exc.errors()]
+        raise SystemExit(f"{path}: invalid task spec\n" + "\n".join(lines)) from None
+
+
+def _run(args: argparse.Namespace) -> int:
+    from wanda.local_run import run_job
+
+    spec = _load_spec(args.spec)
+    view = run_job(Path(args.demo), spec, Path(args.out))
+    summary = {k: view[k] for k in ("id", "status", "progress", "error")}
+    summary["stages"] = {s["name"]: s["status"] for s in view["stages"]}
+    summary["artifacts"] = [a["path"] for a in view["artifacts"]]
+    print(json.dumps(summary, indent=2))
+    return 0 if view["status"] == "succeeded" else 1
+
+
+def _spec_example(args: argparse.Namespace) -> int:
+    from shared.spec import example_spec
+
+    try:
+        print(example_spec(args.task).model_dump_json(indent=2))
+    except ValueError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value <= 0:
@@ -167,6 +267,37 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--seed", type=int, default=0)
     exp.add_argument("--splats-per-m2", type=float, default=2000.0, help="Gaussian density on surfaces")
     exp.set_defaults(func=_world_export)
+
+    srv = sub.add_parser("serve", help="run the HTTP API (embedded mode when WANDA_BROKER_URL is unset)")
+    srv.add_argument("--host", default="127.0.0.1")
+    srv.add_argument("--port", type=_positive_int, default=8000)
+    srv.add_argument("--access-log", action="store_true", help="log every request")
+    srv.set_defaults(func=_serve)
+
+    wrk = sub.add_parser("worker", help="run a Celery worker for the given queues")
+    wrk.add_argument("--queues", default="cpu", help="comma-separated: cpu, gpu")
+    wrk.add_argument("--concurrency", type=_positive_int, default=1, help="parallel shards in this worker")
+    wrk.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
+    wrk.add_argument("--name", help="worker node name (default wanda-<queues>@<host>)")
+    wrk.set_defaults(func=_worker)
+
+    adm = sub.add_parser("admin", help="administration")
+    adm_sub = adm.add_subparsers(dest="admin_command", required=True)
+    ck = adm_sub.add_parser("create-key", help="create an API key for a tenant (created if new)")
+    ck.add_argument("--tenant", required=True)
+    ck.set_defaults(func=_admin_create_key)
+
+    run = sub.add_parser("run", help="run a whole job embedded (SQLite, local folder, in-process)")
+    run.add_argument("--demo", required=True, help="bundle folder or archive")
+    run.add_argument("--spec", help="task spec JSON (default: every field at its default)")
+    run.add_argument("--out", required=True, help="output folder (job state, artifacts, job.json)")
+    run.set_defaults(func=_run)
+
+    spec = sub.add_parser("spec", help="task specs")
+    spec_sub = spec.add_subparsers(dest="spec_command", required=True)
+    ex = spec_sub.add_parser("example", help="print a valid example spec")
+    ex.add_argument("--task", default="drop_trash")
+    ex.set_defaults(func=_spec_example)
     return parser
 
 

@@ -1,0 +1,27 @@
+"""Sending shard and advance messages to Celery by task name (no import of the worker code)."""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+from celery import Celery
+
+TASK_NAMES = {"shard": "wanda.run_shard", "advance": "wanda.advance"}
+
+
+class CeleryDispatcher:
+    def __init__(self, broker_url: str, app: Celery | None = None):
+        self.broker_url = broker_url
+        self._app = app
+
+    @cached_property
+    def app(self) -> Celery:
+        return self._app or Celery("wanda", broker=self.broker_url, set_as_current=False)
+
+    def send(self, kind: str, ref_id: str, queue: str) -> None:
+        self.app.send_task(TASK_NAMES[kind], args=[ref_id], queue=queue)
+
+    def check(self) -> None:
+        """Raise if the broker does not answer."""
+        with self.app.connection_for_write() as conn:
+            conn.ensure_connection(max_retries=1, timeout=3)

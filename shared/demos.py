@@ -1,0 +1,124 @@
+"""Registering an uploaded demo archive: unpack safely, validate, store, record; or reject, keep nothing."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from services.demo.archive import UnsafeArchiveError, detect_kind, safe_extract
+from services.demo.problems import BundleError, Problem
+from services.demo.reader import bundle_info
+from services.demo.validate import validate_bundle
+from shared.db import transaction
+from shared.models import Demo
+from shared.storage import Storage
+
+SUFFIX = {"tar": "tar", "gz": "tar.gz", "bz2": "tar.bz2", "xz": "tar.xz", "zip": "zip"}
+
+
+class DemoInvalid(Exception):
+    """The upload is not a valid bundle; ``problems`` say where, what and how to fix it."""
+
+    def __init__(self, problems: list[Problem]):
+        self.problems = problems
+        super().__init__("; ".join(str(p) for p in problems))
+
+
+@dataclass(frozen=True)
+class Registered:
+    demo: Demo
+    created: bool
+
+
+def demo_view(d: Demo) -> dict[str, Any]:
+    return {
+        "id": d.id,
+        "sha256": d.sha256,
+        "size_bytes": d.size_bytes,
+        "status": d.status,
+        "archive_format": d.archive_format,
+        "summary": d.summary,
+        "created_at": d.created_at.isoformat(),
+    }
+
+
+def find_demo(s: Session, tenant_id: str, sha256: str) -> Demo | None:
+    return s.scalars(select(Demo).where(Demo.tenant_id == tenant_id, Demo.sha256 == sha256)).one_or_none()
+
+
+def register_demo(
+    factory: sessionmaker[Session],
+    storage: Storage,
+    *,
+    tenant_id: str,
+    archive: Path,
+    sha256: str,
+    size_bytes: int,
+    scratch: Path,
+) -> Registered:
+    """Validate ``archive`` (already on local disk, hashed) and store it content-addressed.
+
+    Identical bytes from the same tenant return the existing demo. Raises :class:`DemoInvalid` for unsafe
+    archives or invalid bundles; then nothing is stored.
+    """
+    with factory() as s:
+        existing = find_demo(s, tenant_id, sha256)
+    if existing is not None:
+        return Registered(existing, False)
+    with open(archive, "rb") as f:
+        kind = detect_kind(f.read(512))
+    if kind is None:
+        raise DemoInvalid(
+            [
+                Problem(
+                    "upload",
+                    "not a supported archive (tar, tar.gz, tar.bz2, tar.xz or zip)",
+                    "upload the bundle folder archived with tar or zip",
+                )
+            ]
+        )
+    scratch.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="upload-", dir=scratch))
+    try:
+        try:
+            root = safe_extract(archive, work / "bundle")
+        except UnsafeArchiveError as exc:
+            raise DemoInvalid(exc.problems) from exc
+        problems = validate_bundle(root)
+        if problems:
+            raise DemoInvalid(problems)
+        try:
+            summary = bundle_info(root)
+        except BundleError as exc:
+            raise DemoInvalid(exc.problems) from exc
+        summary.pop("path", None)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    key = f"demos/{tenant_id}/{sha256}/bundle.{SUFFIX[kind]}"
+    storage.put_file(key, archive, content_type="application/octet-stream")
+    try:
+        with transaction(factory) as s:
+            demo = Demo(
+                tenant_id=tenant_id,
+                sha256=sha256,
+                size_bytes=size_bytes,
+                archive_format=SUFFIX[kind],
+                storage_key=key,
+                status="valid",
+                summary=summary,
+            )
+            s.add(demo)
+        return Registered(demo, True)
+    except IntegrityError:  # the same bytes raced in from a parallel upload
+        with factory() as s:
+            raced = find_demo(s, tenant_id, sha256)
+        if raced is None:
+            raise
+        return Registered(raced, False)

@@ -1,0 +1,87 @@
+"""Dispatch after commit: the outbox table and the senders that drain it.
+
+A transaction that creates work inserts ``Outbox`` rows; after it commits,
+:func:`flush_outbox` sends them and stamps ``sent_at``. A crash in between
+leaves unsent rows that :func:`sweep` re-sends. Duplicate sends are harmless
+(shards are idempotent), lost sends are not — hence this order.
+"""
+
+from __future__ import annotations
+
+import logging
+from datetime import timedelta
+from typing import Protocol
+
+from sqlalchemy import or_, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from shared.db import transaction
+from shared.models import Outbox, Shard, utcnow
+
+log = logging.getLogger(__name__)
+
+
+class Dispatcher(Protocol):
+    def send(self, kind: str, ref_id: str, queue: str) -> None:
+        """Deliver one message: ``kind`` is "shard" (ref = shard id) or "advance" (ref = job id)."""
+        ...
+
+
+def flush_outbox(factory: sessionmaker[Session], dispatcher: Dispatcher, ids: list[int]) -> int:
+    """Send the given outbox rows (those still unsent) and mark them sent. Returns how many were sent."""
+    if not ids:
+        return 0
+    with factory() as s:
+        rows = s.execute(
+            select(Outbox.id, Outbox.kind, Outbox.ref_id, Outbox.queue).where(
+                Outbox.id.in_(ids), Outbox.sent_at.is_(None)
+            )
+        ).all()
+    sent: list[int] = []
+    try:
+        for row in rows:
+            dispatcher.send(row.kind, row.ref_id, row.queue)
+            sent.append(row.id)
+    finally:
+        if sent:
+            with transaction(factory) as s:
+                s.execute(update(Outbox).where(Outbox.id.in_(sent)).values(sent_at=utcnow()))
+    return len(sent)
+
+
+def sweep(
+    factory: sessionmaker[Session], dispatcher: Dispatcher, *, outbox_age_s: float, stale_shard_s: float
+) -> dict[str, int]:
+    """Heal lost messages: re-send outbox rows unsent for ``outbox_age_s``, and re-send shards that have
+    sat ``queued`` (broker lost the message, e.g. Redis restarted) or ``running`` without a heartbeat
+    (worker died and the broker will not redeliver) for longer than ``stale_shard_s``."""
+    now = utcnow()
+    with factory() as s:
+        old = list(
+            s.scalars(
+                select(Outbox.id).where(
+                    Outbox.sent_at.is_(None), Outbox.created_at < now - timedelta(seconds=outbox_age_s)
+                )
+            )
+        )
+    resent = flush_outbox(factory, dispatcher, old)
+    cutoff = now - timedelta(seconds=stale_shard_s)
+    with transaction(factory) as s:
+        stale = s.execute(
+            select(Shard.id, Shard.queue).where(
+                or_(
+                    (Shard.status == "queued") & (Shard.queued_at < cutoff),
+                    (Shard.status == "running") & (Shard.heartbeat_at < cutoff),
+                )
+            )
+        ).all()
+        boxes = [Outbox(kind="shard", ref_id=r.id, queue=r.queue) for r in stale]
+        s.add_all(boxes)
+        if stale:
+            s.execute(update(Shard).where(Shard.id.in_([r.id for r in stale])).values(queued_at=now))
+        s.flush()
+        box_ids = [b.id for b in boxes]
+    requeued = flush_outbox(factory, dispatcher, box_ids)
+    if resent or requeued:
+        log.warning("sweep: re-sent %d outbox rows and %d stale shards", resent, requeued)
+    return {"outbox_resent": resent, "shards_resent": requeued}

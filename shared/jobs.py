@@ -1,0 +1,309 @@
+"""Job lifecycle seen from the API: create, cancel, retry, and the views the API returns.
+
+Everything here is database work plus outbox dispatch; nothing runs a stage.
+Lock order everywhere (here and in ``workers/runtime``): job -> stage -> shard.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from shared import states
+from shared.db import transaction
+from shared.dispatch import Dispatcher, flush_outbox
+from shared.models import Artifact, Event, Job, Outbox, Shard, Stage, utcnow
+from shared.pipeline import stages_of
+
+
+class JobNotFound(LookupError):
+    pass
+
+
+class JobConflict(RuntimeError):
+    """The request is valid but not in the job's current state (e.g. retry of a running job)."""
+
+
+def emit(session: Session, job_id: str, kind: str, **data: Any) -> None:
+    """Record a state change for the events stream (committed with the change itself)."""
+    session.add(Event(job_id=job_id, kind=kind, data=data))
+
+
+def set_status(obj: Job | Stage | Shard, new: str) -> None:
+    kind = "job" if isinstance(obj, Job) else "stage" if isinstance(obj, Stage) else "shard"
+    states.check(kind, obj.status, new)
+    obj.status = new
+
+
+def lock_job(session: Session, job_id: str, tenant_id: str | None = None) -> Job:
+    q = select(Job).where(Job.id == job_id).with_for_update()
+    job = session.scalars(q).one_or_none()
+    if job is None or (tenant_id is not None and job.tenant_id != tenant_id):
+        raise JobNotFound(job_id)
+    return job
+
+
+@dataclass(frozen=True)
+class Created:
+    job_id: str
+    created: bool
+
+
+def create_job(
+    factory: sessionmaker[Session],
+    dispatcher: Dispatcher,
+    *,
+    tenant_id: str,
+    demo_id: str | None,
+    spec: dict[str, Any],
+    pipeline: str = "wanda",
+    idempotency_key: str | None = None,
+) -> Created:
+    """Insert a queued job with its stage rows and ask a worker to plan its first stage.
+
+    Re-sending the same ``idempotency_key`` returns the first job; the same key with a different
+    request raises :class:`JobConflict`.
+    """
+    defs = stages_of(pipeline)
+    if idempotency_key is not None:
+        existing = _by_idempotency_key(factory, tenant_id, idempotency_key)
+        if existing is not None:
+            return _same_request(existing, demo_id, spec, pipeline)
+    try:
+        with transaction(factory) as s:
+            job = Job(
+                tenant_id=tenant_id,
+                demo_id=demo_id,
+                spec=spec,
+                pipeline=pipeline,
+                idempotency_key=idempotency_key,
+            )
+            s.add(job)
+            s.flush()
+            for i, d in enumerate(defs):
+                s.add(Stage(job_id=job.id, name=d.name, position=i, queue=d.queue))
+            box = Outbox(kind="advance", ref_id=job.id, queue=defs[0].queue)
+            s.add(box)
+            emit(s, job.id, "job", status="queued")
+            s.flush()
+            job_id, box_id = job.id, box.id
+    except IntegrityError:
+        if idempotency_key is None:
+            raise
+        existing = _by_idempotency_key(factory, tenant_id, idempotency_key)
+        if existing is None:
+            raise
+        return _same_request(existing, demo_id, spec, pipeline)
+    flush_outbox(factory, dispatcher, [box_id])
+    return Created(job_id, True)
+
+
+def _by_idempotency_key(factory: sessionmaker[Session], tenant_id: str, key: str) -> Job | None:
+    with factory() as s:
+        return s.scalars(
+            select(Job).where(Job.tenant_id == tenant_id, Job.idempotency_key == key)
+        ).one_or_none()
+
+
+def _same_request(job: Job, demo_id: str | None, spec: dict[str, Any], pipeline: str) -> Created:
+    if job.demo_id != demo_id or job.spec != spec or job.pipeline != pipeline:
+        raise JobConflict("this Idempotency-Key was already used for a different request; use a new key")
+    return Created(job.id, False)
+
+
+def cancel_job(factory: sessionmaker[Session], job_id: str, tenant_id: str | None = None) -> None:
+    """Request cooperative cancellation. Shards not yet started are cancelled now; running ones stop at
+    their next check, and the last one to stop moves the job to ``cancelled``."""
+    with transaction(factory) as s:
+        job = lock_job(s, job_id, tenant_id)
+        if job.status in states.TERMINAL:
+            if job.status == "cancelled":
+                return
+            raise JobConflict(f"job is already {job.status}; only queued or running jobs can be cancelled")
+        job.cancel_requested = True
+        s.execute(
+            update(Shard)
+            .where(Shard.job_id == job_id, Shard.status == "queued")
+            .values(status="cancelled", finished_at=utcnow())
+        )
+        running = s.scalar(select(func.count()).where(Shard.job_id == job_id, Shard.status == "running"))
+        emit(s, job_id, "cancel_requested")
+        if not running:
+            finish_cancelled(s, job)
+
+
+def finish_cancelled(s: Session, job: Job) -> None:
+    """Move a job whose cancellation is complete (no shard running) and its open stages to ``cancelled``."""
+    for stage in job.stages:
+        if stage.status in ("pending", "running"):
+            _recount(s, stage)
+            set_status(stage, "cancelled")
+            stage.finished_at = utcnow()
+            emit(s, job.id, "stage", stage=stage.name, status="cancelled")
+    set_status(job, "cancelled")
+    job.finished_at = utcnow()
+    emit(s, job.id, "job", status="cancelled")
+
+
+def _recount(s: Session, stage: Stage) -> dict[str, int]:
+    counts = dict(
+        s.execute(
+            select(Shard.status, func.count()).where(Shard.stage_id == stage.id).group_by(Shard.status)
+        ).all()
+    )
+    stage.shards_done = counts.get("succeeded", 0)
+    stage.shards_failed = counts.get("failed", 0)
+    return {str(k): int(v) for k, v in counts.items()}
+
+
+def retry_job(
+    factory: sessionmaker[Session], dispatcher: Dispatcher, job_id: str, tenant_id: str | None = None
+) -> int:
+    """Re-run only the failed shards of a failed job (or re-plan a stage whose planning failed).
+    Returns the number of shards re-queued."""
+    with transaction(factory) as s:
+        job = lock_job(s, job_id, tenant_id)
+        if job.status != "failed":
+            raise JobConflict(f"job is {job.status}; only failed jobs can be retried")
+        boxes: list[Outbox] = []
+        for stage in job.stages:
+            if stage.status != "failed":
+                continue
+            failed = list(
+                s.scalars(select(Shard).where(Shard.stage_id == stage.id, Shard.status == "failed"))
+            )
+            if failed:
+                for shard in failed:
+                    set_status(shard, "queued")
+                    shard.error, shard.attempts, shard.queued_at, shard.finished_at = None, 0, utcnow(), None
+                    boxes.append(Outbox(kind="shard", ref_id=shard.id, queue=shard.queue))
+                set_status(stage, "running")
+                stage.shards_failed = 0
+            else:
+                set_status(stage, "pending")
+                boxes.append(Outbox(kind="advance", ref_id=job.id, queue=stage.queue))
+            stage.error, stage.finished_at = None, None
+            emit(s, job.id, "stage", stage=stage.name, status=stage.status)
+        set_status(job, "running")
+        job.error, job.finished_at = None, None
+        emit(s, job.id, "job", status="running", retried=True)
+        s.add_all(boxes)
+        s.flush()
+        ids = [b.id for b in boxes]
+        n = sum(1 for b in boxes if b.kind == "shard")
+    flush_outbox(factory, dispatcher, ids)
+    return n
+
+
+# ---------------------------------------------------------------------------------------------- views
+
+
+def _iso(t: datetime | None) -> str | None:
+    return t.isoformat() if t else None
+
+
+def stage_progress(stage: Stage) -> float:
+    if stage.status == "succeeded":
+        return 1.0
+    if stage.shards_total == 0:
+        return 0.0
+    return stage.shards_done / stage.shards_total
+
+
+def job_cost(s: Session, job_id: str) -> dict[str, Any]:
+    """Wall/CPU seconds per stage and device from the shard rows (the cost report's raw material)."""
+    rows = s.execute(
+        select(
+            Shard.stage_name,
+            Shard.device,
+            func.count(),
+            func.coalesce(func.sum(Shard.wall_s), 0.0),
+            func.coalesce(func.sum(Shard.cpu_s), 0.0),
+        )
+        .where(Shard.job_id == job_id, Shard.wall_s.is_not(None))
+        .group_by(Shard.stage_name, Shard.device)
+    ).all()
+    by_stage: dict[str, Any] = {}
+    wall = cpu = gpu = 0.0
+    for stage_name, device, n, w_, c_ in rows:
+        w, c = float(w_ or 0.0), float(c_ or 0.0)
+        entry = by_stage.setdefault(stage_name, {"shards": 0, "wall_s": 0.0, "cpu_s": 0.0, "devices": []})
+        entry["shards"] += int(n)
+        entry["wall_s"] += w
+        entry["cpu_s"] += c
+        entry["devices"].append(device or "cpu")
+        wall += w
+        cpu += c
+        if device and device.startswith("cuda"):
+            gpu += w
+    return {
+        "wall_s": round(wall, 3),
+        "cpu_s": round(cpu, 3),
+        "core_hours": round(cpu / 3600, 6),
+        "gpu_hours": round(gpu / 3600, 6),
+        "by_stage": by_stage,
+    }
+
+
+def job_view(s: Session, job: Job, *, with_cost: bool = True) -> dict[str, Any]:
+    stages = [
+        {
+            "name": st.name,
+            "queue": st.queue,
+            "status": st.status,
+            "shards_total": st.shards_total,
+            "shards_done": st.shards_done,
+            "shards_failed": st.shards_failed,
+            "error": st.error,
+            "started_at": _iso(st.started_at),
+            "finished_at": _iso(st.finished_at),
+        }
+        for st in job.stages
+    ]
+    progress = (
+        1.0
+        if job.status == "succeeded"
+        else (sum(stage_progress(st) for st in job.stages) / len(job.stages) if job.stages else 0.0)
+    )
+    return {
+        "id": job.id,
+        "demo_id": job.demo_id,
+        "pipeline": job.pipeline,
+        "status": job.status,
+        "cancel_requested": job.cancel_requested,
+        "progress": round(progress, 4),
+        "stages": stages,
+        "error": job.error,
+        "cost": job_cost(s, job.id) if with_cost else None,
+        "spec": job.spec,
+        "created_at": _iso(job.created_at),
+        "started_at": _iso(job.started_at),
+        "finished_at": _iso(job.finished_at),
+    }
+
+
+def get_job(s: Session, job_id: str, tenant_id: str | None = None) -> Job:
+    job = s.get(Job, job_id)
+    if job is None or (tenant_id is not None and job.tenant_id != tenant_id):
+        raise JobNotFound(job_id)
+    return job
+
+
+def list_artifacts(s: Session, job_id: str) -> list[Artifact]:
+    return list(s.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.key)))
+
+
+def failed_shards(s: Session, job_id: str) -> list[dict[str, Any]]:
+    rows = s.scalars(
+        select(Shard)
+        .where(Shard.job_id == job_id, Shard.status == "failed")
+        .order_by(Shard.stage_name, Shard.position)
+    )
+    return [
+        {"stage": r.stage_name, "shard": r.position, "error": r.error, "attempts": r.attempts} for r in rows
+    ]

@@ -1,0 +1,105 @@
+"""The Celery app: two tasks (run a shard, advance a job) around ``workers.runtime``.
+
+Reliability settings follow DESIGN.md: late acks + reject on worker loss (a SIGKILLed shard is
+redelivered), prefetch 1, explicit ``cpu``/``gpu`` queues, a visibility timeout longer than any shard,
+retries with exponential backoff for transient errors. Shards are idempotent, so redelivery is safe.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+
+from celery import Celery, Task
+from kombu import Queue
+
+from shared.celery_dispatch import CeleryDispatcher
+from shared.context import AppContext, build_context
+from shared.dispatch import sweep
+from shared.settings import get_settings
+from workers.runtime import Runtime
+
+log = logging.getLogger("wanda.worker")
+_settings = get_settings()
+
+app = Celery("wanda", broker=_settings.broker_url or "redis://127.0.0.1:6379/0", set_as_current=True)
+app.conf.update(
+    task_acks_late=True,
+    task_reject_on_worker_lost=True,
+    worker_prefetch_multiplier=1,
+    task_ignore_result=True,
+    task_default_queue="cpu",
+    task_queues=(Queue("cpu"), Queue("gpu")),
+    broker_transport_options={"visibility_timeout": _settings.visibility_timeout_s},
+    broker_connection_retry_on_startup=True,
+    worker_hijack_root_logger=False,
+    worker_send_task_events=False,
+    task_serializer="json",
+    accept_content=["json"],
+)
+
+_runtime: tuple[int, Runtime, AppContext] | None = None
+_lock = threading.Lock()
+_inherited: list[AppContext] = []
+
+
+def _after_fork_in_child() -> None:
+    # Pool children must not touch the parent's DB connections (closing one would end the parent's
+    # session too): drop them without closing, and build a fresh runtime on first use.
+    global _runtime
+    if _runtime is not None:
+        _runtime[2].engine.dispose(close=False)
+        _inherited.append(_runtime[2])
+        _runtime = None
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+def runtime() -> Runtime:
+    """This process's runtime (built after fork: connections must not cross process boundaries)."""
+    global _runtime
+    with _lock:
+        if _runtime is None or _runtime[0] != os.getpid():
+            settings = get_settings()
+            dispatcher = CeleryDispatcher(settings.broker_url or "", app=app)
+            ctx = build_context(settings, dispatcher=dispatcher)
+            _runtime = (os.getpid(), Runtime(ctx.factory, ctx.storage, dispatcher, settings), ctx)
+        return _runtime[1]
+
+
+@app.task(name="wanda.run_shard", bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None)
+def run_shard(self: Task, shard_id: str) -> str:
+    outcome = runtime().execute_shard(shard_id)
+    if outcome.retry_in is not None:
+        raise self.retry(countdown=outcome.retry_in)
+    return outcome.status
+
+
+@app.task(name="wanda.advance", acks_late=True, reject_on_worker_lost=True)
+def advance(job_id: str) -> None:
+    runtime().advance_job(job_id)
+
+
+def start_sweeper(interval_s: float) -> threading.Thread:
+    """Re-send lost messages every ``interval_s`` (several workers sweeping at once is harmless)."""
+    settings = get_settings()
+
+    def loop() -> None:
+        stop = threading.Event()
+        while not stop.wait(interval_s):
+            try:
+                rt = runtime()
+                sweep(
+                    rt.factory,
+                    rt.dispatcher,
+                    outbox_age_s=max(30.0, interval_s),
+                    stale_shard_s=float(settings.visibility_timeout_s) + 60.0,
+                )
+            except Exception:
+                log.exception("sweeper pass failed")
+
+    t = threading.Thread(target=loop, name="wanda-sweeper", daemon=True)
+    t.start()
+    return t

@@ -1,0 +1,357 @@
+"""The shard engine shared by Celery workers and the embedded executor.
+
+``advance_job`` plans the next stage of a job (fan-out); ``execute_shard`` claims one shard, runs its
+stage function, records the result and — when it was the last shard of its stage — advances the job
+(fan-in). Both are idempotent: a duplicate message finds the work done and does nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import resource
+import socket
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import delete, func, select, update
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session, sessionmaker
+
+from shared import states
+from shared.db import transaction
+from shared.dispatch import Dispatcher, flush_outbox
+from shared.jobs import _recount, emit, finish_cancelled, lock_job, set_status
+from shared.models import Artifact, Demo, Job, Outbox, Shard, Stage, utcnow
+from shared.settings import Settings
+from shared.storage import Storage, StorageUnavailable
+from workers.stages import get_stage
+from workers.stages.base import DemoRef, PlanContext, ShardCancelled, ShardContext, TransientError
+
+log = logging.getLogger("wanda.runtime")
+TRANSIENT = (TransientError, StorageUnavailable, ConnectionError, TimeoutError, OperationalError)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    status: str  # succeeded | failed | cancelled | skipped | retry
+    retry_in: float | None = None
+    error: str | None = None
+
+
+def worker_identity() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _cpu_seconds() -> float:
+    """CPU time of this thread plus finished child processes (stages may fan out to subprocesses)."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.thread_time() + children.ru_utime + children.ru_stime
+
+
+class Runtime:
+    def __init__(
+        self,
+        factory: sessionmaker[Session],
+        storage: Storage,
+        dispatcher: Dispatcher,
+        settings: Settings,
+        heartbeat_s: float = 5.0,
+    ):
+        self.factory = factory
+        self.storage = storage
+        self.dispatcher = dispatcher
+        self.settings = settings
+        self.heartbeat_s = heartbeat_s
+
+    # ------------------------------------------------------------------------------------ fan-out
+
+    def advance_job(self, job_id: str) -> None:
+        """Plan the job's next pending stage and dispatch its shards; finish the job when none is left."""
+        with transaction(self.factory) as s:
+            job = s.scalars(select(Job).where(Job.id == job_id).with_for_update()).one_or_none()
+            if job is None or job.status in states.TERMINAL:
+                return
+            if job.cancel_requested:
+                if not s.scalar(
+                    select(func.count()).where(Shard.job_id == job_id, Shard.status == "running")
+                ):
+                    finish_cancelled(s, job)
+                return
+            boxes = self._plan_next(s, job)
+            s.flush()
+            ids = [b.id for b in boxes]
+        flush_outbox(self.factory, self.dispatcher, ids)
+
+    def _plan_next(self, s: Session, job: Job) -> list[Outbox]:
+        for stage in job.stages:
+            if stage.status == "succeeded":
+                continue
+            if stage.status != "pending":
+                return []  # running (duplicate advance) or failed/cancelled: nothing to plan
+            if job.status == "queued":
+                set_status(job, "running")
+                job.started_at = utcnow()
+                emit(s, job.id, "job", status="running")
+            impl = get_stage(stage.name)
+            try:
+                shard_params = impl.plan(self._plan_context(s, job))
+            except Exception as exc:
+                log.exception("planning %s of job %s failed", stage.name, job.id)
+                self._fail_stage(s, job, stage, f"planning {stage.name} failed: {_describe(exc)}")
+                return []
+            stage.started_at = utcnow()
+            stage.shards_total = len(shard_params)
+            if not shard_params:
+                set_status(stage, "succeeded")
+                stage.finished_at = stage.started_at
+                emit(s, job.id, "stage", stage=stage.name, status="succeeded", shards_total=0)
+                continue
+            set_status(stage, "running")
+            emit(s, job.id, "stage", stage=stage.name, status="running", shards_total=len(shard_params))
+            boxes = []
+            for i, params in enumerate(shard_params):
+                shard = Shard(
+                    stage_id=stage.id,
+                    job_id=job.id,
+                    stage_name=stage.name,
+                    position=i,
+                    queue=stage.queue,
+                    params=params,
+                )
+                s.add(shard)
+                s.flush()
+                boxes.append(Outbox(kind="shard", ref_id=shard.id, queue=stage.queue))
+            s.add_all(boxes)
+            return boxes
+        set_status(job, "succeeded")
+        job.finished_at = utcnow()
+        emit(s, job.id, "job", status="succeeded")
+        return []
+
+    def _plan_context(self, s: Session, job: Job) -> PlanContext:
+        results: dict[str, list[dict[str, Any]]] = {}
+        for stage in job.stages:
+            if stage.status == "succeeded":
+                rows = s.scalars(
+                    select(Shard.result).where(Shard.stage_id == stage.id).order_by(Shard.position)
+                )
+                results[stage.name] = [r or {} for r in rows]
+        return PlanContext(job.id, job.spec, self._demo_ref(s, job.demo_id), self.storage, results)
+
+    @staticmethod
+    def _demo_ref(s: Session, demo_id: str | None) -> DemoRef | None:
+        if demo_id is None:
+            return None
+        demo = s.get(Demo, demo_id)
+        return DemoRef(demo.id, demo.storage_key, demo.sha256) if demo else None
+
+    def _fail_stage(self, s: Session, job: Job, stage: Stage, message: str) -> None:
+        set_status(stage, "failed")
+        stage.error = message
+        stage.finished_at = utcnow()
+        set_status(job, "failed")
+        job.error = message
+        job.finished_at = utcnow()
+        emit(s, job.id, "stage", stage=stage.name, status="failed", error=message)
+        emit(s, job.id, "job", status="failed", error=message)
+
+    # ------------------------------------------------------------------------------------ shards
+
+    def execute_shard(self, shard_id: str) -> Outcome:
+        """Run one shard at most once to success; safe to call again for the same shard."""
+        claim = self._claim(shard_id)
+        if isinstance(claim, Outcome):
+            return claim
+        ctx, params, attempts = claim
+        impl = get_stage(ctx.stage)
+        stop_heartbeat = threading.Event()
+        beat = threading.Thread(target=self._heartbeat, args=(shard_id, ctx, stop_heartbeat), daemon=True)
+        beat.start()
+        wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+        try:
+            result = impl.run(ctx, params)
+        except ShardCancelled:
+            return self._finish(shard_id, ctx, "cancelled", wall0, cpu0, error="cancelled")
+        except TRANSIENT as exc:
+            message = _describe(exc)
+            if attempts <= self.settings.shard_max_retries:
+                delay = self.settings.shard_retry_backoff_s * 2 ** (attempts - 1)
+                log.warning(
+                    "shard %s/%s#%d transient error (attempt %d), retry in %.1fs: %s",
+                    ctx.job_id,
+                    ctx.stage,
+                    ctx.position,
+                    attempts,
+                    delay,
+                    message,
+                )
+                self._requeue(shard_id, message)
+                return Outcome("retry", retry_in=delay, error=message)
+            return self._finish(
+                shard_id, ctx, "failed", wall0, cpu0, error=f"gave up after {attempts} attempts: {message}"
+            )
+        except Exception as exc:
+            log.error(
+                "shard %s/%s#%d failed:\n%s", ctx.job_id, ctx.stage, ctx.position, traceback.format_exc()
+            )
+            return self._finish(shard_id, ctx, "failed", wall0, cpu0, error=_describe(exc))
+        finally:
+            stop_heartbeat.set()
+        return self._finish(shard_id, ctx, "succeeded", wall0, cpu0, result=result)
+
+    def _claim(self, shard_id: str) -> Outcome | tuple[ShardContext, dict[str, Any], int]:
+        with transaction(self.factory) as s:
+            shard = s.scalars(select(Shard).where(Shard.id == shard_id).with_for_update()).one_or_none()
+            if shard is None or shard.status in ("succeeded", "failed", "cancelled"):
+                return Outcome("skipped")
+            job = s.get(Job, shard.job_id)
+            assert job is not None
+            if job.cancel_requested or job.status in states.TERMINAL:
+                return Outcome("skipped") if shard.status != "queued" else self._cancel_queued(s, shard)
+            set_status(shard, "running")
+            shard.attempts += 1
+            shard.executions += 1
+            shard.started_at = shard.heartbeat_at = utcnow()
+            shard.worker_host = worker_identity()
+            ctx = ShardContext(
+                job_id=job.id,
+                stage=shard.stage_name,
+                position=shard.position,
+                spec=job.spec,
+                demo=self._demo_ref(s, job.demo_id),
+                storage=self.storage,
+                scratch=self.settings.resolved_scratch_dir(),
+            )
+            return ctx, dict(shard.params), shard.attempts
+
+    @staticmethod
+    def _cancel_queued(s: Session, shard: Shard) -> Outcome:
+        set_status(shard, "cancelled")
+        shard.finished_at = utcnow()
+        return Outcome("cancelled")
+
+    def _heartbeat(self, shard_id: str, ctx: ShardContext, stop: threading.Event) -> None:
+        while not stop.wait(self.heartbeat_s):
+            try:
+                with transaction(self.factory) as s:
+                    s.execute(
+                        update(Shard)
+                        .where(Shard.id == shard_id, Shard.status == "running")
+                        .values(heartbeat_at=utcnow())
+                    )
+                    if s.scalar(select(Job.cancel_requested).where(Job.id == ctx.job_id)):
+                        ctx.cancelled.set()
+            except Exception:  # a missed beat is harmless; the next one tries again
+                log.debug("heartbeat failed", exc_info=True)
+
+    def _requeue(self, shard_id: str, message: str) -> None:
+        with transaction(self.factory) as s:
+            shard = s.scalars(select(Shard).where(Shard.id == shard_id).with_for_update()).one()
+            if shard.status == "running":
+                set_status(shard, "queued")
+                shard.error = f"retrying after transient error: {message}"
+                shard.queued_at = utcnow()
+
+    def _finish(
+        self,
+        shard_id: str,
+        ctx: ShardContext,
+        status: str,
+        wall0: float,
+        cpu0: float,
+        result: dict[str, Any] | None = None,
+        error: str | None = None,
+    ) -> Outcome:
+        wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+        advance = False
+        with transaction(self.factory) as s:
+            job = lock_job(s, ctx.job_id)
+            shard = s.scalars(select(Shard).where(Shard.id == shard_id).with_for_update()).one()
+            stage = s.get(Stage, shard.stage_id)
+            assert stage is not None
+            if shard.status != "running":
+                return Outcome("skipped")  # a duplicate delivery finished first
+            set_status(shard, status)
+            shard.result, shard.error = result, error
+            shard.wall_s, shard.cpu_s, shard.device = wall, cpu, ctx.device
+            shard.finished_at = utcnow()
+            if status == "succeeded" and ctx.artifacts:
+                keys = [a.key for a in ctx.artifacts]
+                s.execute(delete(Artifact).where(Artifact.key.in_(keys)))
+                s.add_all(
+                    Artifact(
+                        job_id=job.id,
+                        stage_name=ctx.stage,
+                        shard_position=ctx.position,
+                        name=a.name,
+                        key=a.key,
+                        size_bytes=a.size_bytes,
+                        content_type=a.content_type,
+                    )
+                    for a in ctx.artifacts
+                )
+            s.flush()
+            counts = _recount(s, stage)
+            emit(
+                s,
+                job.id,
+                "shard",
+                stage=stage.name,
+                shard=shard.position,
+                status=status,
+                shards_done=stage.shards_done,
+                shards_failed=stage.shards_failed,
+                shards_total=stage.shards_total,
+                error=error,
+            )
+            open_ = counts.get("queued", 0) + counts.get("running", 0)
+            if not open_ and stage.status == "running":
+                advance = self._settle(s, job, stage, counts)
+            elif not open_ and job.cancel_requested and job.status not in states.TERMINAL:
+                finish_cancelled(s, job)
+            box_id = None
+            if advance:
+                box = Outbox(kind="advance", ref_id=job.id, queue=stage.queue)
+                s.add(box)
+                s.flush()
+                box_id = box.id
+        if box_id is not None:
+            self.advance_job(ctx.job_id)
+            with transaction(self.factory) as s:
+                s.execute(update(Outbox).where(Outbox.id == box_id).values(sent_at=utcnow()))
+        return Outcome(status, error=error)
+
+    def _settle(self, s: Session, job: Job, stage: Stage, counts: dict[str, int]) -> bool:
+        """All shards of ``stage`` are terminal: close the stage; True when the next stage may start."""
+        if job.cancel_requested or counts.get("cancelled", 0):
+            finish_cancelled(s, job)
+            return False
+        if counts.get("failed", 0):
+            first = s.scalars(
+                select(Shard)
+                .where(Shard.stage_id == stage.id, Shard.status == "failed")
+                .order_by(Shard.position)
+                .limit(1)
+            ).one()
+            n = counts["failed"]
+            self._fail_stage(
+                s,
+                job,
+                stage,
+                f"{n} of {stage.shards_total} {stage.name} shard(s) failed; "
+                f"first: shard {first.position}: {first.error}",
+            )
+            return False
+        set_status(stage, "succeeded")
+        stage.finished_at = utcnow()
+        emit(s, job.id, "stage", stage=stage.name, status="succeeded")
+        return True
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    return f"{type(exc).__name__}: {text}"[:4000]

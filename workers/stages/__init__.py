@@ -1,0 +1,16 @@
+"""Stage registry: pipeline stage name (``shared.pipeline``) -> implementation."""
+
+from __future__ import annotations
+
+from workers.stages.base import StageImpl
+from workers.stages.ingest import IngestStage
+from workers.stages.synthetic import SyntheticGather, SyntheticWork
+
+STAGES: dict[str, StageImpl] = {s.name: s for s in (IngestStage(), SyntheticWork(), SyntheticGather())}
+
+
+def get_stage(name: str) -> StageImpl:
+    try:
+        return STAGES[name]
+    except KeyError:
+        raise LookupError(f"no implementation for stage {name!r}; registered: {sorted(STAGES)}") from None
