@@ -15,8 +15,9 @@ from shared.models import Base
 def make_engine(url: str, **kwargs: Any) -> Engine:
     """An engine tuned per backend.
 
-    SQLite: WAL, a busy timeout, and ``BEGIN IMMEDIATE`` so that a transaction
-    holds the write lock from its first statement — SQLite's stand-in for
+    SQLite: WAL (readers never block the writer), a busy timeout, and ``BEGIN
+    IMMEDIATE`` for write transactions (see :func:`transaction`) so that they
+    hold the write lock from their first statement — SQLite's stand-in for
     PostgreSQL's ``SELECT ... FOR UPDATE`` when executor threads race.
     """
     if url.startswith("sqlite"):
@@ -33,7 +34,8 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 
         @event.listens_for(engine, "begin")
         def _sqlite_begin(conn: Any) -> None:
-            conn.exec_driver_sql("BEGIN IMMEDIATE")
+            immediate = conn.get_execution_options().get("wanda_write", False)
+            conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
         return engine
     kwargs.setdefault("pool_pre_ping", True)
@@ -53,6 +55,8 @@ def create_schema(engine: Engine) -> None:
 
 @contextmanager
 def transaction(factory: sessionmaker[Session]) -> Iterator[Session]:
-    """One unit of work: commit on success, roll back on any exception."""
+    """One unit of work: commit on success, roll back on any exception. On SQLite it takes the write lock
+    up front, so read-modify-write sequences in it cannot interleave with another writer."""
     with factory() as session, session.begin():
+        session.connection(execution_options={"wanda_write": True})
         yield session

@@ -77,7 +77,7 @@ def submit_job(
     response.headers["Location"] = f"/v1/jobs/{created.job_id}"
     if not created.created:
         response.status_code = 200
-    db.expire_all()
+    db.rollback()  # end the read snapshot taken above, so the new job is visible
     return job_view(db, get_job(db, created.job_id, tenant_id))
 
 
@@ -128,12 +128,14 @@ def get_job_status(job_id: str, db: DB, tenant_id: TenantId) -> dict[str, Any]:
 @router.post("/{job_id}/cancel", status_code=202)
 def cancel(job_id: str, ctx: Ctx, db: DB, tenant_id: TenantId) -> dict[str, Any]:
     cancel_job(ctx.factory, job_id, tenant_id)
+    db.rollback()
     return job_view(db, get_job(db, job_id, tenant_id))
 
 
 @router.post("/{job_id}/retry", status_code=202)
 def retry(job_id: str, ctx: Ctx, db: DB, tenant_id: TenantId) -> dict[str, Any]:
     n = retry_job(ctx.factory, ctx.dispatcher, job_id, tenant_id)
+    db.rollback()
     view = job_view(db, get_job(db, job_id, tenant_id))
     view["shards_requeued"] = n
     return view
