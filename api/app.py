@@ -9,11 +9,12 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api import errors
 from api.routes import demos, jobs, system
@@ -27,6 +28,41 @@ DESCRIPTION = """WANDA turns one teleoperated mobile-manipulation demo into many
 Upload a demo bundle (`POST /v1/demos`), submit a job with a task spec (`POST /v1/jobs`), watch it
 (`GET /v1/jobs/{id}` or the `/events` stream) and download its artifacts. Every `/v1` route needs
 `Authorization: Bearer <key>` (create keys with `wanda admin create-key --tenant NAME`)."""
+
+
+class _CountResponses:
+    """Counts responses by status class and logs 5xx. Pure ASGI: ``@app.middleware("http")``
+    (BaseHTTPMiddleware) costs an extra task and stream per request, which status polling feels."""
+
+    def __init__(self, app: ASGIApp, stats: dict[str, Any]):
+        self.app, self.stats = app, stats
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        started = False
+
+        def count(code: int) -> None:
+            self.stats["by_class"][f"{code // 100}xx"] += 1
+            if code >= 500:
+                ms = (time.perf_counter() - t0) * 1e3
+                log.error("%s %s -> %d in %.1f ms", scope["method"], scope["path"], code, ms)
+
+        async def counting_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+                count(int(message["status"]))
+            await send(message)
+
+        try:
+            await self.app(scope, receive, counting_send)
+        except Exception:
+            if not started:  # the outer ServerErrorMiddleware turns it into a 500
+                count(500)
+            raise
 
 
 def create_app(ctx: AppContext | None = None, *, on_shutdown: Callable[[], None] | None = None) -> FastAPI:
@@ -44,19 +80,5 @@ def create_app(ctx: AppContext | None = None, *, on_shutdown: Callable[[], None]
     for r in (demos.router, jobs.router, system.router):
         app.include_router(r)
 
-    @app.middleware("http")
-    async def _count(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        stats["by_class"][f"{response.status_code // 100}xx"] += 1
-        if response.status_code >= 500:
-            log.error(
-                "%s %s -> %d in %.1f ms",
-                request.method,
-                request.url.path,
-                response.status_code,
-                (time.perf_counter() - t0) * 1e3,
-            )
-        return response
-
+    app.add_middleware(_CountResponses, stats=stats)
     return app

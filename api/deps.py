@@ -8,6 +8,7 @@ from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
 from shared.auth import hash_key, tenant_for_key
@@ -16,7 +17,7 @@ from shared.context import AppContext
 KEY_CACHE_TTL_S = 30.0
 
 
-def get_ctx(request: Request) -> AppContext:
+async def get_ctx(request: Request) -> AppContext:  # async: no I/O, so no thread-pool hop
     ctx: AppContext = request.app.state.ctx
     return ctx
 
@@ -52,8 +53,17 @@ _cache = _KeyCache()
 UNAUTHORIZED = {"WWW-Authenticate": "Bearer"}
 
 
-def current_tenant(request: Request, ctx: Annotated[AppContext, Depends(get_ctx)]) -> str:
-    """The tenant id of the ``Authorization: Bearer <key>`` header, else 401."""
+def _lookup_tenant(ctx: AppContext, key: str) -> str | None:
+    with ctx.factory() as s:
+        tenant = tenant_for_key(s, key)
+        return tenant.id if tenant is not None else None
+
+
+async def current_tenant(request: Request, ctx: Annotated[AppContext, Depends(get_ctx)]) -> str:
+    """The tenant id of the ``Authorization: Bearer <key>`` header, else 401.
+
+    Async so that a cache hit (every status poll after the first) costs no thread-pool hop; only a miss
+    goes to the database, in the thread pool."""
     header = request.headers.get("authorization", "")
     scheme, _, key = header.partition(" ")
     if scheme.lower() != "bearer" or not key.strip():
@@ -62,11 +72,9 @@ def current_tenant(request: Request, ctx: Annotated[AppContext, Depends(get_ctx)
     h = hash_key(key)
     tenant_id = _cache.get(h)
     if tenant_id is None:
-        with ctx.factory() as s:
-            tenant = tenant_for_key(s, key)
-            if tenant is None:
-                raise HTTPException(401, "invalid or revoked API key", headers=UNAUTHORIZED)
-            tenant_id = tenant.id
+        tenant_id = await run_in_threadpool(_lookup_tenant, ctx, key)
+        if tenant_id is None:
+            raise HTTPException(401, "invalid or revoked API key", headers=UNAUTHORIZED)
         _cache.put(h, tenant_id)
     return tenant_id
 

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import IO
 
 from fastapi import HTTPException, Request
+from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 
@@ -49,6 +50,7 @@ class _FilePart:
         self.headers: dict[bytes, bytes] = {}
         self.in_file = False
         self.files = 0
+        self.file_complete = False
         self.filename: str | None = None
 
     def callbacks(self) -> dict[str, object]:
@@ -87,6 +89,8 @@ class _FilePart:
             self.sink.write(data[start:end])
 
     def _end(self) -> None:
+        if self.in_file:
+            self.file_complete = True
         self.in_file = False
 
 
@@ -109,10 +113,15 @@ async def receive_archive(request: Request, cap: int, scratch: Path) -> Received
                     raise HTTPException(400, "multipart upload without a boundary")
                 part = _FilePart(sink)
                 parser = MultipartParser(boundary, part.callbacks())  # type: ignore[arg-type]
-                await _feed(request.stream(), parser.write)
-                parser.finalize()
+                try:
+                    await _feed(request.stream(), parser.write)
+                    parser.finalize()
+                except MultipartParseError as exc:
+                    raise HTTPException(400, f"malformed multipart body: {exc}") from None
                 if part.files == 0:
                     raise HTTPException(400, "multipart upload has no field named 'file'")
+                if not part.file_complete:
+                    raise HTTPException(400, "multipart body ends inside the 'file' field (truncated)")
                 filename = part.filename
             elif ctype in (
                 b"application/octet-stream",

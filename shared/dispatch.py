@@ -50,11 +50,19 @@ def flush_outbox(factory: sessionmaker[Session], dispatcher: Dispatcher, ids: li
 
 
 def sweep(
-    factory: sessionmaker[Session], dispatcher: Dispatcher, *, outbox_age_s: float, stale_shard_s: float
+    factory: sessionmaker[Session],
+    dispatcher: Dispatcher,
+    *,
+    outbox_age_s: float,
+    stale_queued_s: float,
+    stale_running_s: float,
 ) -> dict[str, int]:
-    """Heal lost messages: re-send outbox rows unsent for ``outbox_age_s``, and re-send shards that have
-    sat ``queued`` (broker lost the message, e.g. Redis restarted) or ``running`` without a heartbeat
-    (worker died and the broker will not redeliver) for longer than ``stale_shard_s``."""
+    """Heal lost messages: re-send outbox rows unsent for ``outbox_age_s``; shards ``queued`` for longer
+    than ``stale_queued_s`` (the broker lost the message, e.g. Redis restarted without persistence); and
+    shards ``running`` whose heartbeat is older than ``stale_running_s`` (their worker died).
+
+    A re-sent shard's ``queued_at`` is reset, so a long but healthy backlog gets at most one duplicate
+    message per ``stale_queued_s`` — and duplicates are no-ops."""
     now = utcnow()
     with factory() as s:
         old = list(
@@ -65,13 +73,14 @@ def sweep(
             )
         )
     resent = flush_outbox(factory, dispatcher, old)
-    cutoff = now - timedelta(seconds=stale_shard_s)
+    queued_cutoff = now - timedelta(seconds=stale_queued_s)
+    running_cutoff = now - timedelta(seconds=stale_running_s)
     with transaction(factory) as s:
         stale = s.execute(
             select(Shard.id, Shard.queue).where(
                 or_(
-                    (Shard.status == "queued") & (Shard.queued_at < cutoff),
-                    (Shard.status == "running") & (Shard.heartbeat_at < cutoff),
+                    (Shard.status == "queued") & (Shard.queued_at < queued_cutoff),
+                    (Shard.status == "running") & (Shard.heartbeat_at < running_cutoff),
                 )
             )
         ).all()

@@ -57,8 +57,10 @@ class Settings(BaseSettings):
     visibility_timeout_s: int = Field(
         3600, gt=0, description="Redis redelivery of unacked shards (> longest shard)."
     )
-    sweep_interval_s: float = Field(
-        15.0, gt=0, description="How often workers re-dispatch stuck outbox rows."
+    sweep_interval_s: float = Field(15.0, gt=0, description="How often workers re-send lost messages.")
+    heartbeat_s: float = Field(5.0, gt=0, description="Running shards beat this often (and see cancels).")
+    heartbeat_timeout_s: float = Field(
+        60.0, gt=0, description="A running shard silent this long is presumed dead and re-sent."
     )
     embedded_workers: int = Field(1, ge=1, description="Threads of the in-process executor (embedded serve).")
 

@@ -111,7 +111,7 @@ def _serve(args: argparse.Namespace) -> int:
 
         ctx, executor = embedded_context(settings)
         # Work that was queued when a previous embedded server stopped is picked up again.
-        sweep(ctx.factory, executor, outbox_age_s=0.0, stale_shard_s=0.0)
+        sweep(ctx.factory, executor, outbox_age_s=0.0, stale_queued_s=0.0, stale_running_s=0.0)
         executor.start(settings.embedded_workers)
         app = create_app(ctx, on_shutdown=executor.stop)
         logging.getLogger("wanda").info("embedded mode: %s, storage %s", settings.resolved_database_url(),

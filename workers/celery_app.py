@@ -95,7 +95,8 @@ def start_sweeper(interval_s: float) -> threading.Thread:
                     rt.factory,
                     rt.dispatcher,
                     outbox_age_s=max(30.0, interval_s),
-                    stale_shard_s=float(settings.visibility_timeout_s) + 60.0,
+                    stale_queued_s=float(settings.visibility_timeout_s) + 60.0,
+                    stale_running_s=settings.heartbeat_timeout_s,
                 )
             except Exception:
                 log.exception("sweeper pass failed")

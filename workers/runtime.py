@@ -17,22 +17,74 @@ import traceback
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import Integer, bindparam, delete, exists, func, insert, or_, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from shared import states
 from shared.db import transaction
 from shared.dispatch import Dispatcher, flush_outbox
-from shared.jobs import _recount, emit, finish_cancelled, lock_job, set_status
-from shared.models import Artifact, Demo, Job, Outbox, Shard, Stage, utcnow
+from shared.jobs import _recount, emit, finish_cancelled, set_status
+from shared.models import Artifact, Demo, Event, Job, Outbox, Shard, Stage, new_id, utcnow
 from shared.settings import Settings
 from shared.storage import Storage, StorageUnavailable
 from workers.stages import get_stage
 from workers.stages.base import DemoRef, PlanContext, ShardCancelled, ShardContext, TransientError
 
 log = logging.getLogger("wanda.runtime")
+RUNNABLE = tuple(k for k, to in states.SHARD.items() if "running" in to)  # queued, running (redelivery)
 TRANSIENT = (TransientError, StorageUnavailable, ConnectionError, TimeoutError, OperationalError)
+
+
+# The per-shard statements, built once: constructing SQLAlchemy statements costs more than running them.
+_JOB_OVER = (
+    exists()
+    .where(Job.id == Shard.job_id)
+    .where(or_(Job.cancel_requested.is_(True), Job.status.in_(states.TERMINAL)))
+)
+CLAIM = (
+    update(Shard)
+    .where(Shard.id == bindparam("shard_id"), Shard.status.in_(RUNNABLE), ~_JOB_OVER)
+    .values(
+        status="running",
+        attempts=Shard.attempts + 1,
+        executions=Shard.executions + 1,
+        started_at=bindparam("now"),
+        heartbeat_at=bindparam("now"),
+        worker_host=bindparam("host"),
+    )
+    .returning(Shard.job_id, Shard.stage_name, Shard.position, Shard.params, Shard.attempts)
+)
+CANCEL_IF_QUEUED = (
+    update(Shard)
+    .where(Shard.id == bindparam("shard_id"), Shard.status == "queued")
+    .values(status="cancelled", finished_at=bindparam("now"))
+)
+LOCK_JOB = select(Job.status, Job.cancel_requested).where(Job.id == bindparam("job_id")).with_for_update()
+END_SHARD = (
+    update(Shard)
+    .where(Shard.id == bindparam("shard_id"), Shard.status == "running")
+    .values(
+        status=bindparam("status"),
+        result=bindparam("result"),
+        error=bindparam("error"),
+        wall_s=bindparam("wall_s"),
+        cpu_s=bindparam("cpu_s"),
+        device=bindparam("device"),
+        finished_at=bindparam("now"),
+    )
+    .returning(Shard.stage_id)
+)
+COUNT_STAGE = (
+    update(Stage)
+    .where(Stage.id == bindparam("stage_id"))
+    .values(
+        shards_done=Stage.shards_done + bindparam("done", type_=Integer),
+        shards_failed=Stage.shards_failed + bindparam("failed", type_=Integer),
+    )
+    .returning(Stage.name, Stage.status, Stage.shards_total, Stage.shards_done, Stage.shards_failed)
+)
+ADD_EVENT = insert(Event)
 
 
 @dataclass(frozen=True)
@@ -54,18 +106,14 @@ def _cpu_seconds() -> float:
 
 class Runtime:
     def __init__(
-        self,
-        factory: sessionmaker[Session],
-        storage: Storage,
-        dispatcher: Dispatcher,
-        settings: Settings,
-        heartbeat_s: float = 5.0,
+        self, factory: sessionmaker[Session], storage: Storage, dispatcher: Dispatcher, settings: Settings
     ):
         self.factory = factory
         self.storage = storage
         self.dispatcher = dispatcher
         self.settings = settings
-        self.heartbeat_s = heartbeat_s
+        self.heartbeat_s = settings.heartbeat_s
+        self._job_cache: dict[str, tuple[dict[str, Any], DemoRef | None]] = {}
 
     # ------------------------------------------------------------------------------------ fan-out
 
@@ -204,35 +252,38 @@ class Runtime:
         return self._finish(shard_id, ctx, "succeeded", wall0, cpu0, result=result)
 
     def _claim(self, shard_id: str) -> Outcome | tuple[ShardContext, dict[str, Any], int]:
+        """Mark the shard running (one UPDATE; the hot path of every shard). A shard already finished, or
+        whose job is cancelled or over, is not run: a queued one of a cancelled job becomes cancelled."""
+        now = utcnow()
         with transaction(self.factory) as s:
-            shard = s.scalars(select(Shard).where(Shard.id == shard_id).with_for_update()).one_or_none()
-            if shard is None or shard.status in ("succeeded", "failed", "cancelled"):
-                return Outcome("skipped")
-            job = s.get(Job, shard.job_id)
-            assert job is not None
-            if job.cancel_requested or job.status in states.TERMINAL:
-                return Outcome("skipped") if shard.status != "queued" else self._cancel_queued(s, shard)
-            set_status(shard, "running")
-            shard.attempts += 1
-            shard.executions += 1
-            shard.started_at = shard.heartbeat_at = utcnow()
-            shard.worker_host = worker_identity()
-            ctx = ShardContext(
-                job_id=job.id,
-                stage=shard.stage_name,
-                position=shard.position,
-                spec=job.spec,
-                demo=self._demo_ref(s, job.demo_id),
-                storage=self.storage,
-                scratch=self.settings.resolved_scratch_dir(),
-            )
-            return ctx, dict(shard.params), shard.attempts
+            row = s.execute(
+                CLAIM, {"shard_id": shard_id, "now": now, "host": worker_identity()}
+            ).one_or_none()
+            if row is None:
+                cancelled = s.execute(CANCEL_IF_QUEUED, {"shard_id": shard_id, "now": now}).rowcount  # type: ignore[attr-defined]
+                return Outcome("cancelled" if cancelled else "skipped")
+            spec, demo = self._job_info(s, row.job_id)
+        ctx = ShardContext(
+            job_id=row.job_id,
+            stage=row.stage_name,
+            position=row.position,
+            spec=spec,
+            demo=demo,
+            storage=self.storage,
+            scratch=self.settings.resolved_scratch_dir(),
+        )
+        return ctx, dict(row.params), int(row.attempts)
 
-    @staticmethod
-    def _cancel_queued(s: Session, shard: Shard) -> Outcome:
-        set_status(shard, "cancelled")
-        shard.finished_at = utcnow()
-        return Outcome("cancelled")
+    def _job_info(self, s: Session, job_id: str) -> tuple[dict[str, Any], DemoRef | None]:
+        """A job's spec and demo never change after creation: cache them per process."""
+        hit = self._job_cache.get(job_id)
+        if hit is None:
+            job = s.execute(select(Job.spec, Job.demo_id).where(Job.id == job_id)).one()
+            hit = (job.spec, self._demo_ref(s, job.demo_id))
+            if len(self._job_cache) > 256:
+                self._job_cache.clear()
+            self._job_cache[job_id] = hit
+        return hit
 
     def _heartbeat(self, shard_id: str, ctx: ShardContext, stop: threading.Event) -> None:
         while not stop.wait(self.heartbeat_s):
@@ -266,56 +317,88 @@ class Runtime:
         result: dict[str, Any] | None = None,
         error: str | None = None,
     ) -> Outcome:
+        """Record the shard's end and, if it was the last open shard of its stage, settle the stage.
+
+        Core statements on the hot path: lock the job row (lock order job -> stage -> shard), flip the shard
+        from running (a duplicate that finished first wins; we then do nothing), bump the stage counters."""
+        states.check("shard", "running", status)
         wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+        now = utcnow()
         advance = False
+        box_id = None
         with transaction(self.factory) as s:
-            job = lock_job(s, ctx.job_id)
-            shard = s.scalars(select(Shard).where(Shard.id == shard_id).with_for_update()).one()
-            stage = s.get(Stage, shard.stage_id)
-            assert stage is not None
-            if shard.status != "running":
+            job = s.execute(LOCK_JOB, {"job_id": ctx.job_id}).one()
+            row = s.execute(
+                END_SHARD,
+                {
+                    "shard_id": shard_id,
+                    "status": status,
+                    "result": result,
+                    "error": error,
+                    "wall_s": wall,
+                    "cpu_s": cpu,
+                    "device": ctx.device,
+                    "now": now,
+                },
+            ).one_or_none()
+            if row is None:
                 return Outcome("skipped")  # a duplicate delivery finished first
-            set_status(shard, status)
-            shard.result, shard.error = result, error
-            shard.wall_s, shard.cpu_s, shard.device = wall, cpu, ctx.device
-            shard.finished_at = utcnow()
             if status == "succeeded" and ctx.artifacts:
-                keys = [a.key for a in ctx.artifacts]
-                s.execute(delete(Artifact).where(Artifact.key.in_(keys)))
-                s.add_all(
-                    Artifact(
-                        job_id=job.id,
-                        stage_name=ctx.stage,
-                        shard_position=ctx.position,
-                        name=a.name,
-                        key=a.key,
-                        size_bytes=a.size_bytes,
-                        content_type=a.content_type,
-                    )
-                    for a in ctx.artifacts
+                s.execute(delete(Artifact).where(Artifact.key.in_([a.key for a in ctx.artifacts])))
+                s.execute(
+                    insert(Artifact),
+                    [
+                        {
+                            "id": new_id(),
+                            "job_id": ctx.job_id,
+                            "stage_name": ctx.stage,
+                            "shard_position": ctx.position,
+                            "name": a.name,
+                            "key": a.key,
+                            "size_bytes": a.size_bytes,
+                            "content_type": a.content_type,
+                            "created_at": now,
+                        }
+                        for a in ctx.artifacts
+                    ],
                 )
-            s.flush()
-            counts = _recount(s, stage)
-            emit(
-                s,
-                job.id,
-                "shard",
-                stage=stage.name,
-                shard=shard.position,
-                status=status,
-                shards_done=stage.shards_done,
-                shards_failed=stage.shards_failed,
-                shards_total=stage.shards_total,
-                error=error,
+            st = s.execute(
+                COUNT_STAGE,
+                {
+                    "stage_id": row.stage_id,
+                    "done": int(status == "succeeded"),
+                    "failed": int(status == "failed"),
+                },
+            ).one()
+            s.execute(
+                ADD_EVENT,
+                {
+                    "job_id": ctx.job_id,
+                    "kind": "shard",
+                    "created_at": now,
+                    "data": {
+                        "stage": st.name,
+                        "shard": ctx.position,
+                        "status": status,
+                        "error": error,
+                        "shards_done": st.shards_done,
+                        "shards_failed": st.shards_failed,
+                        "shards_total": st.shards_total,
+                    },
+                },
             )
-            open_ = counts.get("queued", 0) + counts.get("running", 0)
-            if not open_ and stage.status == "running":
-                advance = self._settle(s, job, stage, counts)
-            elif not open_ and job.cancel_requested and job.status not in states.TERMINAL:
-                finish_cancelled(s, job)
-            box_id = None
+            all_ended = st.shards_done + st.shards_failed >= st.shards_total
+            if job.cancel_requested or status == "cancelled" or all_ended:
+                job_obj, stage_obj = s.get(Job, ctx.job_id), s.get(Stage, row.stage_id)
+                assert job_obj is not None and stage_obj is not None
+                counts = _recount(s, stage_obj)
+                open_ = counts.get("queued", 0) + counts.get("running", 0)
+                if not open_ and stage_obj.status == "running":
+                    advance = self._settle(s, job_obj, stage_obj, counts)
+                elif not open_ and job_obj.cancel_requested and job_obj.status not in states.TERMINAL:
+                    finish_cancelled(s, job_obj)
             if advance:
-                box = Outbox(kind="advance", ref_id=job.id, queue=stage.queue)
+                box = Outbox(kind="advance", ref_id=ctx.job_id, queue="cpu")
                 s.add(box)
                 s.flush()
                 box_id = box.id

@@ -12,8 +12,11 @@ from typing import Any, Literal
 
 from fastapi import APIRouter, Header, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import and_, or_, select
+from sqlalchemy.orm import joinedload
 from sse_starlette import EventSourceResponse
 
 from api.deps import DB, Ctx, TenantId
@@ -63,9 +66,17 @@ def submit_job(
     demo = db.get(Demo, body.demo_id)
     if demo is None or demo.tenant_id != tenant_id:
         raise HTTPException(404, f"no demo {body.demo_id!r}; upload it with POST /v1/demos first")
-    unknown = check_robots(body.spec, _known_robots())
-    if unknown:
-        raise HTTPException(422, "; ".join(unknown))
+    known = _known_robots()
+    if check_robots(body.spec, known):  # field-level, like the schema's own 422s
+        listing = ", ".join(sorted(known))
+        raise RequestValidationError(
+            [
+                {"loc": ("body", "spec", "robots", i), "msg": f"unknown robot {rid!r}; known: {listing}",
+                 "input": rid}
+                for i, rid in enumerate(body.spec.robots)
+                if rid not in known
+            ]
+        )
     created = create_job(
         ctx.factory,
         ctx.dispatcher,
@@ -116,13 +127,19 @@ def list_jobs(
     }
 
 
-@router.get("/{job_id}")
-def get_job_status(job_id: str, db: DB, tenant_id: TenantId) -> dict[str, Any]:
-    job = get_job(db, job_id, tenant_id)
-    view = job_view(db, job)
-    if job.status == "failed":
-        view["failures"] = failed_shards(db, job_id)
-    return view
+@router.get("/{job_id}", response_class=JSONResponse)
+def get_job_status(job_id: str, ctx: Ctx, tenant_id: TenantId) -> JSONResponse:
+    # The hot polling path. The session is opened here rather than by the DB dependency (whose enter and
+    # exit would each cost a thread-pool hop), the stages come with the job in one query, and the view
+    # (plain JSON types already) is sent as is instead of through FastAPI's response validation.
+    with ctx.factory() as db:
+        job = db.scalars(select(Job).where(Job.id == job_id).options(joinedload(Job.stages))).unique().first()
+        if job is None or job.tenant_id != tenant_id:
+            raise JobNotFound(job_id)
+        view = job_view(db, job)
+        if job.status == "failed":
+            view["failures"] = failed_shards(db, job_id)
+    return JSONResponse(view)
 
 
 @router.post("/{job_id}/cancel", status_code=202)

@@ -1,8 +1,9 @@
 """The ``synthetic`` pipeline: labelled, fixed amounts of sleeping work that exercise the scheduler only.
 
 Used by ``bench/scaling.py`` and the reliability tests. Spec keys: ``shards`` (int), ``work_ms`` (float),
-``fail_positions`` (shards that fail permanently), ``flaky_positions`` (shards that raise a transient
-error on their first attempt).
+``fail_positions`` (shards that fail permanently), ``fail_once_positions`` (fail permanently on their
+first execution only: a retried job then succeeds), ``flaky_positions`` (raise a transient error on their
+first attempt). Markers for the "first" cases live in the shared scratch folder.
 """
 
 from __future__ import annotations
@@ -26,9 +27,9 @@ class SyntheticWork:
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
         if ctx.position in ctx.spec.get("fail_positions", []):
             raise ValueError(f"synthetic permanent failure of shard {ctx.position}")
-        flaky_marker = ctx.scratch / f"flaky-{ctx.job_id}-{ctx.position}"
-        if ctx.position in ctx.spec.get("flaky_positions", []) and not flaky_marker.exists():
-            flaky_marker.touch()
+        if ctx.position in ctx.spec.get("fail_once_positions", []) and _first_time(ctx, "fail-once"):
+            raise ValueError(f"synthetic one-time failure of shard {ctx.position}")
+        if ctx.position in ctx.spec.get("flaky_positions", []) and _first_time(ctx, "flaky"):
             raise TransientError(f"synthetic transient failure of shard {ctx.position}")
         deadline = time.perf_counter() + params["work_s"]
         while (left := deadline - time.perf_counter()) > 0:
@@ -38,6 +39,16 @@ class SyntheticWork:
         payload = {"position": ctx.position, "seed": params["seed"], "value": value}
         key = ctx.put_bytes("out.json", json.dumps(payload).encode(), "application/json")
         return {"key": key, "value": value}
+
+
+def _first_time(ctx: ShardContext, what: str) -> bool:
+    marker = ctx.scratch / "synthetic" / f"{what}-{ctx.job_id}-{ctx.position}"
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        marker.touch(exist_ok=False)
+    except FileExistsError:
+        return False
+    return True
 
 
 class SyntheticGather:

@@ -1,0 +1,323 @@
+"""Reliability of the distributed service with real PostgreSQL, Redis, SeaweedFS and Celery worker processes.
+
+Jobs use the labelled ``synthetic`` pipeline (shards sleep, then write ``out.json``; ``gather`` reads them
+all) so faults can be injected at known moments; one test runs the real ``ingest`` stage.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import tarfile
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import redis
+from sqlalchemy import func, select
+
+from shared.celery_dispatch import CeleryDispatcher
+from shared.context import AppContext
+from shared.demos import register_demo
+from shared.jobs import cancel_job, create_job, retry_job
+from shared.models import Artifact, Event, Job, Shard, Tenant
+from tests.distributed import Cluster, wait_for
+from tests.s3server import SeaweedServer
+from tests.tcp_proxy import TcpProxy
+from workers.runtime import Runtime
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _env(pg_url: str, redis_url: str, s3_endpoint: str, seaweed: SeaweedServer, tmp: Path) -> dict[str, str]:
+    return {
+        "WANDA_DATABASE_URL": pg_url,
+        "WANDA_BROKER_URL": redis_url,
+        "WANDA_STORAGE_URL": f"s3://{seaweed.bucket}",
+        "WANDA_S3_ENDPOINT": s3_endpoint,
+        "AWS_ACCESS_KEY_ID": seaweed.access_key,
+        "AWS_SECRET_ACCESS_KEY": seaweed.secret_key,
+        "WANDA_SCRATCH_DIR": str(tmp / "scratch"),
+        "WANDA_HOME": str(tmp / "home"),
+        "WANDA_SECRET_KEY": "reliability",
+        "WANDA_SHARD_RETRY_BACKOFF_S": "0.5",
+        "WANDA_SHARD_MAX_RETRIES": "6",
+        "WANDA_VISIBILITY_TIMEOUT_S": "8",
+        "WANDA_HEARTBEAT_S": "1",
+        "WANDA_HEARTBEAT_TIMEOUT_S": "5",
+        "WANDA_SWEEP_INTERVAL_S": "1",
+    }
+
+
+@pytest.fixture
+def cluster(pg_url: str, redis_url: str, seaweed: SeaweedServer, tmp_path: Path) -> Iterator[Cluster]:
+    redis.Redis.from_url(redis_url).flushdb()
+    c = Cluster(_env(pg_url, redis_url, seaweed.endpoint, seaweed, tmp_path), tmp_path)
+    yield c
+    c.stop()
+
+
+@pytest.fixture
+def proxied_cluster(
+    pg_url: str, redis_url: str, seaweed: SeaweedServer, tmp_path: Path
+) -> Iterator[tuple[Cluster, TcpProxy]]:
+    """Workers reach S3 through a proxy the test can cut."""
+    redis.Redis.from_url(redis_url).flushdb()
+    port = int(seaweed.endpoint.rsplit(":", 1)[1])
+    with TcpProxy("127.0.0.1", port) as proxy:
+        c = Cluster(_env(pg_url, redis_url, proxy.endpoint, seaweed, tmp_path), tmp_path)
+        yield c, proxy
+        c.stop()
+
+
+def _tenant(ctx: AppContext) -> str:
+    with ctx.factory() as s, s.begin():
+        t = Tenant(name=f"rel-{uuid.uuid4().hex[:8]}")
+        s.add(t)
+        s.flush()
+        return t.id
+
+
+def _synthetic_job(ctx: AppContext, **spec: object) -> str:
+    return create_job(
+        ctx.factory,
+        ctx.dispatcher,
+        tenant_id=_tenant(ctx),
+        demo_id=None,
+        spec=dict(spec),
+        pipeline="synthetic",
+    ).job_id
+
+
+def _job(ctx: AppContext, job_id: str) -> Job:
+    with ctx.factory() as s:
+        job = s.get(Job, job_id)
+        assert job is not None
+        return job
+
+
+def _shards(ctx: AppContext, job_id: str, stage: str = "synthetic_work") -> list[Shard]:
+    with ctx.factory() as s:
+        return list(
+            s.scalars(
+                select(Shard)
+                .where(Shard.job_id == job_id, Shard.stage_name == stage)
+                .order_by(Shard.position)
+            )
+        )
+
+
+def _wait_finished(ctx: AppContext, job_id: str, timeout_s: float, cluster: Cluster) -> Job:
+    try:
+        wait_for(
+            lambda: _job(ctx, job_id).status in ("succeeded", "failed", "cancelled"),
+            timeout_s,
+            f"job {job_id} to finish",
+        )
+    except TimeoutError:
+        logs = "\n".join(f"--- {w.name}\n{w.log_tail()}" for w in cluster.workers)
+        shards = [(s.position, s.status, s.error) for s in _shards(ctx, job_id)]
+        raise AssertionError(f"job did not finish; shards: {shards}\n{logs}") from None
+    return _job(ctx, job_id)
+
+
+def _assert_exactly_once(ctx: AppContext, job_id: str, n: int) -> None:
+    """Each work shard left one artifact row and one object; gather saw every output once."""
+    with ctx.factory() as s:
+        rows = s.execute(
+            select(Artifact.shard_position, func.count())
+            .where(Artifact.job_id == job_id, Artifact.stage_name == "synthetic_work")
+            .group_by(Artifact.shard_position)
+        ).all()
+        succeeded_events = s.scalar(
+            select(func.count())
+            .select_from(Event)
+            .where(
+                Event.job_id == job_id,
+                Event.kind == "shard",
+                Event.data["stage"].as_string() == "synthetic_work",
+                Event.data["status"].as_string() == "succeeded",
+            )
+        )
+        gather = s.scalars(
+            select(Shard.result).where(Shard.job_id == job_id, Shard.stage_name == "synthetic_gather")
+        ).one()
+    assert sorted(rows) == [(i, 1) for i in range(n)]
+    objects = [o.key for o in ctx.storage.list(f"jobs/{job_id}/synthetic_work/")]
+    assert len(objects) == n and len(set(objects)) == n
+    assert succeeded_events == n
+    assert gather == {"n": n}
+
+
+def test_sigkilled_pool_process_is_redelivered(cluster: Cluster) -> None:
+    ctx = cluster.context()
+    cluster.start_worker(concurrency=1)
+    cluster.wait_ready()
+    n = 5
+    job_id = _synthetic_job(ctx, shards=n, work_ms=1500)
+    wait_for(lambda: any(s.status == "running" for s in _shards(ctx, job_id)), 60, "a running shard")
+    victim = next(s for s in _shards(ctx, job_id) if s.status == "running")
+    assert victim.worker_host is not None
+    os.kill(int(victim.worker_host.rsplit(":", 1)[1]), signal.SIGKILL)  # the pool child mid-shard
+    job = _wait_finished(ctx, job_id, 120, cluster)
+    assert job.status == "succeeded", job.error
+    by_pos = {s.position: s for s in _shards(ctx, job_id)}
+    assert by_pos[victim.position].executions == 2
+    assert all(s.executions == 1 for p, s in by_pos.items() if p != victim.position)
+    _assert_exactly_once(ctx, job_id, n)
+
+
+def test_sigkilled_worker_is_redelivered_to_another(cluster: Cluster) -> None:
+    """The whole worker (parent and pool) dies: its shard stops beating, and the sweeper of the surviving
+    worker re-sends it after the heartbeat timeout (5 s here)."""
+    ctx = cluster.context()
+    workers = [cluster.start_worker(concurrency=1), cluster.start_worker(concurrency=1)]
+    cluster.wait_ready()
+    n = 3
+    job_id = _synthetic_job(ctx, shards=n, work_ms=3000)
+    wait_for(lambda: any(s.status == "running" for s in _shards(ctx, job_id)), 60, "a running shard")
+    victim = next(s for s in _shards(ctx, job_id) if s.status == "running")
+    assert victim.worker_host is not None
+    child = int(victim.worker_host.rsplit(":", 1)[1])
+    parent = int(Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    next(w for w in workers if w.process.pid == parent).kill()
+    job = _wait_finished(ctx, job_id, 150, cluster)
+    assert job.status == "succeeded", job.error
+    assert {s.position: s.executions for s in _shards(ctx, job_id)}[victim.position] == 2
+    _assert_exactly_once(ctx, job_id, n)
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, str, str]] = []
+
+    def send(self, kind: str, ref_id: str, queue: str) -> None:
+        self.sent.append((kind, ref_id, queue))
+
+
+def test_duplicate_deliveries_give_one_result(cluster: Cluster) -> None:
+    ctx = cluster.context()
+    n = 6
+    recorder = _Recorder()
+    job_id = create_job(
+        ctx.factory,
+        recorder,
+        tenant_id=_tenant(ctx),
+        demo_id=None,
+        pipeline="synthetic",
+        spec={"shards": n, "work_ms": 300},
+    ).job_id
+    Runtime(ctx.factory, ctx.storage, recorder, cluster.settings()).advance_job(job_id)  # plan, capture sends
+    shard_msgs = [m for m in recorder.sent if m[0] == "shard"]
+    assert len(shard_msgs) == n
+    celery = CeleryDispatcher(cluster.env["WANDA_BROKER_URL"])
+    for kind, ref, queue in shard_msgs * 2:  # every shard message delivered twice
+        celery.send(kind, ref, queue)
+    cluster.start_worker(concurrency=1)
+    cluster.start_worker(concurrency=1)  # duplicates may run at the same time on two workers
+    cluster.wait_ready()
+    job = _wait_finished(ctx, job_id, 120, cluster)
+    assert job.status == "succeeded", job.error
+    _assert_exactly_once(ctx, job_id, n)
+    with ctx.factory() as s:
+        assert s.scalar(select(func.count()).select_from(Shard).where(Shard.job_id == job_id)) == n + 1
+
+
+def test_storage_outage_is_retried(proxied_cluster: tuple[Cluster, TcpProxy]) -> None:
+    cluster, proxy = proxied_cluster
+    ctx = cluster.context()
+    cluster.start_worker(concurrency=2)
+    cluster.wait_ready()
+    n = 8
+    job_id = _synthetic_job(ctx, shards=n, work_ms=400)
+    wait_for(lambda: any(s.status == "succeeded" for s in _shards(ctx, job_id)), 60, "a first shard")
+    proxy.refuse()
+    time.sleep(3.0)
+    proxy.restore()
+    job = _wait_finished(ctx, job_id, 120, cluster)
+    assert job.status == "succeeded", job.error
+    shards = _shards(ctx, job_id)
+    assert max(s.attempts for s in shards) >= 2, "no shard saw the outage"
+    _assert_exactly_once(ctx, job_id, n)
+
+
+def test_cancel_during_running_stage(cluster: Cluster) -> None:
+    ctx = cluster.context()
+    cluster.start_worker(concurrency=2)
+    cluster.wait_ready()
+    job_id = _synthetic_job(ctx, shards=30, work_ms=800)
+    wait_for(lambda: sum(s.status == "succeeded" for s in _shards(ctx, job_id)) >= 2, 60, "two shards done")
+    cancel_job(ctx.factory, job_id)
+    with ctx.factory() as s:
+        cancelled_at = s.scalar(
+            select(func.max(Event.created_at)).where(Event.job_id == job_id, Event.kind == "cancel_requested")
+        )
+    job = _wait_finished(ctx, job_id, 60, cluster)
+    assert job.status == "cancelled"
+    time.sleep(2.0)  # any shard that would still start, would start now
+    shards = _shards(ctx, job_id)
+    assert all(s.status in ("succeeded", "cancelled") for s in shards)
+    assert sum(s.status == "cancelled" for s in shards) >= 20
+    assert all(s.started_at is None or s.started_at <= cancelled_at for s in shards), (
+        "a shard started after cancel"
+    )
+    assert _shards(ctx, job_id, "synthetic_gather") == []
+    with ctx.factory() as s:
+        assert [st.status for st in s.get(Job, job_id).stages] == ["cancelled", "cancelled"]  # type: ignore[union-attr]
+
+
+def test_failed_shard_then_retry_reruns_only_it(cluster: Cluster) -> None:
+    ctx = cluster.context()
+    cluster.start_worker(concurrency=2)
+    cluster.wait_ready()
+    n = 6
+    job_id = _synthetic_job(ctx, shards=n, work_ms=100, fail_once_positions=[3])
+    job = _wait_finished(ctx, job_id, 60, cluster)
+    assert job.status == "failed"
+    assert job.error is not None and "shard 3" in job.error and "one-time failure" in job.error
+    assert retry_job(ctx.factory, ctx.dispatcher, job_id) == 1
+    job = _wait_finished(ctx, job_id, 60, cluster)
+    assert job.status == "succeeded", job.error
+    assert [s.executions for s in _shards(ctx, job_id)] == [1, 1, 1, 2, 1, 1]
+    _assert_exactly_once(ctx, job_id, n)
+
+
+def test_real_ingest_through_celery(cluster: Cluster, tmp_path: Path) -> None:
+    from tests.bundle_factory import make_bundle
+
+    ctx = cluster.context()
+    cluster.start_worker(concurrency=1)
+    bundle = make_bundle(tmp_path / "bundle")
+    archive = tmp_path / "bundle.tar"
+    with tarfile.open(archive, "w") as tar:
+        tar.add(bundle.path, arcname="bundle")
+    import hashlib
+
+    sha = hashlib.sha256(archive.read_bytes()).hexdigest()
+    tenant = _tenant(ctx)
+    demo = register_demo(
+        ctx.factory,
+        ctx.storage,
+        tenant_id=tenant,
+        archive=archive,
+        sha256=sha,
+        size_bytes=archive.stat().st_size,
+        scratch=tmp_path / "scratch",
+    ).demo
+    cluster.wait_ready()
+    job_id = create_job(ctx.factory, ctx.dispatcher, tenant_id=tenant, demo_id=demo.id, spec={}).job_id
+    job = _wait_finished(ctx, job_id, 90, cluster)
+    assert job.status == "succeeded", job.error
+    import json
+
+    index = json.loads(ctx.storage.get_bytes(f"jobs/{job_id}/ingest/00000/index.json"))
+    assert index["n_frames"] == bundle.manifest.n_frames
+    assert index["robot"] == "tiago_dual"
+    png = ctx.storage.get_bytes(f"jobs/{job_id}/ingest/00000/preview.png")
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    with ctx.factory() as s:
+        shard = s.scalars(select(Shard).where(Shard.job_id == job_id)).one()
+    assert shard.wall_s is not None and shard.wall_s > 0 and shard.cpu_s is not None and shard.cpu_s > 0
+    assert shard.worker_host and shard.device == "cpu"
