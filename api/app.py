@@ -31,8 +31,10 @@ Upload a demo bundle (`POST /v1/demos`), submit a job with a task spec (`POST /v
 
 
 class _CountResponses:
-    """Counts responses by status class and logs 5xx. Pure ASGI: ``@app.middleware("http")``
-    (BaseHTTPMiddleware) costs an extra task and stream per request, which status polling feels."""
+    """Counts responses by status class, logs 5xx, and reports the server's own time per request in a
+    ``Server-Timing: app;dur=<ms>`` header (so clients and benchmarks can tell server time from network
+    and client time). Pure ASGI: ``@app.middleware("http")`` (BaseHTTPMiddleware) costs an extra task
+    and stream per request, which status polling feels."""
 
     def __init__(self, app: ASGIApp, stats: dict[str, Any]):
         self.app, self.stats = app, stats
@@ -55,6 +57,10 @@ class _CountResponses:
             if message["type"] == "http.response.start":
                 started = True
                 count(int(message["status"]))
+                ms = (time.perf_counter() - t0) * 1e3
+                headers = list(message.get("headers", []))
+                headers.append((b"server-timing", f"app;dur={ms:.2f}".encode()))
+                message = {**message, "headers": headers}
             await send(message)
 
         try:

@@ -77,6 +77,23 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of ``pid`` and its children that were waited for (from /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _finite(value: Any) -> Any:
+    """NaN (a statistic with no samples) is not JSON: emit null instead."""
+    if isinstance(value, float) and value != value:
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    return value
+
+
 def pct(values: list[float], q: float) -> float:
     if not values:
         return float("nan")
@@ -220,8 +237,14 @@ class Stack:
         self.server_log = (self.work / "api.log").open("wb")
         cmd = [PYTHON, "-m", "wanda", "serve", "--port", str(self.port)]
         if self.profile:
-            cmd = [PYTHON, str(Path(__file__).resolve()), "--serve-profiled", str(self.profile_out),
-                   "--port", str(self.port)]
+            cmd = [
+                PYTHON,
+                str(Path(__file__).resolve()),
+                "--serve-profiled",
+                str(self.profile_out),
+                "--port",
+                str(self.port),
+            ]
         self.proc = subprocess.Popen(
             cmd,
             cwd=ROOT,
@@ -288,6 +311,7 @@ class Stack:
 class Stats:
     def __init__(self) -> None:
         self.poll_ms: list[float] = []
+        self.server_ms: list[float] = []
         self.poll_during_upload_ms: list[float] = []
         self.poll_errors = 0
         self.upload_ms: list[float] = []
@@ -301,29 +325,72 @@ class Stats:
             self.error_samples.append(what[:300])
 
 
+class RawHttp:
+    """A minimal keep-alive HTTP/1.1 GET client on one connection (Content-Length bodies only).
+
+    The load generator shares this machine's cores with the API and PostgreSQL; httpx costs more CPU per
+    request than the API does to answer it, so client-side queueing would dominate the latencies we
+    report. This client costs a few tens of microseconds per request."""
+
+    def __init__(self, port: int, headers: dict[str, str]):
+        self.port = port
+        self.extra = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def get(self, path: str) -> tuple[int, dict[str, str], bytes]:
+        if self.writer is None or self.writer.is_closing():
+            self.reader, self.writer = await asyncio.open_connection("127.0.0.1", self.port)
+        assert self.reader is not None
+        self.writer.write(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{self.extra}\r\n".encode())
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        lines = head.decode("latin-1").split("\r\n")
+        status = int(lines[0].split(" ", 2)[1])
+        headers = {}
+        for line in lines[1:]:
+            if ":" in line:
+                k, v = line.split(":", 1)
+                headers[k.strip().lower()] = v.strip()
+        body = await self.reader.readexactly(int(headers.get("content-length", "0")))
+        if headers.get("connection", "").lower() == "close":
+            self.writer.close()
+        return status, headers, body
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
 async def poller(
-    client: httpx.AsyncClient, job_id: str, headers: dict[str, str], interval: float, end: float, st: Stats
+    port: int, job_id: str, headers: dict[str, str], interval: float, end: float, st: Stats
 ) -> None:
     loop = asyncio.get_running_loop()
+    client = RawHttp(port, headers)
     # spread the first requests over one interval so the pollers do not march in lockstep
     await asyncio.sleep(interval * (hash((job_id, id(st), time.perf_counter_ns())) % 1000) / 1000)
     while loop.time() < end:
         during = st.uploading
         t0 = time.perf_counter()
         try:
-            r = await client.get(f"/v1/jobs/{job_id}", headers=headers)
+            code, rh, body = await client.get(f"/v1/jobs/{job_id}")
             ms = (time.perf_counter() - t0) * 1e3
-            if r.status_code != 200:
+            if code != 200:
                 st.poll_errors += 1
-                st.error(f"poll {r.status_code}: {r.text}")
+                st.error(f"poll {code}: {body[:200]!r}")
             else:
                 st.poll_ms.append(ms)
+                timing = rh.get("server-timing", "")
+                if timing.startswith("app;dur="):
+                    st.server_ms.append(float(timing[len("app;dur=") :]))
                 if during:
                     st.poll_during_upload_ms.append(ms)
-        except httpx.HTTPError as exc:
+        except (OSError, asyncio.IncompleteReadError, ValueError) as exc:
             st.poll_errors += 1
             st.error(f"poll {exc!r}")
+            client.close()
+            client = RawHttp(port, headers)
         await asyncio.sleep(interval)
+    client.close()
 
 
 async def upload_one(client: httpx.AsyncClient, data: bytes, headers: dict[str, str], st: Stats) -> None:
@@ -426,10 +493,13 @@ async def run_load(args: argparse.Namespace, stack: Stack, key: str, archives: l
         assert stack.proc is not None
         pid = stack.proc.pid
         rss_before = rss_mb(pid)
+        api_cpu0, client_cpu0 = cpu_seconds(pid), time.process_time()
         loop = asyncio.get_running_loop()
         end = loop.time() + args.duration
         polls = [
-            asyncio.create_task(poller(client, job_ids[i % len(job_ids)], headers, args.interval, end, st))
+            asyncio.create_task(
+                poller(stack.port, job_ids[i % len(job_ids)], headers, args.interval, end, st)
+            )
             for i in range(args.pollers)
         ]
         await asyncio.sleep(args.warmup)
@@ -439,6 +509,7 @@ async def run_load(args: argparse.Namespace, stack: Stack, key: str, archives: l
         log(f"uploads done in {upload_wall:.2f} s")
         await asyncio.gather(*polls)
         rss_after = rss_mb(pid)
+        api_cpu, client_cpu = cpu_seconds(pid) - api_cpu0, time.process_time() - client_cpu0
 
         result: dict[str, Any] = {
             "mode": "distributed: 1 uvicorn process, PostgreSQL + Redis + SeaweedFS",
@@ -452,6 +523,11 @@ async def run_load(args: argparse.Namespace, stack: Stack, key: str, archives: l
             "status_p99_ms": round(pct(st.poll_ms, 99), 2),
             "status_max_ms": round(max(st.poll_ms, default=float("nan")), 2),
             "status_p99_during_uploads_ms": round(pct(st.poll_during_upload_ms, 99), 2),
+            # the API's own time (Server-Timing header), without network and client-side queueing
+            "server_status_p50_ms": round(pct(st.server_ms, 50), 2),
+            "server_status_p99_ms": round(pct(st.server_ms, 99), 2),
+            "api_cpu_s": round(api_cpu, 2),
+            "client_cpu_s": round(client_cpu, 2),
             "status_p99_target_ms": 50,
             "uploads": len(archives) - 1,
             "upload_concurrency": args.upload_concurrency,
@@ -516,7 +592,7 @@ def main() -> None:
         else:
             shutil.rmtree(work, ignore_errors=True)
     result["cpu_count"] = os.cpu_count()
-    print(json.dumps(result))
+    print(json.dumps(_finite(result)))
 
 
 if __name__ == "__main__":

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import bindparam, func, select, update
+from sqlalchemy.engine import Connection
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -207,12 +208,34 @@ def _iso(t: datetime | None) -> str | None:
     return t.isoformat() if t else None
 
 
-def stage_progress(stage: Stage) -> float:
+def stage_progress(stage: Any) -> float:
     if stage.status == "succeeded":
         return 1.0
     if stage.shards_total == 0:
         return 0.0
     return stage.shards_done / stage.shards_total
+
+
+def stage_cost(stages: list[Any]) -> dict[str, Any]:
+    """Cost so far from the stage roll-ups (rows or ``Stage`` objects with ``wall_s``/``cpu_s``/``gpu_s``)."""
+    wall = sum(st.wall_s or 0.0 for st in stages)
+    cpu = sum(st.cpu_s or 0.0 for st in stages)
+    gpu = sum(st.gpu_s or 0.0 for st in stages)
+    return {
+        "wall_s": round(wall, 3),
+        "cpu_s": round(cpu, 3),
+        "core_hours": round(cpu / 3600, 6),
+        "gpu_hours": round(gpu / 3600, 6),
+        "by_stage": {
+            st.name: {
+                "shards": st.shards_done + st.shards_failed,
+                "wall_s": round(st.wall_s or 0.0, 3),
+                "cpu_s": round(st.cpu_s or 0.0, 3),
+                "gpu_s": round(st.gpu_s or 0.0, 3),
+            }
+            for st in stages
+        },
+    }
 
 
 def job_cost(s: Session, job_id: str) -> dict[str, Any]:
@@ -251,7 +274,12 @@ def job_cost(s: Session, job_id: str) -> dict[str, Any]:
 
 
 def job_view(s: Session, job: Job, *, with_cost: bool = True) -> dict[str, Any]:
-    stages = [
+    return _view(job, list(job.stages), with_cost=with_cost)
+
+
+def _view(job: Any, stages: list[Any], *, with_cost: bool) -> dict[str, Any]:
+    """The API's job body from a job and its stages (ORM objects or rows with the same fields)."""
+    stage_views = [
         {
             "name": st.name,
             "queue": st.queue,
@@ -263,13 +291,12 @@ def job_view(s: Session, job: Job, *, with_cost: bool = True) -> dict[str, Any]:
             "started_at": _iso(st.started_at),
             "finished_at": _iso(st.finished_at),
         }
-        for st in job.stages
+        for st in stages
     ]
-    progress = (
-        1.0
-        if job.status == "succeeded"
-        else (sum(stage_progress(st) for st in job.stages) / len(job.stages) if job.stages else 0.0)
-    )
+    if job.status == "succeeded":
+        progress = 1.0
+    else:
+        progress = sum(stage_progress(st) for st in stages) / len(stages) if stages else 0.0
     return {
         "id": job.id,
         "demo_id": job.demo_id,
@@ -277,14 +304,96 @@ def job_view(s: Session, job: Job, *, with_cost: bool = True) -> dict[str, Any]:
         "status": job.status,
         "cancel_requested": job.cancel_requested,
         "progress": round(progress, 4),
-        "stages": stages,
+        "stages": stage_views,
         "error": job.error,
-        "cost": job_cost(s, job.id) if with_cost else None,
-        "spec": job.spec,
+        "cost": stage_cost(stages) if with_cost else None,
+        "spec": getattr(job, "spec", None),
         "created_at": _iso(job.created_at),
         "started_at": _iso(job.started_at),
         "finished_at": _iso(job.finished_at),
     }
+
+
+_STATUS = (
+    select(
+        Job.id,
+        Job.tenant_id,
+        Job.demo_id,
+        Job.pipeline,
+        Job.status,
+        Job.cancel_requested,
+        Job.error,
+        Job.created_at,
+        Job.started_at,
+        Job.finished_at,
+        Stage.name.label("st_name"),
+        Stage.queue.label("st_queue"),
+        Stage.status.label("st_status"),
+        Stage.shards_total.label("st_total"),
+        Stage.shards_done.label("st_done"),
+        Stage.shards_failed.label("st_failed"),
+        Stage.error.label("st_error"),
+        Stage.started_at.label("st_started"),
+        Stage.finished_at.label("st_finished"),
+        Stage.wall_s.label("st_wall"),
+        Stage.cpu_s.label("st_cpu"),
+        Stage.gpu_s.label("st_gpu"),
+    )
+    .outerjoin(Stage, Stage.job_id == Job.id)
+    .where(Job.id == bindparam("job_id"))
+    .order_by(Stage.position)
+)
+_SPEC = select(Job.spec).where(Job.id == bindparam("job_id"))
+
+
+@dataclass(frozen=True)
+class _StageRow:
+    name: str
+    queue: str
+    status: str
+    shards_total: int
+    shards_done: int
+    shards_failed: int
+    error: str | None
+    started_at: datetime | None
+    finished_at: datetime | None
+    wall_s: float
+    cpu_s: float
+    gpu_s: float
+
+
+def job_status(
+    conn: Connection | Session, job_id: str, tenant_id: str | None = None, *, include_spec: bool = False
+) -> dict[str, Any]:
+    """:func:`job_view`'s body from one joined query on a plain connection: the path of every status poll.
+    The spec is left out unless asked for (it is the bulk of the body and never changes)."""
+    rows = conn.execute(_STATUS, {"job_id": job_id}).all()
+    if not rows or (tenant_id is not None and rows[0].tenant_id != tenant_id):
+        raise JobNotFound(job_id)
+    job = rows[0]
+    stages = [
+        _StageRow(
+            r.st_name,
+            r.st_queue,
+            r.st_status,
+            r.st_total,
+            r.st_done,
+            r.st_failed,
+            r.st_error,
+            r.st_started,
+            r.st_finished,
+            r.st_wall,
+            r.st_cpu,
+            r.st_gpu,
+        )
+        for r in rows
+        if r.st_name is not None
+    ]
+    view = _view(job, stages, with_cost=True)
+    view["spec"] = conn.execute(_SPEC, {"job_id": job_id}).scalar() if include_spec else None
+    if job.status == "failed":
+        view["failures"] = failed_shards(conn, job_id)
+    return view
 
 
 def get_job(s: Session, job_id: str, tenant_id: str | None = None) -> Job:
@@ -298,9 +407,9 @@ def list_artifacts(s: Session, job_id: str) -> list[Artifact]:
     return list(s.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.key)))
 
 
-def failed_shards(s: Session, job_id: str) -> list[dict[str, Any]]:
-    rows = s.scalars(
-        select(Shard)
+def failed_shards(s: Connection | Session, job_id: str) -> list[dict[str, Any]]:
+    rows = s.execute(
+        select(Shard.stage_name, Shard.position, Shard.error, Shard.attempts)
         .where(Shard.job_id == job_id, Shard.status == "failed")
         .order_by(Shard.stage_name, Shard.position)
     )

@@ -62,6 +62,9 @@ class Settings(BaseSettings):
     heartbeat_timeout_s: float = Field(
         60.0, gt=0, description="A running shard silent this long is presumed dead and re-sent."
     )
+    upload_processes: int = Field(
+        1, ge=0, description="Processes that unpack and validate uploads (0: in the API's thread pool)."
+    )
     embedded_workers: int = Field(1, ge=1, description="Threads of the in-process executor (embedded serve).")
 
     @property

@@ -998,7 +998,5 @@ def test_timestamps_are_timezone_aware_and_stable(harness: ApiHarness, archive: 
     done = wait_job(h, job["id"])
     stamps = [posted["created_at"], got["created_at"], done["created_at"], done["finished_at"]]
     stamps += [done["stages"][0]["started_at"]]
-    if isinstance(h.ctx.storage, LocalStorage) and not all(t.endswith("+00:00") for t in stamps):
-        pytest.xfail(f"SQLite drops the timezone of DateTime(timezone=True) columns on read: {stamps}")
     assert posted["created_at"] == got["created_at"]
     assert all(t.endswith("+00:00") for t in stamps), stamps

@@ -118,6 +118,10 @@ def _serve(args: argparse.Namespace) -> int:
                                         settings.resolved_storage_url())
     else:
         app = create_app()
+    import gc
+
+    gc.collect()
+    gc.freeze()  # startup objects (models, routes, numpy...) never die: keep them out of every GC pass
     uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=args.access_log)
     return 0
 

@@ -17,7 +17,7 @@ import traceback
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Integer, bindparam, delete, exists, func, insert, or_, select, update
+from sqlalchemy import Float, Integer, bindparam, delete, exists, func, insert, or_, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -81,6 +81,9 @@ COUNT_STAGE = (
     .values(
         shards_done=Stage.shards_done + bindparam("done", type_=Integer),
         shards_failed=Stage.shards_failed + bindparam("failed", type_=Integer),
+        wall_s=Stage.wall_s + bindparam("add_wall_s", type_=Float),
+        cpu_s=Stage.cpu_s + bindparam("add_cpu_s", type_=Float),
+        gpu_s=Stage.gpu_s + bindparam("add_gpu_s", type_=Float),
     )
     .returning(Stage.name, Stage.status, Stage.shards_total, Stage.shards_done, Stage.shards_failed)
 )
@@ -220,10 +223,13 @@ class Runtime:
         beat = threading.Thread(target=self._heartbeat, args=(shard_id, ctx, stop_heartbeat), daemon=True)
         beat.start()
         wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+        result: dict[str, Any] | None = None
+        error: str | None = None
         try:
             result = impl.run(ctx, params)
+            status = "succeeded"
         except ShardCancelled:
-            return self._finish(shard_id, ctx, "cancelled", wall0, cpu0, error="cancelled")
+            status, error = "cancelled", "cancelled"
         except TRANSIENT as exc:
             message = _describe(exc)
             if attempts <= self.settings.shard_max_retries:
@@ -239,17 +245,22 @@ class Runtime:
                 )
                 self._requeue(shard_id, message)
                 return Outcome("retry", retry_in=delay, error=message)
-            return self._finish(
-                shard_id, ctx, "failed", wall0, cpu0, error=f"gave up after {attempts} attempts: {message}"
-            )
+            status, error = "failed", f"gave up after {attempts} attempts: {message}"
         except Exception as exc:
             log.error(
                 "shard %s/%s#%d failed:\n%s", ctx.job_id, ctx.stage, ctx.position, traceback.format_exc()
             )
-            return self._finish(shard_id, ctx, "failed", wall0, cpu0, error=_describe(exc))
+            status, error = "failed", _describe(exc)
         finally:
             stop_heartbeat.set()
-        return self._finish(shard_id, ctx, "succeeded", wall0, cpu0, result=result)
+        try:
+            return self._finish(shard_id, ctx, status, wall0, cpu0, result=result, error=error)
+        except TRANSIENT:
+            raise  # the database blipped: the message is redelivered and the shard re-run
+        except Exception as exc:  # a bug in recording must not leave the shard "running" forever
+            log.exception("recording shard %s/%s#%d failed", ctx.job_id, ctx.stage, ctx.position)
+            message = f"internal error while recording the shard's result: {_describe(exc)}"
+            return self._finish(shard_id, ctx, "failed", wall0, cpu0, error=message)
 
     def _claim(self, shard_id: str) -> Outcome | tuple[ShardContext, dict[str, Any], int]:
         """Mark the shard running (one UPDATE; the hot path of every shard). A shard already finished, or
@@ -368,6 +379,9 @@ class Runtime:
                     "stage_id": row.stage_id,
                     "done": int(status == "succeeded"),
                     "failed": int(status == "failed"),
+                    "add_wall_s": wall,
+                    "add_cpu_s": cpu,
+                    "add_gpu_s": wall if ctx.device.startswith("cuda") else 0.0,
                 },
             ).one()
             s.execute(

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 
+from api import inspect_pool
 from api.deps import DB, Ctx, TenantId
 from api.upload import receive_archive
-from shared.demos import demo_view, register_demo
+from shared.demos import demo_view, find_demo, register_demo
 from shared.models import Demo
 
 router = APIRouter(prefix="/v1/demos", tags=["demos"])
@@ -50,22 +55,41 @@ nothing is kept; above `WANDA_MAX_UPLOAD_BYTES` the upload is cut off with 413."
 async def upload_demo(request: Request, response: Response, ctx: Ctx, tenant_id: TenantId) -> dict[str, Any]:
     scratch = ctx.settings.resolved_scratch_dir() / "uploads"
     received = await receive_archive(request, ctx.settings.max_upload_bytes, scratch)
+    # Problems name the archive as the user called it, not our temp file.
+    folder = Path(tempfile.mkdtemp(prefix="received-", dir=scratch))
+    archive = folder / display_name(received.filename)
     try:
+        os.replace(received.path, archive)
+        with ctx.factory() as s:
+            existing = find_demo(s, tenant_id, received.sha256)
+        if existing is not None:
+            response.status_code = 200
+            return demo_view(existing)
+        inspected = await inspect_pool.inspect(archive, scratch, ctx.settings.upload_processes)
         registered = await run_in_threadpool(
             register_demo,
             ctx.factory,
             ctx.storage,
             tenant_id=tenant_id,
-            archive=received.path,
+            archive=archive,
             sha256=received.sha256,
             size_bytes=received.size_bytes,
             scratch=scratch,
+            inspected=inspected,
         )
     finally:
         received.path.unlink(missing_ok=True)
+        shutil.rmtree(folder, ignore_errors=True)
     if not registered.created:
         response.status_code = 200
     return demo_view(registered.demo)
+
+
+def display_name(filename: str | None) -> str:
+    """A safe single path component for the uploaded file's name (``upload`` when there is none)."""
+    name = (filename or "").replace("\\", "/").rsplit("/", 1)[-1].strip()
+    name = "".join(c for c in name if c.isprintable() and c not in '<>:"|?*')[:200]
+    return name if name and name not in (".", "..") else "upload"
 
 
 @router.get("")

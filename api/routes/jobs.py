@@ -16,7 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import and_, or_, select
-from sqlalchemy.orm import joinedload
+from sqlalchemy.orm import selectinload
 from sse_starlette import EventSourceResponse
 
 from api.deps import DB, Ctx, TenantId
@@ -24,8 +24,8 @@ from shared.jobs import (
     JobNotFound,
     cancel_job,
     create_job,
-    failed_shards,
     get_job,
+    job_status,
     job_view,
     list_artifacts,
     retry_job,
@@ -71,8 +71,11 @@ def submit_job(
         listing = ", ".join(sorted(known))
         raise RequestValidationError(
             [
-                {"loc": ("body", "spec", "robots", i), "msg": f"unknown robot {rid!r}; known: {listing}",
-                 "input": rid}
+                {
+                    "loc": ("body", "spec", "robots", i),
+                    "msg": f"unknown robot {rid!r}; known: {listing}",
+                    "input": rid,
+                }
                 for i, rid in enumerate(body.spec.robots)
                 if rid not in known
             ]
@@ -119,7 +122,8 @@ def list_jobs(
     if cursor:
         created, job_id = _decode_cursor(cursor)
         q = q.where(or_(Job.created_at < created, and_(Job.created_at == created, Job.id < job_id)))
-    rows = list(db.scalars(q.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1)))
+    q = q.options(selectinload(Job.stages)).order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1)
+    rows = list(db.scalars(q))
     page = rows[:limit]
     return {
         "items": [job_view(db, j, with_cost=False) for j in page],
@@ -128,17 +132,19 @@ def list_jobs(
 
 
 @router.get("/{job_id}", response_class=JSONResponse)
-def get_job_status(job_id: str, ctx: Ctx, tenant_id: TenantId) -> JSONResponse:
-    # The hot polling path. The session is opened here rather than by the DB dependency (whose enter and
-    # exit would each cost a thread-pool hop), the stages come with the job in one query, and the view
-    # (plain JSON types already) is sent as is instead of through FastAPI's response validation.
-    with ctx.factory() as db:
-        job = db.scalars(select(Job).where(Job.id == job_id).options(joinedload(Job.stages))).unique().first()
-        if job is None or job.tenant_id != tenant_id:
-            raise JobNotFound(job_id)
-        view = job_view(db, job)
-        if job.status == "failed":
-            view["failures"] = failed_shards(db, job_id)
+async def get_job_status(
+    job_id: str,
+    ctx: Ctx,
+    tenant_id: TenantId,
+    include_spec: bool = Query(False, description="Also return the job's task spec."),
+) -> JSONResponse:
+    """Status, per-stage progress, error and cost so far.
+
+    The hot polling path: two indexed primary-key reads, run on the event loop itself (about a
+    millisecond) rather than through the thread pool, whose hops and GIL contention cost more than the
+    queries when hundreds of clients poll."""
+    with ctx.engine.connect() as conn:
+        view = job_status(conn, job_id, tenant_id, include_spec=include_spec)
     return JSONResponse(view)
 
 

@@ -1,8 +1,8 @@
-"""initial schema: tenants, keys, demos, jobs, stages, shards, artifacts, events, outbox
+"""initial schema
 
 Revision ID: 0001
 Revises:
-Create Date: 2026-12-13 08:24:32.713321
+Create Date: 2026-12-13 09:07:40.286157
 """
 
 from __future__ import annotations
@@ -144,6 +144,9 @@ def upgrade() -> None:
         sa.Column("shards_total", sa.Integer(), nullable=False),
         sa.Column("shards_done", sa.Integer(), nullable=False),
         sa.Column("shards_failed", sa.Integer(), nullable=False),
+        sa.Column("wall_s", sa.Float(), nullable=False),
+        sa.Column("cpu_s", sa.Float(), nullable=False),
+        sa.Column("gpu_s", sa.Float(), nullable=False),
         sa.Column("error", sa.Text(), nullable=True),
         sa.Column("started_at", sa.DateTime(timezone=True), nullable=True),
         sa.Column("finished_at", sa.DateTime(timezone=True), nullable=True),
