@@ -18,14 +18,19 @@ $(STAMP): pyproject.toml
 	rm -f $(VENV)/.installed-*
 	touch $@
 
-# Records a simulated source demo (the issue-8 pipeline will run on it end to end).
+# Records a simulated source demo and runs the pipeline on it embedded (SQLite + local folder +
+# in-process executor). The pipeline grows stage by stage; today it runs ingest.
 demo: setup
 	$(PY) -m wanda demo record --task $(TASK) --seed $(SEED) --out $(OUT)/source_demo --overwrite
 	$(PY) -m wanda demo validate $(OUT)/source_demo
 	$(PY) -m wanda demo info $(OUT)/source_demo > $(OUT)/source_demo_info.json
 	$(PY) -m wanda demo preview $(OUT)/source_demo --out $(OUT)/source_demo_preview.png
 	$(PY) -m wanda world export --layout 1 --out $(OUT)/world_layout1
-	@echo "wrote $(OUT)/source_demo (bundle, preview PNG), $(OUT)/source_demo.groundtruth, $(OUT)/world_layout1"
+	$(PY) -m wanda spec example --task $(TASK) > $(OUT)/spec.json
+	rm -rf $(OUT)/run
+	$(PY) -m wanda run --demo $(OUT)/source_demo --spec $(OUT)/spec.json --out $(OUT)/run
+	@echo "wrote $(OUT)/source_demo (bundle, preview PNG), $(OUT)/source_demo.groundtruth, $(OUT)/world_layout1,"
+	@echo "      $(OUT)/run (job.json, artifacts/ of every stage, .wanda/ job state)"
 
 services:
 	bash scripts/ensure_services.sh
@@ -39,8 +44,10 @@ typecheck: setup
 test: setup services lint typecheck
 	$(VENV)/bin/pytest -m "not slow" -q
 
-bench: setup
+bench: setup services
 	$(PY) bench/kinematics.py
+	$(PY) bench/api.py
+	$(PY) bench/scaling.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache .mypy_cache .ruff_cache

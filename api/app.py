@@ -16,7 +16,7 @@ from typing import Any
 from fastapi import FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from api import errors
+from api import errors, inspect_pool
 from api.routes import demos, jobs, system
 from shared.context import AppContext, build_context
 from shared.settings import get_settings
@@ -75,6 +75,7 @@ def create_app(ctx: AppContext | None = None, *, on_shutdown: Callable[[], None]
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
+        inspect_pool.shutdown()
         if on_shutdown is not None:
             on_shutdown()
 

@@ -4,6 +4,7 @@ not hold the API process's GIL while hundreds of status polls are being answered
 from __future__ import annotations
 
 import asyncio
+import atexit
 import multiprocessing
 import os
 import threading
@@ -25,8 +26,9 @@ def _get_pool(processes: int) -> ProcessPoolExecutor:
     global _pool
     with _lock:
         if _pool is None or _pool[0] != os.getpid():
-            ctx = multiprocessing.get_context("forkserver")
-            ctx.set_forkserver_preload(["shared.demos"])
+            # spawn, not fork: the API process has threads (executor, DB pool) that must not be copied
+            # mid-lock; and not forkserver, whose server outlives an API killed by a signal.
+            ctx = multiprocessing.get_context("spawn")
             _pool = (os.getpid(), ProcessPoolExecutor(max_workers=processes, mp_context=ctx))
         return _pool[1]
 
@@ -34,9 +36,17 @@ def _get_pool(processes: int) -> ProcessPoolExecutor:
 def _reset_pool() -> None:
     global _pool
     with _lock:
-        if _pool is not None:
-            _pool[1].shutdown(wait=False, cancel_futures=True)
+        if _pool is not None and _pool[0] == os.getpid():
+            _pool[1].shutdown(wait=True, cancel_futures=True)
         _pool = None
+
+
+def shutdown() -> None:
+    """Stop the inspection processes (the app's shutdown and interpreter exit call this)."""
+    _reset_pool()
+
+
+atexit.register(shutdown)
 
 
 async def inspect(archive: Path, scratch: Path, processes: int) -> tuple[str, dict[str, Any]]:

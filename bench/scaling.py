@@ -74,6 +74,10 @@ def run_once(cluster: Cluster, k: int, shards: int, work_ms: float, pool: str) -
         if a.worker_host == b.worker_host
     ]
     books = [(r.finished_at - r.started_at).total_seconds() - r.wall_s for r in rows]
+    # Serial parts of the job: creation -> first shard running (plan + dispatch of the fan-out), and last
+    # work shard done -> job done (fan-in: settle, plan and run the gather stage, finish the job).
+    fanout = (min(r.started_at for r in rows) - job.created_at).total_seconds()
+    fanin = (job.finished_at - max(r.finished_at for r in rows)).total_seconds()
     cluster.stop()
     ctx.engine.dispose()
     return {
@@ -83,6 +87,8 @@ def run_once(cluster: Cluster, k: int, shards: int, work_ms: float, pool: str) -
         "worker_processes_used": int(hosts or 0),
         "between_shards_ms": round(1000 * sum(gaps) / max(1, len(gaps)), 2),
         "finish_bookkeeping_ms": round(1000 * sum(books) / max(1, len(books)), 2),
+        "fanout_s": round(fanout, 3),
+        "fanin_s": round(fanin, 3),
     }
 
 

@@ -21,6 +21,12 @@ class CeleryDispatcher:
     def send(self, kind: str, ref_id: str, queue: str) -> None:
         self.app.send_task(TASK_NAMES[kind], args=[ref_id], queue=queue)
 
+    def send_many(self, items: list[tuple[str, str, str]]) -> None:
+        """Send many messages over one broker connection (a stage's fan-out)."""
+        with self.app.producer_or_acquire() as producer:
+            for kind, ref_id, queue in items:
+                self.app.send_task(TASK_NAMES[kind], args=[ref_id], queue=queue, producer=producer)
+
     def check(self) -> None:
         """Raise if the broker does not answer."""
         with self.app.connection_for_write() as conn:

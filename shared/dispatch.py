@@ -9,14 +9,14 @@ leaves unsent rows that :func:`sweep` re-sends. Duplicate sends are harmless
 from __future__ import annotations
 
 import logging
-from datetime import timedelta
+from datetime import datetime, timedelta
 from typing import Protocol
 
-from sqlalchemy import or_, select, update
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy import exists, or_, select, update
+from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from shared.db import transaction
-from shared.models import Outbox, Shard, utcnow
+from shared.models import Job, Outbox, Shard, Stage, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -39,9 +39,14 @@ def flush_outbox(factory: sessionmaker[Session], dispatcher: Dispatcher, ids: li
         ).all()
     sent: list[int] = []
     try:
-        for row in rows:
-            dispatcher.send(row.kind, row.ref_id, row.queue)
-            sent.append(row.id)
+        send_many = getattr(dispatcher, "send_many", None)
+        if send_many is not None and len(rows) > 1:
+            send_many([(row.kind, row.ref_id, row.queue) for row in rows])
+            sent = [row.id for row in rows]
+        else:
+            for row in rows:
+                dispatcher.send(row.kind, row.ref_id, row.queue)
+                sent.append(row.id)
     finally:
         if sent:
             with transaction(factory) as s:
@@ -91,6 +96,35 @@ def sweep(
         s.flush()
         box_ids = [b.id for b in boxes]
     requeued = flush_outbox(factory, dispatcher, box_ids)
-    if resent or requeued:
-        log.warning("sweep: re-sent %d outbox rows and %d stale shards", resent, requeued)
-    return {"outbox_resent": resent, "shards_resent": requeued}
+    readvanced = _readvance_stuck_jobs(
+        factory, dispatcher, now - timedelta(seconds=outbox_age_s), queued_cutoff
+    )
+    if resent or requeued or readvanced:
+        log.warning(
+            "sweep: re-sent %d outbox rows, %d stale shards, %d job advances", resent, requeued, readvanced
+        )
+    return {"outbox_resent": resent, "shards_resent": requeued, "jobs_readvanced": readvanced}
+
+
+def _readvance_stuck_jobs(
+    factory: sessionmaker[Session], dispatcher: Dispatcher, running_cutoff: datetime, queued_cutoff: datetime
+) -> int:
+    """Jobs that are not over but have no stage running are between stages: normally for milliseconds.
+    If one stays so (its advance failed for good), ask again — advancing is idempotent."""
+    running = aliased(Stage)
+    no_stage_running = ~exists().where(running.job_id == Job.id, running.status == "running")
+    with factory() as s:
+        rows = s.execute(
+            select(Job.id, Stage.queue)
+            .join(Stage, (Stage.job_id == Job.id) & (Stage.position == 0))
+            .where(
+                no_stage_running,
+                or_(
+                    (Job.status == "running") & (Job.updated_at < running_cutoff),
+                    (Job.status == "queued") & (Job.created_at < queued_cutoff),
+                ),
+            )
+        ).all()
+    for job_id, queue in rows:
+        dispatcher.send("advance", job_id, queue)
+    return len(rows)

@@ -12,7 +12,9 @@ import os
 import threading
 
 from celery import Celery, Task
+from celery.signals import worker_process_init
 from kombu import Queue
+from sqlalchemy import text
 
 from shared.celery_dispatch import CeleryDispatcher
 from shared.context import AppContext, build_context
@@ -69,6 +71,18 @@ def runtime() -> Runtime:
         return _runtime[1]
 
 
+@worker_process_init.connect
+def _warm_up(**_: object) -> None:
+    """Build this pool process's runtime (engine, storage client, first DB connection) before it takes
+    work, so a stage's first shards do not each pay for it while the rest of the fan-out waits."""
+    try:
+        rt = runtime()
+        with rt.factory() as s:
+            s.execute(text("SELECT 1"))
+    except Exception:  # the first task will retry and report properly
+        log.exception("warm-up failed")
+
+
 @app.task(name="wanda.run_shard", bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None)
 def run_shard(self: Task, shard_id: str) -> str:
     outcome = runtime().execute_shard(shard_id)
@@ -77,8 +91,18 @@ def run_shard(self: Task, shard_id: str) -> str:
     return outcome.status
 
 
-@app.task(name="wanda.advance", acks_late=True, reject_on_worker_lost=True)
+@app.task(
+    name="wanda.advance",
+    acks_late=True,
+    reject_on_worker_lost=True,
+    autoretry_for=(Exception,),
+    retry_backoff=True,
+    retry_backoff_max=300,
+    max_retries=20,
+)
 def advance(job_id: str) -> None:
+    """Plan the job's next stage. Errors here are ours or the database's, never the user's (a stage's
+    planning error fails the job inside ``advance_job``): retry with backoff; the sweeper covers the rest."""
     runtime().advance_job(job_id)
 
 

@@ -132,12 +132,24 @@ class Runtime:
                 ):
                     finish_cancelled(s, job)
                 return
-            boxes = self._plan_next(s, job)
-            s.flush()
-            ids = [b.id for b in boxes]
+            t0 = time.perf_counter()
+            ids = self._plan_next(s, job)
+            planned = time.perf_counter()
+        committed = time.perf_counter()
         flush_outbox(self.factory, self.dispatcher, ids)
+        if ids:
+            log.info(
+                "job %s: planned %d shard(s) in %.0f ms, committed in %.0f ms, dispatched in %.0f ms",
+                job_id,
+                len(ids),
+                (planned - t0) * 1e3,
+                (committed - planned) * 1e3,
+                (time.perf_counter() - committed) * 1e3,
+            )
 
-    def _plan_next(self, s: Session, job: Job) -> list[Outbox]:
+    def _plan_next(self, s: Session, job: Job) -> list[int]:
+        """Plan the first pending stage (its shard rows and their outbox rows, in bulk); returns the outbox
+        ids to send after commit. Finishes the job when no stage is left."""
         for stage in job.stages:
             if stage.status == "succeeded":
                 continue
@@ -150,6 +162,8 @@ class Runtime:
             impl = get_stage(stage.name)
             try:
                 shard_params = impl.plan(self._plan_context(s, job))
+            except TRANSIENT:
+                raise  # roll back; the advance message is retried (and the sweeper re-sends it)
             except Exception as exc:
                 log.exception("planning %s of job %s failed", stage.name, job.id)
                 self._fail_stage(s, job, stage, f"planning {stage.name} failed: {_describe(exc)}")
@@ -163,21 +177,31 @@ class Runtime:
                 continue
             set_status(stage, "running")
             emit(s, job.id, "stage", stage=stage.name, status="running", shards_total=len(shard_params))
-            boxes = []
-            for i, params in enumerate(shard_params):
-                shard = Shard(
-                    stage_id=stage.id,
-                    job_id=job.id,
-                    stage_name=stage.name,
-                    position=i,
-                    queue=stage.queue,
-                    params=params,
-                )
-                s.add(shard)
-                s.flush()
-                boxes.append(Outbox(kind="shard", ref_id=shard.id, queue=stage.queue))
-            s.add_all(boxes)
-            return boxes
+            now = utcnow()
+            shard_rows = [
+                {
+                    "id": new_id(),
+                    "stage_id": stage.id,
+                    "job_id": job.id,
+                    "stage_name": stage.name,
+                    "position": i,
+                    "queue": stage.queue,
+                    "params": params,
+                    "status": "queued",
+                    "queued_at": now,
+                }
+                for i, params in enumerate(shard_params)
+            ]
+            s.flush()  # the stage/job changes above go first
+            s.execute(insert(Shard), shard_rows)
+            box_ids = s.scalars(
+                insert(Outbox).returning(Outbox.id, sort_by_parameter_order=True),
+                [
+                    {"kind": "shard", "ref_id": r["id"], "queue": stage.queue, "created_at": now}
+                    for r in shard_rows
+                ],
+            ).all()
+            return list(box_ids)
         set_status(job, "succeeded")
         job.finished_at = utcnow()
         emit(s, job.id, "job", status="succeeded")
