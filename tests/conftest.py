@@ -144,3 +144,16 @@ def api_pg_s3(tmp_path: Path, pg_url: str, s3_settings: dict[str, str]) -> Itera
     h = ApiHarness(embedded_settings(tmp_path / "home", database_url=pg_url, **s3_settings))
     yield h
     h.close()
+
+
+@pytest.fixture(scope="session")
+def recorded_demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A simulated ``drop_trash`` demo (10 fps, head 320x200, wrists 160x96) and its ground-truth sidecar,
+    recorded once per test session for the tests that reconstruct from real recorded data."""
+    from services.demo.sim.record import RecordConfig, record_demo
+
+    root = tmp_path_factory.mktemp("recorded_demo")
+    cfg = RecordConfig(task="drop_trash", fps=10.0, head_resolution=(320, 200), wrist_resolution=(160, 96),
+                       workers=2)
+    summary = record_demo(cfg, root / "bundle")
+    return root / "bundle", Path(summary["ground_truth"])
