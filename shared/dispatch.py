@@ -91,8 +91,12 @@ def sweep(
         ).all()
         boxes = [Outbox(kind="shard", ref_id=r.id, queue=r.queue) for r in stale]
         s.add_all(boxes)
-        if stale:
-            s.execute(update(Shard).where(Shard.id.in_([r.id for r in stale])).values(queued_at=now))
+        if stale:  # stamp them, so each is re-sent once per stale period, not on every pass
+            s.execute(
+                update(Shard)
+                .where(Shard.id.in_([r.id for r in stale]))
+                .values(queued_at=now, heartbeat_at=now)
+            )
         s.flush()
         box_ids = [b.id for b in boxes]
     requeued = flush_outbox(factory, dispatcher, box_ids)

@@ -134,7 +134,8 @@ def _worker(args: argparse.Namespace) -> int:
         print("wanda worker needs WANDA_BROKER_URL (e.g. redis://127.0.0.1:6379/0); "
               "without one, `wanda serve` and `wanda run` execute jobs in-process", file=sys.stderr)
         return 2
-    from workers.celery_app import app, start_sweeper
+    from workers.celery_app import app
+    from workers.sweeper import start_sweeper
 
     queues = ",".join(q.strip() for q in args.queues.split(",") if q.strip())
     start_sweeper(settings.sweep_interval_s)

@@ -18,7 +18,6 @@ from sqlalchemy import text
 
 from shared.celery_dispatch import CeleryDispatcher
 from shared.context import AppContext, build_context
-from shared.dispatch import sweep
 from shared.settings import get_settings
 from workers.runtime import Runtime
 
@@ -47,9 +46,12 @@ _inherited: list[AppContext] = []
 
 
 def _after_fork_in_child() -> None:
-    # Pool children must not touch the parent's DB connections (closing one would end the parent's
-    # session too): drop them without closing, and build a fresh runtime on first use.
-    global _runtime
+    # Only the forking thread survives a fork: a lock another thread held at that moment stays locked
+    # forever in the child, so the child gets a fresh one. Pool children must not touch the parent's DB
+    # connections either (closing one would end the parent's session too): drop them without closing,
+    # and build a fresh runtime on first use.
+    global _runtime, _lock
+    _lock = threading.Lock()
     if _runtime is not None:
         _runtime[2].engine.dispose(close=False)
         _inherited.append(_runtime[2])
@@ -104,27 +106,3 @@ def advance(job_id: str) -> None:
     """Plan the job's next stage. Errors here are ours or the database's, never the user's (a stage's
     planning error fails the job inside ``advance_job``): retry with backoff; the sweeper covers the rest."""
     runtime().advance_job(job_id)
-
-
-def start_sweeper(interval_s: float) -> threading.Thread:
-    """Re-send lost messages every ``interval_s`` (several workers sweeping at once is harmless)."""
-    settings = get_settings()
-
-    def loop() -> None:
-        stop = threading.Event()
-        while not stop.wait(interval_s):
-            try:
-                rt = runtime()
-                sweep(
-                    rt.factory,
-                    rt.dispatcher,
-                    outbox_age_s=max(30.0, interval_s),
-                    stale_queued_s=float(settings.visibility_timeout_s) + 60.0,
-                    stale_running_s=settings.heartbeat_timeout_s,
-                )
-            except Exception:
-                log.exception("sweeper pass failed")
-
-    t = threading.Thread(target=loop, name="wanda-sweeper", daemon=True)
-    t.start()
-    return t
