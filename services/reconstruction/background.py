@@ -1,0 +1,96 @@
+"""Background (scene) reconstruction from one demo: FK + odometry head-camera poses, robot self-masks
+and object masks removed, the remaining RGB-D fused into a TSDF, a vertex-coloured mesh extracted.
+
+Frames: the mesh and the camera poses are in the bundle's odometry frame ``odom`` (z up, metres; the
+robot's start pose, see :mod:`services.reconstruction.camera_poses`). Odometry drift is not corrected
+here (pose refinement is a later step), so the mesh inherits it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+
+from services.demo.reader import Bundle
+from services.reconstruction.camera_poses import camera_trajectories
+from services.reconstruction.self_mask import SelfMasker, frame_states, intrinsics_matrix
+from services.reconstruction.tsdf import TSDFVolume, bounds_from_frames, extract_mesh
+from services.robots.model import Robot
+
+
+@dataclass(frozen=True)
+class BackgroundConfig:
+    """Knobs of :func:`fuse_background` (lengths in metres)."""
+
+    voxel_m: float = 0.02
+    frame_stride: int = 4  # every n-th frame of the fused segments
+    segments: tuple[str, ...] = ("navigation",)  # segment kinds whose head frames are fused
+    self_mask_dilate_px: int = 2  # robot-mask margin for edge pixels and small joint errors
+    max_depth_m: float = 4.0
+    renderer: Literal["auto", "egl", "tiny"] = "auto"
+
+
+@dataclass
+class BackgroundResult:
+    mesh: trimesh.Trimesh  # odom frame, vertex colours
+    frames: list[int]  # fused head-camera frames
+    T_odom_cam: NDArray[np.float64]  # (len(frames), 4, 4), OpenCV optical
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+def fuse_background(bundle: Bundle, robot: Robot, cfg: BackgroundConfig | None = None) -> BackgroundResult:
+    """Fuse the head camera's views of the static scene into a mesh (see the module docstring).
+
+    Pixels of the robot (rendered at the recorded joint state) and of every annotated object are left
+    out, so neither becomes part of the scene. Raises :class:`ValueError` when no frame qualifies.
+    """
+    cfg = cfg or BackgroundConfig()
+    m = bundle.manifest
+    cam = m.head_camera
+    info = m.cameras[cam]
+    frames = [
+        k for s in m.segments if s.kind in cfg.segments for k in range(s.start, s.end, cfg.frame_stride)
+    ]
+    if not frames:
+        raise ValueError(f"no {'/'.join(cfg.segments)} frames to fuse in this bundle")
+    t0 = time.perf_counter()
+    T_odom_cam = camera_trajectories(bundle, robot, frames=frames, cameras=[cam])[cam]
+    K = intrinsics_matrix(info)
+    views = []
+    robot_px = 0
+    with SelfMasker(robot, {cam: info}, renderer=cfg.renderer) as masker:
+        for state, k in zip(frame_states(bundle, robot, frames), frames, strict=True):
+            ignore = masker.masks(state, cam, dilate_px=cfg.self_mask_dilate_px).mask.copy()
+            robot_px += int(ignore.sum())
+            for obj in m.object_names():
+                mask = bundle.mask(cam, obj, k)
+                if mask is not None:
+                    ignore |= mask
+            views.append((bundle.depth_m(cam, k), bundle.rgb(cam, k), ignore))
+    masks_s = time.perf_counter() - t0
+    lo, hi = bounds_from_frames(
+        [(d, K, T) for (d, _, _), T in zip(views, T_odom_cam, strict=True)], max_depth_m=cfg.max_depth_m
+    )
+    volume = TSDFVolume(lo, hi, voxel_m=cfg.voxel_m, max_depth_m=cfg.max_depth_m)
+    for (depth, rgb, ignore), T in zip(views, T_odom_cam, strict=True):
+        volume.integrate(depth, rgb, K, T, ignore=ignore)
+    mesh = extract_mesh(volume)
+    report = {
+        "camera": cam,
+        "frames": len(frames),
+        "voxel_m": cfg.voxel_m,
+        "volume_dims": list(volume.dims),
+        "volume_mb": round(volume.nbytes / 1e6, 1),
+        "robot_pixels_masked_per_frame": round(robot_px / len(frames)),
+        "poses_and_masks_s": round(masks_s, 2),
+        "integrate_s": round(volume.integrate_s, 2),
+        "vertices": len(mesh.vertices),
+        "faces": len(mesh.faces),
+        **{k: v for k, v in mesh.metadata.get("tsdf", {}).items() if k in ("watertight", "n_components")},
+    }
+    return BackgroundResult(mesh, frames, T_odom_cam, report)
