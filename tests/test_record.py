@@ -191,7 +191,7 @@ def test_gl_projection_matches_opencv_projection(camera_point: tuple[float, floa
     pixel of its projection, and its depth buffer linearises to metres."""
     import pybullet as pb
 
-    from services.demo.sim.world import disable_egl, enable_egl, renderer
+    from services.rendering.egl import disable_egl, enable_egl, renderer
     from services.rendering.gl import linearize_depth, projection_matrix_gl, to_pybullet, view_matrix_gl
 
     robot = load_robot("tiago_dual")

@@ -10,7 +10,8 @@ import pybullet as p
 import pytest
 
 from services.demo.sim.layout import BOX, CAN, DINING_TABLE, house_layout
-from services.demo.sim.world import SpawnedWorld, disable_egl, enable_egl, render, robot_eye, spawn_world
+from services.demo.sim.world import SpawnedWorld, render, robot_eye, spawn_world
+from services.rendering.egl import disable_egl, enable_egl
 
 
 @pytest.fixture(scope="module")

@@ -25,12 +25,12 @@ from scipy import ndimage
 
 from services.demo.reader import Bundle
 from services.demo.schema import CameraInfo
-from services.demo.sim.world import disable_egl, enable_egl
 from services.reconstruction.camera_poses import (
     ReconstructionInputError,
     camera_trajectories_in_base,
     joints_in_model_order,
 )
+from services.rendering.egl import disable_egl, enable_egl
 from services.rendering.gl import linearize_depth, projection_matrix_gl, to_pybullet, view_matrix_gl
 from services.robots.model import FloatArray, Robot, load_robot
 from services.robots.pybullet_urdf import load_pybullet_robot, set_pybullet_state

@@ -20,14 +20,8 @@ from numpy.typing import NDArray
 
 from services.demo.sim.layout import house_layout
 from services.demo.sim.sensors import ideal_depth_mm, simulate_depth, simulate_rgb
-from services.demo.sim.world import (
-    SpawnedWorld,
-    disable_egl,
-    enable_egl,
-    render_kwargs,
-    renderer,
-    spawn_world,
-)
+from services.demo.sim.world import SpawnedWorld, render_kwargs, spawn_world
+from services.rendering.egl import disable_egl, enable_egl, renderer
 from services.rendering.gl import linearize_depth, projection_matrix_gl, to_pybullet, view_matrix_gl
 from services.robots.kinematics import camera_pose
 from services.robots.model import Robot, camera_intrinsics, load_robot
