@@ -9,13 +9,18 @@ the bottle in every contact frame of both cameras.
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
+from services.demo import schema
 from services.demo.schema import CameraInfo, Intrinsics, Manifest, Mount, ObjectInfo, Segment
 from services.demo.states import StatesTable
 from services.demo.writer import BundleWriter
@@ -163,3 +168,18 @@ def make_bundle(
                         fb.masks[(name, seg.object)][i] = masks[i]
         writer.write_states(states)
     return fb
+
+
+def edit_manifest(path: Path, edit: Callable[[dict[str, Any]], object]) -> None:
+    """Rewrite a bundle's manifest JSON through ``edit`` (tests corrupt bundles with it)."""
+    raw = json.loads((path / schema.MANIFEST).read_text())
+    edit(raw)
+    (path / schema.MANIFEST).write_text(json.dumps(raw))
+
+
+def edit_states(path: Path, edit: Callable[[dict[str, np.ndarray]], object]) -> None:
+    """Rewrite a bundle's states table through ``edit`` on its columns."""
+    table = pq.read_table(path / schema.STATES)
+    cols = {name: table.column(name).to_numpy().copy() for name in table.column_names}
+    edit(cols)
+    pq.write_table(pa.table(cols), path / schema.STATES)

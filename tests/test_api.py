@@ -20,15 +20,13 @@ from typing import Any
 
 import httpx
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 from sqlalchemy import func, select
 
 from services.demo import schema
 from shared.models import Demo, Job
 from shared.storage import LocalStorage
-from tests.bundle_factory import FactoryBundle, make_bundle
+from tests.bundle_factory import FactoryBundle, edit_manifest, edit_states, make_bundle
 from tests.conftest import ApiHarness, embedded_settings
 
 Json = dict[str, Any]
@@ -120,18 +118,6 @@ def assert_problems(body: Json, hint: bool = True) -> list[Json]:
             assert isinstance(e[field], str) and e[field].strip(), f"empty {field!r} in {e}"
     return list(errors)
 
-
-def edit_manifest(path: Path, edit: Callable[[Json], object]) -> None:
-    raw = json.loads((path / schema.MANIFEST).read_text())
-    edit(raw)
-    (path / schema.MANIFEST).write_text(json.dumps(raw))
-
-
-def edit_states(path: Path, edit: Callable[[dict[str, np.ndarray]], object]) -> None:
-    table = pq.read_table(path / schema.STATES)
-    cols = {name: table.column(name).to_numpy().copy() for name in table.column_names}
-    edit(cols)
-    pq.write_table(pa.table(cols), path / schema.STATES)
 
 
 @pytest.fixture(scope="module")

@@ -4,16 +4,13 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
-from bundle_factory import FactoryBundle, make_bundle, smooth_rgb
+from bundle_factory import FactoryBundle, edit_manifest, edit_states, make_bundle, smooth_rgb
 
 from services.demo import schema
 from services.demo.media import VideoEncoder
@@ -39,18 +36,6 @@ def bundle(pristine: FactoryBundle, tmp_path: Path) -> Path:
     shutil.copytree(pristine.path, path)
     return path
 
-
-def edit_manifest(path: Path, edit: Callable[[Json], object]) -> None:
-    raw = json.loads((path / schema.MANIFEST).read_text())
-    edit(raw)
-    (path / schema.MANIFEST).write_text(json.dumps(raw))
-
-
-def edit_states(path: Path, edit: Callable[[dict[str, np.ndarray]], object]) -> None:
-    table = pq.read_table(path / schema.STATES)
-    cols = {name: table.column(name).to_numpy().copy() for name in table.column_names}
-    edit(cols)
-    pq.write_table(pa.table(cols), path / schema.STATES)
 
 
 def where(problems: list[Problem]) -> list[str]:
