@@ -238,41 +238,6 @@ def stage_cost(stages: list[Any]) -> dict[str, Any]:
     }
 
 
-def job_cost(s: Session, job_id: str) -> dict[str, Any]:
-    """Wall/CPU seconds per stage and device from the shard rows (the cost report's raw material)."""
-    rows = s.execute(
-        select(
-            Shard.stage_name,
-            Shard.device,
-            func.count(),
-            func.coalesce(func.sum(Shard.wall_s), 0.0),
-            func.coalesce(func.sum(Shard.cpu_s), 0.0),
-        )
-        .where(Shard.job_id == job_id, Shard.wall_s.is_not(None))
-        .group_by(Shard.stage_name, Shard.device)
-    ).all()
-    by_stage: dict[str, Any] = {}
-    wall = cpu = gpu = 0.0
-    for stage_name, device, n, w_, c_ in rows:
-        w, c = float(w_ or 0.0), float(c_ or 0.0)
-        entry = by_stage.setdefault(stage_name, {"shards": 0, "wall_s": 0.0, "cpu_s": 0.0, "devices": []})
-        entry["shards"] += int(n)
-        entry["wall_s"] += w
-        entry["cpu_s"] += c
-        entry["devices"].append(device or "cpu")
-        wall += w
-        cpu += c
-        if device and device.startswith("cuda"):
-            gpu += w
-    return {
-        "wall_s": round(wall, 3),
-        "cpu_s": round(cpu, 3),
-        "core_hours": round(cpu / 3600, 6),
-        "gpu_hours": round(gpu / 3600, 6),
-        "by_stage": by_stage,
-    }
-
-
 def job_view(s: Session, job: Job, *, with_cost: bool = True) -> dict[str, Any]:
     return _view(job, list(job.stages), with_cost=with_cost)
 

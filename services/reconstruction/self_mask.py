@@ -30,6 +30,7 @@ from services.reconstruction.camera_poses import (
     camera_trajectories_in_base,
     joints_in_model_order,
 )
+from services.reconstruction.tsdf import intrinsics_matrix as pinhole_matrix
 from services.rendering.egl import disable_egl, enable_egl
 from services.rendering.gl import linearize_depth, projection_matrix_gl, to_pybullet, view_matrix_gl
 from services.robots.model import FloatArray, Robot, load_robot
@@ -76,7 +77,7 @@ def frame_states(
 def intrinsics_matrix(camera: CameraInfo) -> FloatArray:
     """3x3 pinhole K (OpenCV convention) of a bundle camera."""
     i = camera.intrinsics
-    return np.array([[i.fx, 0.0, i.cx], [0.0, i.fy, i.cy], [0.0, 0.0, 1.0]])
+    return pinhole_matrix(i.fx, i.fy, i.cx, i.cy)
 
 
 def _disk(radius: int) -> BoolArray:
