@@ -1,0 +1,1 @@
+"""Whole-body motion planning: navigation, arm approach, object-relative replay."""
