@@ -19,7 +19,12 @@ class StageDef:
 
 
 PIPELINES: dict[str, tuple[StageDef, ...]] = {
-    "wanda": (StageDef("ingest", "cpu"), StageDef("reconstruct", "cpu")),
+    "wanda": (
+        StageDef("ingest", "cpu"),
+        StageDef("reconstruct", "cpu"),
+        StageDef("configure", "cpu"),
+        StageDef("plan", "cpu"),
+    ),
     # Labelled synthetic work for scheduler benchmarks and reliability tests: shards sleep a fixed
     # time and write one artifact; `gather` checks each work output exists exactly once.
     "synthetic": (StageDef("synthetic_work", "cpu"), StageDef("synthetic_gather", "cpu")),

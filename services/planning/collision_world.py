@@ -92,10 +92,11 @@ class CollisionWorld:
         self,
         placed: dict[str, tuple[MeshBody, FloatArray]] | None = None,
         carried: dict[str, tuple[str, MeshBody, FloatArray]] | None = None,
+        margins: tuple[float, float] | None = None,
     ) -> CollisionQuery:
         """A query object for one configuration of the world: ``placed`` objects (static, ``T_world_obj``)
         and ``carried`` ones (``arm``, body, ``T_ee_obj``) attached to that arm's end-effector frame."""
-        return CollisionQuery(self, placed or {}, carried or {})
+        return CollisionQuery(self, placed or {}, carried or {}, margins)
 
 
 class CollisionQuery:
@@ -106,9 +107,13 @@ class CollisionQuery:
         world: CollisionWorld,
         placed: dict[str, tuple[MeshBody, FloatArray]],
         carried: dict[str, tuple[str, MeshBody, FloatArray]],
+        margins: tuple[float, float] | None = None,
     ):
+        """``margins`` (scene, objects) override the config's clearances (e.g. 0 for the replayed contact)."""
         robot = world.robot
         cfg = world.cfg
+        if margins is not None:
+            cfg = CollisionConfig(margins[0], margins[1], cfg.floor_clearance_m, cfg.tile_m)
         self.robot = robot
         gm = world._base.copy()
         n_rob = world.n_robot_geoms

@@ -62,6 +62,7 @@ from services.robots.model import BASE_NQ, FloatArray, Robot
 from services.scenes.mesh_collision import MeshBody
 
 GRAVITY = 9.81
+FINAL_APPROACH_M = 0.6
 
 
 @dataclass(frozen=True)
@@ -138,6 +139,21 @@ def build_planning_world(
 
 def base_radius(robot: Robot) -> float:
     return float(np.max(np.linalg.norm(np.asarray(robot.spec.base.footprint), axis=1)))
+
+
+def swept_radius(robot: Robot, data: Any, joints: FloatArray, margin_m: float = 0.05) -> float:
+    """Radius (m) of the disc about the base origin that the whole robot stays in while it turns in place
+    with ``joints`` held: the farthest point of its collision geometry's origins from the base z axis
+    (frames without geometry, like virtual sensor frames, do not count) plus ``margin_m``, at least the
+    footprint's radius."""
+    import pinocchio as pin
+
+    gd = pin.GeometryData(robot.collision_model)
+    pin.updateGeometryPlacements(
+        robot.model, data, robot.collision_model, gd, robot.q((0.0, 0.0, 0.0), joints)
+    )
+    r = max(float(np.hypot(*g.translation[:2])) for g in gd.oMg)
+    return max(base_radius(robot), r + margin_m)
 
 
 @dataclass
@@ -315,7 +331,7 @@ class TrajectoryPlanner:
                 if ik is None or nav_query.in_collision(ik, ignore=contact_ignore):
                     tried["ik"] += 1
                     continue
-                path = plan_base_path(self.world.grid, state.base[:2], cand[:2], self.radius, cfg.base_path)
+                path = self._base_path(state, cand)
                 if path.waypoints is None:
                     tried["nav_plan"] += 1
                     continue
@@ -378,6 +394,24 @@ class TrajectoryPlanner:
         assert last is not None
         raise last
 
+    def _base_path(self, state: _State, cand: FloatArray) -> Any:
+        """RRT-Connect for a disc as large as the robot's sweep (arms held), to a point ``FINAL_APPROACH_M``
+        before the goal on its heading, then straight in (the footprint alone must clear that last leg,
+        which the whole-body sweep check verifies): the way an operator parks at furniture."""
+        grid, cfg = self.world.grid, self.cfg
+        r_swept = swept_radius(self.robot, self.data, state.joints)
+        pre = cand[:2] - FINAL_APPROACH_M * np.array([np.cos(cand[2]), np.sin(cand[2])])
+        if (
+            grid.free(state.base[None, :2], r_swept)[0]
+            and grid.free(pre[None], r_swept)[0]
+            and grid.segment_free(pre, cand[:2], self.radius)
+        ):
+            path = plan_base_path(grid, state.base[:2], pre, r_swept, cfg.base_path)
+            if path.waypoints is not None:
+                path.waypoints = np.vstack([path.waypoints, cand[None, :2]])
+                return path
+        return plan_base_path(grid, state.base[:2], cand[:2], self.radius, cfg.base_path)
+
     def _solve_start(
         self,
         cand: FloatArray,
@@ -436,14 +470,23 @@ class TrajectoryPlanner:
         base = cand["base_path"]
         base, spins = self._respin(base, cand["waypoints"], state.joints, p_obj, float(cand["base_goal"][2]))
         query = self._query(state, exclude=set())
+        # the base path already keeps the footprint clear; the sweep check only guards against penetration
+        # (a reconstructed table edge is a centimetre noisy, so a full margin would reject parking at it)
+        sweep = self.world.collision.query(
+            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
+            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
+            margins=(0.005, 0.005),
+        )
         nav_joints = []
         joints = state.joints.copy()
         for b in base:
             q = look_at(self.robot, self.data, self._q(b, joints), self.robot.spec.head_camera, p_obj)
             joints = q[BASE_NQ:]
-            if query.in_collision(q):
+            if sweep.in_collision(q):
                 raise _Fail(
-                    "collision", f"contact {k}: the navigation sweep collides at base {np.round(b, 2)}"
+                    "collision",
+                    f"contact {k}: the navigation sweep collides at base {np.round(b, 2)}: "
+                    f"{sweep.colliding_pairs(q)[:2]}",
                 )
             nav_joints.append(joints.copy())
         start = roll.n
@@ -498,7 +541,12 @@ class TrajectoryPlanner:
 
         # replay
         t = time.perf_counter()
-        record = self._replay(k, c, cand["delta"], state, roll, query)
+        replay_query = self.world.collision.query(
+            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
+            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
+            margins=(0.0, 0.0),
+        )
+        record = self._replay(k, c, cand["delta"], state, roll, replay_query)
         timings[f"contact{k}_replay"] = time.perf_counter() - t
         vis = cand["vis"]
         record.update(

@@ -4,12 +4,19 @@ from __future__ import annotations
 
 from workers.stages.base import StageImpl
 from workers.stages.ingest import IngestStage
+from workers.stages.plan import ConfigureStage, PlanStage
 from workers.stages.reconstruct import ReconstructStage
 from workers.stages.synthetic import SyntheticGather, SyntheticWork
 
-STAGES: dict[str, StageImpl] = {
-    s.name: s for s in (IngestStage(), ReconstructStage(), SyntheticWork(), SyntheticGather())
-}
+_IMPLS: tuple[StageImpl, ...] = (
+    IngestStage(),
+    ReconstructStage(),
+    ConfigureStage(),
+    PlanStage(),
+    SyntheticWork(),
+    SyntheticGather(),
+)
+STAGES: dict[str, StageImpl] = {s.name: s for s in _IMPLS}
 
 
 def get_stage(name: str) -> StageImpl:

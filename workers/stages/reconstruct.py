@@ -76,6 +76,7 @@ class ReconstructStage:
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
         from services.demo.reader import open_bundle
+        from services.planning.source_from_demo import source_task_from_demo
         from services.reconstruction.object_files import write_objects
         from services.reconstruction.objects import reconstruct_objects
         from services.reconstruction.scene import reconstruct_scene, write_scene
@@ -98,6 +99,10 @@ class ReconstructStage:
             )
             ctx.check_cancelled()
             files.update(write_objects(tracks, out / "objects", bundle, robot, scene.drift))
+            # the source task for planning: contact segments, end-effector and object tracks in the scene's
+            # (drift-corrected) frame
+            source = source_task_from_demo(bundle, robot, out / "scene", out / "objects")
+            files.update(source.save(out / "source_task"))
             for name, path in files.items():
                 ctx.put_file(name, path, CONTENT_TYPES.get(path.suffix, "application/octet-stream"))
         return {

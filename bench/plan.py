@@ -1,0 +1,167 @@
+"""Planning benchmark: yield, failure causes, checker collisions, throughput and navigation visibility.
+
+Usage: ``python bench/plan.py --demo DIR [--placements 200] [--robot tiago_dual]``
+with ``DIR/bundle`` a recorded demo; its reconstruction is made into ``DIR/recon`` when missing. Samples
+``--placements`` configurations with ``configure`` on the world's support surfaces, plans one trajectory per
+configuration (one attempt, so yield = valid trajectories / placements), re-verifies each with the independent
+checker, then plans the same configurations with the visibility cost off (first-feasible policy, zero
+weights, no re-spin) to compare the visible fraction of navigation. Last line: one JSON object with keys
+``yield``, ``failures``, ``collisions``, ``data_s_per_core_s``, ``visibility_on``, ``visibility_off``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _reconstruct(root: Path) -> None:
+    from services.demo.reader import open_bundle
+    from services.reconstruction.object_files import write_objects
+    from services.reconstruction.objects import reconstruct_objects
+    from services.reconstruction.scene import reconstruct_scene, write_scene
+    from services.robots.model import load_robot
+    from shared.spec import ReconstructionSpec
+    from workers.stages.reconstruct import object_config, scene_config
+
+    with open_bundle(root / "bundle") as b:
+        robot = load_robot(b.manifest.robot_id)
+        spec = ReconstructionSpec()
+        scene = reconstruct_scene(b, robot, scene_config(spec, 0))
+        write_scene(scene, root / "recon" / "scene")
+        tracks = reconstruct_objects(b, robot, object_config(spec, 0), odom_correction=scene.drift)
+        write_objects(tracks, root / "recon" / "objects", b, robot, scene.drift)
+
+
+def nav_visible_fraction(traj: Any, planner: Any) -> float:
+    """Fraction of navigation frames whose head camera sees the next contact's object (in the image, in
+    front, ray clear), from the trajectory's own camera poses."""
+    from services.planning.visibility import step_visibility
+
+    cam = planner.robot.spec.head_camera
+    seen, total = 0, 0
+    for s in traj.segments:
+        if s.kind != "navigation" or s.object is None:
+            continue
+        T = traj.cameras[cam][s.start : s.end]
+        p_obj = traj.objects[s.object][s.end - 1, :3, 3]
+        vis, _ = step_visibility(T[:, :3, 3], T[:, :3, 2], p_obj, planner.vis_cfg, planner.world.raycaster)
+        seen += int(vis.sum())
+        total += len(vis)
+    return seen / total if total else float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--demo", type=Path, required=True)
+    ap.add_argument("--placements", type=int, default=200)
+    ap.add_argument("--robot", default="tiago_dual")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    from services.demo.reader import open_bundle
+    from services.planning.checker import TrajectoryChecker
+    from services.planning.configure import configure_world
+    from services.planning.planner import (
+        PlannerConfig,
+        TrajectoryPlanner,
+        base_radius,
+        build_planning_world,
+        swept_radius,
+    )
+    from services.planning.source_from_demo import source_task_from_demo
+    from services.planning.trajectory import PlanFailure
+    from services.planning.visibility import VisibilityWeights
+    from services.robots.model import load_robot
+
+    root = args.demo
+    if not (root / "recon" / "objects" / "object_tracks.npz").exists():
+        _reconstruct(root)
+    with open_bundle(root / "bundle") as b:
+        source = source_task_from_demo(
+            b, load_robot(b.manifest.robot_id), root / "recon/scene", root / "recon/objects"
+        )
+    robot = load_robot(args.robot)
+    mesh = trimesh.load(root / "recon/scene/scene_mesh.ply", force="mesh", process=False)
+    assert isinstance(mesh, trimesh.Trimesh)
+    cfg = PlannerConfig()
+    world = build_planning_world("source", mesh, robot, cfg, source.driven_base, base_radius(robot) + 0.12)
+    rng = np.random.default_rng(args.seed)
+    confs = configure_world(
+        source,
+        mesh,
+        world.grid,
+        swept_radius(robot, robot.new_data(), robot.carried_joints()),
+        args.placements,
+        rng,
+    )
+    checker = TrajectoryChecker(
+        robot, mesh.vertices, mesh.faces, {n: o.mesh for n, o in source.objects.items()}
+    )
+    out: dict[str, object] = {
+        "task": source.instruction,
+        "robot": robot.id,
+        "placements": len(confs.configurations),
+    }
+    vis: dict[str, list[float]] = {"on": [], "off": []}
+    off_cfg = dataclasses.replace(
+        cfg, policy="first_feasible", respin=False, weights=VisibilityWeights(0.0, 0.0, 0.0, 0.0, 0.0)
+    )
+    for label, c in (("on", cfg), ("off", off_cfg)):
+        planner = TrajectoryPlanner(robot, world, source, c)
+        failures: Counter[str] = Counter()
+        accepted, collisions, data_s = 0, 0, 0.0
+        t_cpu = time.process_time()
+        for i, conf in enumerate(confs.configurations):
+            res = planner.plan(conf["placement"], conf["start_base"], args.seed + i)
+            if isinstance(res, PlanFailure):
+                failures[res.cause] += 1
+                continue
+            rep = checker.check(res, source)
+            if not rep.ok:
+                collisions += int(
+                    sum(v for k, v in rep.counts.items() if k in ("robot_scene", "self", "robot_object")) > 0
+                )
+                failures["checker:" + ",".join(k for k, v in rep.counts.items() if v)] += 1
+                continue
+            accepted += 1
+            data_s += res.duration_s
+            vis[label].append(nav_visible_fraction(res, planner))
+            print(
+                f"[{label}] {i + 1}/{len(confs.configurations)} accepted={accepted}",
+                file=sys.stderr,
+                flush=True,
+            )
+        cpu = time.process_time() - t_cpu
+        if label == "on":
+            n = max(1, len(confs.configurations))
+            out.update(
+                {
+                    "yield": round(accepted / n, 4),
+                    "failures": dict(failures),
+                    "configure_failures": confs.failures,
+                    "collisions": collisions,
+                    "data_s": round(data_s, 2),
+                    "cpu_s": round(cpu, 2),
+                    "data_s_per_core_s": round(data_s / cpu, 4) if cpu else None,
+                }
+            )
+    checker.close()
+    out["visibility_on"] = round(float(np.mean(vis["on"])), 4) if vis["on"] else None
+    out["visibility_off"] = round(float(np.mean(vis["off"])), 4) if vis["off"] else None
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

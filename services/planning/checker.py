@@ -1,0 +1,901 @@
+"""Independent validation of planned trajectories (a second code path next to the planner's).
+
+The planner checks its own work with pinocchio and coal; this module re-verifies every accepted trajectory
+with pybullet (forward kinematics and collision, robot from its URDF) and its own numpy math (replay
+transform, limits, camera model), so a bug in one path is caught by the other. Rejected trajectories never
+reach rendering.
+
+Frames and units: the world frame of the trajectory's world (z up, metres, radians); planar base poses
+``(x, y, yaw)``; poses are 4x4 ``T_world_<frame>``; cameras ``T_world_cam`` in the OpenCV optical
+convention (x right, y down, z forward). Signed distances are negative when shapes overlap.
+
+Checks (:meth:`TrajectoryChecker.check`), each counted by kind in :class:`CheckReport`:
+
+* ``robot_scene`` / ``self``: robot links vs the static scene (the floor excepted) and vs each other, at
+  every frame and at states interpolated between frames (joints linear, base straight in xy with the
+  shortest yaw) no more than ``dense_max_joint_step_rad`` / ``dense_max_base_step_m`` apart.
+* ``robot_object`` / ``object_scene``: robot vs each object and object vs scene (floor included), skipped for
+  an object on the frames where it is in contact, carried or falling (``object_contact``).
+* ``joint_limits``, ``velocity``, ``acceleration``: URDF position and velocity limits (velocity scaled by the
+  registry's ``joint_velocity_scale``) and the registry's acceleration limit, by finite differences at the
+  trajectory's fps; ``base_limits``: base speed, yaw rate and their accelerations against the registry.
+* ``replay_ee``: on contact segments the end effector (pybullet FK) against ``T_delta @ T_world_ee_src``.
+* ``camera``: the trajectory's camera poses against pybullet FK of the camera frame and the mount offset.
+* ``visibility``: per navigation segment, the fraction of frames whose head camera sees the target object's
+  centre (inside the pinhole image, in front, line of sight not blocked by the scene).
+
+Collision geometry: robot links are convex hulls of their URDF collision meshes (pybullet's default), so
+they are at least as large as the planner's meshes; the scene is a concave triangle mesh, hence surface
+based: a shape wholly inside a closed scene volume without touching its triangles is not reported.
+Collision margins are set to zero so pybullet's distances are exact.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import pybullet as p
+import trimesh
+from numpy.typing import ArrayLike, NDArray
+
+from services.planning.source_task import SourceTask
+from services.planning.trajectory import Trajectory, TrajectorySegment
+from services.robots.model import Robot
+from services.robots.pybullet_urdf import pybullet_urdf
+from services.robots.spec import CameraMount
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+KINDS: tuple[str, ...] = (
+    "robot_scene",
+    "self",
+    "robot_object",
+    "object_scene",
+    "joint_limits",
+    "velocity",
+    "acceleration",
+    "base_limits",
+    "replay_ee",
+    "camera",
+    "visibility",
+)
+
+# pybullet collision filter groups. Only robot-robot pairs go through performCollisionDetection (its
+# persistent contact manifolds are the self-collision query). Robot vs scene and everything involving objects
+# is asked with getClosestPoints, which ignores filters and computes afresh: manifolds between a link and a
+# concave mesh survive leaving the contact (the chunk's bounding box still overlaps) and report stale,
+# growing penetrations. Rays carry pybullet's default group 1, so the scene's mask admits group 1 and the
+# robot uses group 32.
+_GROUP_RAY = 1
+_GROUP_SCENE = 4
+_GROUP_FLOOR = 8
+_GROUP_OBJECT = 16
+_GROUP_ROBOT = 32
+# createCollisionShape's shared-memory command holds at most 131072 vertices and 524288 indices; one
+# chunk of this many triangles stays below both.
+_MAX_CHUNK_FACES = 40_000
+_RAY_BATCH = 16_000  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE is 16384
+_LIMIT_EPS = 1e-6  # rad or m: float noise allowed past a position limit
+_RAY_STOP_SHORT_M = 0.05
+
+
+class TrajectoryCheckError(ValueError):
+    """Checker input that does not fit together (another robot, unknown joints, cameras or objects)."""
+
+
+@dataclass(frozen=True)
+class CheckConfig:
+    """Tolerances of :class:`TrajectoryChecker` (metres, degrees, radians; ratios are over the limits)."""
+
+    penetration_tol_m: float = 0.002  # deeper than this is a collision
+    ee_pos_tol_m: float = 0.002
+    ee_rot_tol_deg: float = 1.0
+    min_nav_visible_fraction: float = 0.0
+    dense_max_joint_step_rad: float = 0.02  # also bounds the base yaw step between checked states
+    dense_max_base_step_m: float = 0.01
+    floor_clearance_m: float = 0.03  # scene triangles entirely below this height are floor
+    velocity_tol: float = 1.05
+    acceleration_tol: float = 1.05
+    acceleration_limit: float | None = None  # rad/s^2 (m/s^2 prismatic); None: the registry's
+    camera_pos_tol_m: float = 0.002
+    camera_rot_tol_deg: float = 0.5
+    max_messages_per_kind: int = 5
+
+    def __post_init__(self) -> None:
+        positive = (
+            "penetration_tol_m",
+            "ee_pos_tol_m",
+            "ee_rot_tol_deg",
+            "dense_max_joint_step_rad",
+            "dense_max_base_step_m",
+            "velocity_tol",
+            "acceleration_tol",
+            "camera_pos_tol_m",
+            "camera_rot_tol_deg",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise TrajectoryCheckError(f"CheckConfig.{name} must be finite and > 0, got {v}")
+        if not 0.0 <= self.min_nav_visible_fraction <= 1.0:
+            raise TrajectoryCheckError(
+                f"CheckConfig.min_nav_visible_fraction must lie in [0, 1], got {self.min_nav_visible_fraction}"
+            )
+        if self.acceleration_limit is not None and not self.acceleration_limit > 0.0:
+            raise TrajectoryCheckError(
+                f"CheckConfig.acceleration_limit must be > 0, got {self.acceleration_limit}"
+            )
+
+
+@dataclass
+class CheckReport:
+    """Outcome of :meth:`TrajectoryChecker.check`.
+
+    ``frames[kind]``: frames where a per-frame check failed (velocity: frame i of the step i -> i + 1;
+    acceleration: the middle frame of the second difference). ``dense_between[kind]``: i where a state
+    interpolated between frames i and i + 1 failed (``robot_scene``, ``self``). ``counts[kind]`` is the
+    number of failing frames plus failing intervals (navigation segments for ``visibility``).
+    ``violations`` holds the first ``max_messages_per_kind`` messages of each kind.
+    """
+
+    ok: bool
+    violations: list[str]
+    counts: dict[str, int]
+    max_ee_pos_err_m: float
+    max_ee_rot_err_deg: float
+    nav_visible_fraction: float | None  # the smallest over navigation segments with a target
+    checked_states: int
+    time_s: float
+    frames: dict[str, list[int]] = field(default_factory=dict)
+    dense_between: dict[str, list[int]] = field(default_factory=dict)
+    nav_visibility: dict[str, float] = field(default_factory=dict)  # navigation segment label -> fraction
+
+    @property
+    def ms_per_state(self) -> float:
+        return 1e3 * self.time_s / max(self.checked_states, 1)
+
+    def to_json(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["ms_per_state"] = self.ms_per_state
+        return out
+
+
+# ---- pure math (numpy) -------------------------------------------------------------------------------
+
+
+def quat_xyzw_to_matrix(q: ArrayLike) -> FloatArray:
+    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4) in pybullet's ``(x, y, z, w)`` order."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty((*q.shape[:-1], 3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def matrix_to_quat_xyzw(R: ArrayLike) -> FloatArray:
+    """Unit quaternion ``(x, y, z, w)`` of one rotation matrix (3, 3) (Shepperd's method)."""
+    R = np.asarray(R, dtype=float)
+    tr = float(np.trace(R))
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
+        v = np.empty(3)
+        v[i] = 0.25 * s
+        v[j] = (R[j, i] + R[i, j]) / s
+        v[k] = (R[k, i] + R[i, k]) / s
+        q = [v[0], v[1], v[2], (R[k, j] - R[j, k]) / s]
+    out = np.asarray(q, dtype=float)
+    return out / np.linalg.norm(out)
+
+
+def poses_from_pybullet(pos: ArrayLike, quat_xyzw: ArrayLike) -> FloatArray:
+    """4x4 poses (..., 4, 4) from positions (..., 3) and pybullet quaternions (..., 4)."""
+    pos = np.asarray(pos, dtype=float)
+    T = np.zeros((*pos.shape[:-1], 4, 4))
+    T[..., :3, :3] = quat_xyzw_to_matrix(quat_xyzw)
+    T[..., :3, 3] = pos
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def rigid_inverse(T: ArrayLike) -> FloatArray:
+    """Inverse of rigid transforms (..., 4, 4)."""
+    T = np.asarray(T, dtype=float)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def pose_distance(T_a: ArrayLike, T_b: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Position error (m) and rotation error (deg) between pose stacks (..., 4, 4).
+
+    The angle of ``R_a^T R_b`` is taken with atan2 of the skew and symmetric parts, accurate near zero."""
+    A, B = np.asarray(T_a, dtype=float), np.asarray(T_b, dtype=float)
+    dp = np.linalg.norm(A[..., :3, 3] - B[..., :3, 3], axis=-1)
+    R = np.swapaxes(A[..., :3, :3], -1, -2) @ B[..., :3, :3]
+    skew = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
+    )
+    ang = np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0))
+    return np.asarray(dp), np.asarray(np.degrees(ang))
+
+
+def wrap(a: ArrayLike) -> FloatArray:
+    """Angles wrapped to [-pi, pi)."""
+    return np.asarray((np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi)
+
+
+def dense_substeps(
+    base: FloatArray, joints: FloatArray, max_joint_step_rad: float, max_base_step_m: float
+) -> NDArray[np.int64]:
+    """(N - 1,) number of sub-steps between consecutive frames so no two checked states differ by more
+    than ``max_joint_step_rad`` in any joint or in base yaw (wrapped) nor ``max_base_step_m`` in base xy."""
+    if len(base) < 2:
+        return np.zeros(0, dtype=np.int64)
+    dq = np.abs(np.diff(joints, axis=0)).max(axis=1, initial=0.0)
+    dxy = np.linalg.norm(np.diff(base[:, :2], axis=0), axis=1)
+    dyaw = np.abs(wrap(np.diff(base[:, 2])))
+    steps = np.maximum.reduce(
+        [dq / max_joint_step_rad, dxy / max_base_step_m, dyaw / max_joint_step_rad, np.ones_like(dxy)]
+    )
+    return np.ceil(steps - 1e-9).astype(np.int64)
+
+
+def interpolate_states(
+    base_a: FloatArray, base_b: FloatArray, joints_a: FloatArray, joints_b: FloatArray, n: int
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The ``n - 1`` states strictly between two frames at fractions ``k / n``: base straight in xy with the
+    shortest yaw, joints linear. Returns fractions (n - 1,), bases (n - 1, 3), joints (n - 1, J)."""
+    s = np.arange(1, n, dtype=float) / n
+    d = base_b - base_a
+    d = np.array([d[0], d[1], float(wrap(d[2]))])
+    return s, base_a + s[:, None] * d, joints_a + s[:, None] * (joints_b - joints_a)
+
+
+def in_camera_view(p_cam: FloatArray, mount: CameraMount) -> BoolArray:
+    """(N,) points (N, 3) in the camera's OpenCV optical frame that are in front of the camera and project
+    inside its centred pinhole image (``hfov_deg`` across the full width, square pixels)."""
+    x, y, z = p_cam[:, 0], p_cam[:, 1], p_cam[:, 2]
+    tan_h = math.tan(math.radians(mount.hfov_deg) / 2)
+    tan_v = tan_h * mount.height / mount.width
+    zs = np.where(z > 0, z, 1.0)
+    return np.asarray((z > 0) & (np.abs(x / zs) <= tan_h) & (np.abs(y / zs) <= tan_v))
+
+
+def floor_faces(vertices: FloatArray, faces: NDArray[np.int64], clearance_m: float) -> BoolArray:
+    """(F,) True for triangles whose three vertices all lie below ``clearance_m`` (world z): the floor."""
+    return np.asarray(np.all(vertices[faces][:, :, 2] < clearance_m, axis=1))
+
+
+# ---- the checker ---------------------------------------------------------------------------------------
+
+
+class _Messages:
+    def __init__(self, cfg: CheckConfig):
+        self.cfg = cfg
+        self.frames: dict[str, set[int]] = {k: set() for k in KINDS}
+        self.dense: dict[str, set[int]] = {k: set() for k in KINDS}
+        self.extra: dict[str, int] = dict.fromkeys(KINDS, 0)
+        self.text: dict[str, list[str]] = {k: [] for k in KINDS}
+
+    def add(self, kind: str, message: str, frame: int | None = None, between: int | None = None) -> None:
+        if frame is not None:
+            if frame in self.frames[kind]:
+                return
+            self.frames[kind].add(frame)
+        elif between is not None:
+            if between in self.dense[kind]:
+                return
+            self.dense[kind].add(between)
+        else:
+            self.extra[kind] += 1
+        if len(self.text[kind]) < self.cfg.max_messages_per_kind:
+            self.text[kind].append(message)
+
+    def counts(self) -> dict[str, int]:
+        return {k: len(self.frames[k]) + len(self.dense[k]) + self.extra[k] for k in KINDS}
+
+
+class TrajectoryChecker:
+    """A pybullet DIRECT client holding the robot, the scene and the task objects; see the module doc.
+
+    ``scene_vertices`` (V, 3) / ``scene_faces`` (F, 3): the world's collision mesh in the world frame.
+    ``object_meshes``: each task object's mesh in its own (canonical) frame, posed per frame by the
+    trajectory's ``objects``. Call :meth:`close` when done (or use it as a context manager).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        scene_vertices: ArrayLike,
+        scene_faces: ArrayLike,
+        object_meshes: dict[str, trimesh.Trimesh],
+        cfg: CheckConfig = CheckConfig(),  # noqa: B008 (frozen dataclass)
+    ):
+        self.robot = robot
+        self.cfg = cfg
+        V = np.asarray(scene_vertices, dtype=float)
+        F = np.asarray(scene_faces, dtype=np.int64)
+        if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+            raise TrajectoryCheckError(
+                f"scene mesh must be vertices (V, 3) and faces (F, 3), got {V.shape}, {F.shape}"
+            )
+        if len(F) and (F.min() < 0 or F.max() >= len(V)):
+            raise TrajectoryCheckError("scene faces index vertices out of range")
+        self.client = p.connect(p.DIRECT)
+        try:
+            self._load_robot()
+            is_floor = floor_faces(V, F, cfg.floor_clearance_m)
+            self.scene_bodies = self._static_mesh_bodies(V, F[~is_floor], _GROUP_SCENE, _GROUP_RAY)
+            # the floor is only checked against objects, never by the robot's wheels standing on it
+            self.floor_bodies = self._static_mesh_bodies(V, F[is_floor], _GROUP_FLOOR, 0)
+            self.object_bodies = {name: self._object_body(m) for name, m in object_meshes.items()}
+            self.object_centres = {
+                name: np.asarray(m.bounds.mean(axis=0), dtype=float) for name, m in object_meshes.items()
+            }
+            self._structural_pairs()
+        except BaseException:
+            self.close()
+            raise
+
+    # ---- setup --------------------------------------------------------------------------------------
+    def _load_robot(self) -> None:
+        c = self.client
+        # URDF_USE_SELF_COLLISION alone: pybullet then skips only parent/child link pairs; the rest of the
+        # exclusions (rigid groups, adjacent bodies, structural contacts) are set pair by pair below. Not
+        # ..._EXCLUDE_ALL_PARENTS: it would hide the hands vs the torso (an ancestor of every arm link).
+        self.body = p.loadURDF(
+            str(pybullet_urdf(self.robot.spec)),
+            useFixedBase=True,
+            flags=p.URDF_USE_SELF_COLLISION,
+            physicsClientId=c,
+        )
+        n = p.getNumJoints(self.body, physicsClientId=c)
+        infos = [p.getJointInfo(self.body, j, physicsClientId=c) for j in range(n)]
+        self.joint_index = {info[1].decode(): j for j, info in enumerate(infos)}
+        self.link_index = {info[12].decode(): j for j, info in enumerate(infos)}
+        base_name = p.getBodyInfo(self.body, physicsClientId=c)[0].decode()
+        self.link_index[base_name] = -1
+        self.link_name = {j: name for name, j in self.link_index.items()}
+        self._parent = {j: int(info[16]) for j, info in enumerate(infos)}
+        self._joint_type = {j: int(info[2]) for j, info in enumerate(infos)}
+        self._limits = {j: (float(info[8]), float(info[9]), float(info[11])) for j, info in enumerate(infos)}
+        self.collision_links = [
+            j for j in range(-1, n) if p.getCollisionShapeData(self.body, j, physicsClientId=c)
+        ]
+        for j in self.collision_links:
+            p.changeDynamics(self.body, j, collisionMargin=0.0, physicsClientId=c)
+            p.setCollisionFilterGroupMask(self.body, j, _GROUP_ROBOT, _GROUP_ROBOT, physicsClientId=c)
+        for name, value in self.robot.locked_values.items():
+            if name in self.joint_index:
+                p.resetJointState(self.body, self.joint_index[name], value, physicsClientId=c)
+        # resetBasePositionAndOrientation places the base's inertial frame: compose with its offset
+        dyn = p.getDynamicsInfo(self.body, -1, physicsClientId=c)
+        self._T_base_inertial = poses_from_pybullet(np.asarray(dyn[3]), np.asarray(dyn[4]))
+        self._gripper_joints = {
+            arm: [j for j in spec.gripper.joints if j in self.joint_index]
+            for arm, spec in self.robot.spec.arms.items()
+        }
+        self._actuated = {self.joint_index[n] for n in self.robot.joint_names if n in self.joint_index}
+
+    def _static_mesh_bodies(self, V: FloatArray, F: NDArray[np.int64], group: int, mask: int) -> list[int]:
+        """Concave static triangle-mesh bodies (chunked to fit pybullet's command buffer, faces sorted along
+        x so each chunk's bounding box stays compact for the broadphase)."""
+        if len(F) == 0:
+            return []
+        c = self.client
+        order = np.argsort(V[F].mean(axis=1)[:, 0], kind="stable")
+        bodies = []
+        for start in range(0, len(F), _MAX_CHUNK_FACES):
+            chunk = F[order[start : start + _MAX_CHUNK_FACES]]
+            used, inverse = np.unique(chunk.reshape(-1), return_inverse=True)
+            shape = p.createCollisionShape(
+                p.GEOM_MESH,
+                vertices=V[used].tolist(),
+                indices=inverse.astype(int).tolist(),
+                flags=p.GEOM_FORCE_CONCAVE_TRIMESH,
+                physicsClientId=c,
+            )
+            bid = p.createMultiBody(0, shape, physicsClientId=c)
+            p.changeDynamics(bid, -1, collisionMargin=0.0, physicsClientId=c)
+            p.setCollisionFilterGroupMask(bid, -1, group, mask, physicsClientId=c)
+            bodies.append(bid)
+        return bodies
+
+    def _object_body(self, mesh: trimesh.Trimesh) -> int:
+        # Moving objects are convex hulls: pybullet collides a concave mesh only with convex shapes, so a
+        # concave object could not meet the concave scene. A concave static object (an open bin the hand
+        # reaches into) would need its concave mesh for the robot check; objects vs objects are not checked.
+        c = self.client
+        hull = mesh.convex_hull
+        shape = p.createCollisionShape(
+            p.GEOM_MESH, vertices=np.asarray(hull.vertices).tolist(), physicsClientId=c
+        )
+        bid = p.createMultiBody(0, shape, basePosition=[0.0, 0.0, -100.0], physicsClientId=c)
+        p.changeDynamics(bid, -1, collisionMargin=0.0, physicsClientId=c)
+        p.setCollisionFilterGroupMask(bid, -1, _GROUP_OBJECT, 0, physicsClientId=c)
+        return int(bid)
+
+    def _moving_body(self, link: int) -> int:
+        """The link whose parent joint is the nearest actuated joint at or above ``link`` (-1: the base).
+        Fixed and registry-locked joints (wheels, suspension, hands) are rigid, as in the reduced model."""
+        while link != -1 and link not in self._actuated:
+            link = self._parent[link]
+        return link
+
+    def _structural_pairs(self) -> None:
+        """Disable self-collision for link pairs on one rigid body, on adjacent rigid bodies, listed in the
+        registry's ``self_collision_skip_pairs``, or touching at the neutral posture with the base at the
+        origin (structural contacts)."""
+        c, body = self.client, self.body
+        mb = {j: self._moving_body(j) for j in self.collision_links}
+        parent_mb = {m: (self._moving_body(self._parent[m]) if m != -1 else None) for m in set(mb.values())}
+        skip = {frozenset(pair) for pair in self.robot.spec.self_collision_skip_pairs}
+        excluded: set[tuple[int, int]] = set()
+        links = self.collision_links
+        for a_i, a in enumerate(links):
+            for b in links[a_i + 1 :]:
+                ma, mb_ = mb[a], mb[b]
+                if ma == mb_ or parent_mb[ma] == mb_ or parent_mb[mb_] == ma:
+                    excluded.add((a, b))
+                elif frozenset((self.link_name[a], self.link_name[b])) in skip:
+                    excluded.add((a, b))
+        for a, b in excluded:
+            p.setCollisionFilterPair(body, body, a, b, 0, physicsClientId=c)
+        self._set_robot(np.zeros(3), self.robot.neutral_joints(), list(self.robot.joint_names))
+        p.performCollisionDetection(physicsClientId=c)
+        structural = set()
+        for cp in p.getContactPoints(body, body, physicsClientId=c):
+            if cp[8] <= 0.0:
+                structural.add((min(cp[3], cp[4]), max(cp[3], cp[4])))
+        for a, b in structural:
+            p.setCollisionFilterPair(body, body, a, b, 0, physicsClientId=c)
+        self.excluded_self_pairs = excluded | structural
+        self.structural_self_pairs = {(self.link_name[a], self.link_name[b]) for a, b in sorted(structural)}
+
+    # ---- state --------------------------------------------------------------------------------------
+    def _set_base(self, base: FloatArray) -> None:
+        x, y, yaw = (float(v) for v in base)
+        T = np.eye(4)
+        T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        T[:2, 3] = (x, y)
+        T = T @ self._T_base_inertial
+        p.resetBasePositionAndOrientation(
+            self.body, T[:3, 3].tolist(), matrix_to_quat_xyzw(T[:3, :3]).tolist(), physicsClientId=self.client
+        )
+
+    def _set_robot(self, base: FloatArray, joints: FloatArray, names: list[str]) -> None:
+        self._set_base(base)
+        idx = [self.joint_index[n] for n in names]
+        p.resetJointStatesMultiDof(self.body, idx, [[float(v)] for v in joints], physicsClientId=self.client)
+
+    def _set_grippers(self, closures: dict[str, float]) -> None:
+        for arm, closure in closures.items():
+            names = self._gripper_joints.get(arm)
+            if not names:
+                continue
+            values = self.robot.gripper_joint_values(arm, closure)
+            p.resetJointStatesMultiDof(
+                self.body,
+                [self.joint_index[j] for j in names],
+                [[float(values[j])] for j in names],
+                physicsClientId=self.client,
+            )
+
+    def link_poses(self, links: list[int]) -> FloatArray:
+        """(L, 4, 4) ``T_world_link`` (URDF link frames) of the current state, by pybullet FK."""
+        if not links:
+            return np.zeros((0, 4, 4))
+        states = p.getLinkStates(self.body, links, computeForwardKinematics=True, physicsClientId=self.client)
+        return poses_from_pybullet(np.array([s[4] for s in states]), np.array([s[5] for s in states]))
+
+    # ---- queries ------------------------------------------------------------------------------------
+    def _deepest(self, contacts: Any, link_field: int) -> tuple[float, int]:
+        d, link = math.inf, -2
+        for cp in contacts:
+            if cp[8] < d:
+                d, link = float(cp[8]), int(cp[link_field])
+        return d, link
+
+    def _robot_scene(self) -> tuple[float, int]:
+        best = (math.inf, -2)
+        for sid in self.scene_bodies:
+            found = self._deepest(p.getClosestPoints(self.body, sid, 0.0, physicsClientId=self.client), 3)
+            best = min(best, found)
+        return best
+
+    def _self(self) -> tuple[float, int, int]:
+        d, a, b = math.inf, -2, -2
+        for cp in p.getContactPoints(self.body, self.body, physicsClientId=self.client):
+            if cp[8] < d:
+                d, a, b = float(cp[8]), int(cp[3]), int(cp[4])
+        return d, a, b
+
+    # ---- the check ----------------------------------------------------------------------------------
+    def check(
+        self, traj: Trajectory, source: SourceTask, visibility_target: dict[str, str] | None = None
+    ) -> CheckReport:
+        """Re-verify ``traj`` (planned in this checker's world) against ``source``; see the module doc.
+
+        ``visibility_target`` maps a navigation segment's label to the object it must keep in view (default:
+        the object of the next contact segment). Raises :class:`TrajectoryCheckError` when the trajectory
+        does not fit this robot, scene objects or source task (names), never for a failed check."""
+        t0 = time.perf_counter()
+        traj.check_shapes()
+        self._validate(traj, visibility_target)
+        cfg, c = self.cfg, self.client
+        msgs = _Messages(cfg)
+        tol = cfg.penetration_tol_m
+        n = traj.n_frames
+        names = list(traj.joint_names)
+        base = np.asarray(traj.base, dtype=float)
+        joints = np.asarray(traj.joints, dtype=float)
+
+        self._check_limits(traj, msgs)
+
+        ee_links = {arm: self.link_index[spec.ee_frame] for arm, spec in self.robot.spec.arms.items()}
+        cam_links = {cam: self.link_index[self.robot.camera(cam).frame] for cam in traj.cameras}
+        head = self.robot.spec.head_camera
+        fk_links = sorted(
+            {*ee_links.values(), *cam_links.values(), self.link_index[self.robot.camera(head).frame]}
+        )
+        fk_pos = {link: k for k, link in enumerate(fk_links)}
+        T_links = np.zeros((n, len(fk_links), 4, 4))
+        substeps = dense_substeps(base, joints, cfg.dense_max_joint_step_rad, cfg.dense_max_base_step_m)
+        objects = list(traj.objects)
+        checked = 0
+        grip_last: dict[str, float] = {}
+        for i in range(n):
+            self._set_robot(base[i], joints[i], names)
+            grip = {a: float(g[i]) for a, g in traj.grippers.items()}
+            if grip != grip_last:
+                self._set_grippers(grip)
+                grip_last = grip
+            for name in objects:
+                T = traj.objects[name][i]
+                p.resetBasePositionAndOrientation(
+                    self.object_bodies[name],
+                    T[:3, 3].tolist(),
+                    matrix_to_quat_xyzw(T[:3, :3]).tolist(),
+                    physicsClientId=c,
+                )
+            p.performCollisionDetection(physicsClientId=c)
+            checked += 1
+            d, link = self._robot_scene()
+            if d < -tol:
+                msgs.add(
+                    "robot_scene",
+                    f"frame {i}: robot link {self.link_name[link]} penetrates the scene by {_cm(d)}",
+                    frame=i,
+                )
+            ds, la, lb = self._self()
+            if ds < -tol:
+                msgs.add(
+                    "self",
+                    f"frame {i}: robot links {self.link_name[la]} and {self.link_name[lb]} overlap by {_cm(ds)}",
+                    frame=i,
+                )
+            for name in objects:
+                if traj.object_contact[name][i]:
+                    continue
+                ob = self.object_bodies[name]
+                do, lo = self._deepest(p.getClosestPoints(self.body, ob, 0.0, physicsClientId=c), 3)
+                if do < -tol:
+                    msgs.add(
+                        "robot_object",
+                        f"frame {i}: robot link {self.link_name[lo]} penetrates object {name} by {_cm(do)}",
+                        frame=i,
+                    )
+                dsc = math.inf
+                for sid in (*self.scene_bodies, *self.floor_bodies):
+                    dsc = min(dsc, self._deepest(p.getClosestPoints(ob, sid, 0.0, physicsClientId=c), 3)[0])
+                if dsc < -tol:
+                    msgs.add(
+                        "object_scene",
+                        f"frame {i}: object {name} penetrates the scene by {_cm(dsc)}",
+                        frame=i,
+                    )
+            T_links[i] = self.link_poses(fk_links)
+            if i + 1 < n and substeps[i] > 1:
+                fr, b_mid, q_mid = interpolate_states(
+                    base[i], base[i + 1], joints[i], joints[i + 1], int(substeps[i])
+                )
+                for s, bm, qm in zip(fr, b_mid, q_mid, strict=True):
+                    self._set_robot(bm, qm, names)
+                    p.performCollisionDetection(physicsClientId=c)
+                    checked += 1
+                    d, link = self._robot_scene()
+                    if d < -tol:
+                        msgs.add(
+                            "robot_scene",
+                            f"between frames {i} and {i + 1} (at {s:.2f}): robot link {self.link_name[link]} "
+                            f"penetrates the scene by {_cm(d)}",
+                            between=i,
+                        )
+                    ds, la, lb = self._self()
+                    if ds < -tol:
+                        msgs.add(
+                            "self",
+                            f"between frames {i} and {i + 1} (at {s:.2f}): robot links {self.link_name[la]} and "
+                            f"{self.link_name[lb]} overlap by {_cm(ds)}",
+                            between=i,
+                        )
+
+        T_ee = {arm: T_links[:, fk_pos[link]] for arm, link in ee_links.items()}
+        max_pos, max_rot = self._check_replay(traj, source, T_ee, msgs)
+        T_cam = {
+            cam: T_links[:, fk_pos[link]] @ self.robot.T_frame_cam(cam) for cam, link in cam_links.items()
+        }
+        self._check_cameras(traj, T_cam, msgs)
+        T_head = T_links[:, fk_pos[self.link_index[self.robot.camera(head).frame]]] @ self.robot.T_frame_cam(
+            head
+        )
+        nav = self._check_visibility(traj, T_head, visibility_target or {}, msgs)
+
+        counts = msgs.counts()
+        violations = [m for k in KINDS for m in msgs.text[k]]
+        return CheckReport(
+            ok=not any(counts.values()),
+            violations=violations,
+            counts=counts,
+            max_ee_pos_err_m=max_pos,
+            max_ee_rot_err_deg=max_rot,
+            nav_visible_fraction=min(nav.values()) if nav else None,
+            checked_states=checked,
+            time_s=time.perf_counter() - t0,
+            frames={k: sorted(v) for k, v in msgs.frames.items()},
+            dense_between={k: sorted(v) for k, v in msgs.dense.items()},
+            nav_visibility=nav,
+        )
+
+    def _validate(self, traj: Trajectory, visibility_target: dict[str, str] | None) -> None:
+        if traj.robot_id != self.robot.id:
+            raise TrajectoryCheckError(
+                f"trajectory is for robot {traj.robot_id!r}, the checker holds {self.robot.id!r}"
+            )
+        unknown = [j for j in traj.joint_names if j not in self.joint_index]
+        if unknown:
+            raise TrajectoryCheckError(
+                f"trajectory joints {unknown} are not joints of {self.robot.id}'s URDF"
+            )
+        missing = sorted(set(traj.objects) - set(self.object_bodies))
+        if missing:
+            raise TrajectoryCheckError(f"trajectory objects {missing} have no mesh in the checker")
+        cams = sorted(set(traj.cameras) - set(self.robot.spec.cameras))
+        if cams:
+            raise TrajectoryCheckError(f"trajectory cameras {cams} are not cameras of {self.robot.id}")
+        arms = sorted(set(traj.grippers) - set(self.robot.spec.arms))
+        if arms:
+            raise TrajectoryCheckError(f"trajectory grippers {arms} are not arms of {self.robot.id}")
+        for label, obj in (visibility_target or {}).items():
+            if obj not in traj.objects:
+                raise TrajectoryCheckError(
+                    f"visibility target {obj!r} of segment {label!r} is not a trajectory object"
+                )
+
+    # ---- limits -------------------------------------------------------------------------------------
+    def _check_limits(self, traj: Trajectory, msgs: _Messages) -> None:
+        cfg, fps = self.cfg, float(traj.fps)
+        q = np.asarray(traj.joints, dtype=float)
+        names = list(traj.joint_names)
+        info = [self._limits[self.joint_index[n]] for n in names]
+        lower = np.array([lo for lo, hi, _ in info])
+        upper = np.array([hi for lo, hi, _ in info])
+        bounded = upper >= lower  # pybullet reports (0, -1) for unbounded joints
+        low = bounded & (q < lower - _LIMIT_EPS)
+        high = bounded & (q > upper + _LIMIT_EPS)
+        for i in np.flatnonzero((low | high).any(axis=1)):
+            j = int(np.flatnonzero(low[i] | high[i])[0])
+            bound = lower[j] if low[i, j] else upper[j]
+            msgs.add(
+                "joint_limits",
+                f"frame {i}: joint {names[j]} = {q[i, j]:.4f} is beyond its limit {bound:.4f}",
+                frame=int(i),
+            )
+        if len(q) >= 2:
+            vmax = np.array([v for _, _, v in info]) * self.robot.spec.joint_velocity_scale
+            v = np.diff(q, axis=0) * fps
+            ratio = np.where(vmax > 0, np.abs(v) / np.where(vmax > 0, vmax, 1.0), 0.0)
+            for i in np.flatnonzero((ratio > cfg.velocity_tol).any(axis=1)):
+                j = int(np.argmax(ratio[i]))
+                msgs.add(
+                    "velocity",
+                    f"frame {i}->{i + 1}: joint {names[j]} moves at {abs(v[i, j]):.3f}/s > limit {vmax[j]:.3f}/s",
+                    frame=int(i),
+                )
+        if len(q) >= 3:
+            amax = cfg.acceleration_limit or self.robot.spec.joint_acceleration_limit
+            a = (q[2:] - 2 * q[1:-1] + q[:-2]) * fps * fps
+            for k in np.flatnonzero((np.abs(a) > amax * cfg.acceleration_tol).any(axis=1)):
+                j = int(np.argmax(np.abs(a[k])))
+                msgs.add(
+                    "acceleration",
+                    f"frame {k + 1}: joint {names[j]} accelerates at {abs(a[k, j]):.3f}/s^2 > limit {amax:.3f}/s^2",
+                    frame=int(k + 1),
+                )
+        self._check_base_limits(np.asarray(traj.base, dtype=float), fps, msgs)
+
+    def _check_base_limits(self, base: FloatArray, fps: float, msgs: _Messages) -> None:
+        spec, cfg = self.robot.spec.base, self.cfg
+        if len(base) < 2:
+            return
+        v_xy = np.diff(base[:, :2], axis=0) * fps  # world frame, m/s
+        w = wrap(np.diff(base[:, 2])) * fps
+        speed = np.linalg.norm(v_xy, axis=1)
+        for i in np.flatnonzero(speed > spec.max_linear_velocity * cfg.velocity_tol):
+            msgs.add(
+                "base_limits",
+                f"frame {i}->{i + 1}: base moves at {speed[i]:.3f} m/s > limit {spec.max_linear_velocity:.3f} m/s",
+                frame=int(i),
+            )
+        for i in np.flatnonzero(np.abs(w) > spec.max_angular_velocity * cfg.velocity_tol):
+            msgs.add(
+                "base_limits",
+                f"frame {i}->{i + 1}: base turns at {abs(w[i]):.3f} rad/s > limit {spec.max_angular_velocity:.3f}",
+                frame=int(i),
+            )
+        if len(base) < 3:
+            return
+        acc = np.linalg.norm(np.diff(v_xy, axis=0), axis=1) * fps
+        alpha = np.abs(np.diff(w)) * fps
+        for k in np.flatnonzero(acc > spec.max_linear_acceleration * cfg.acceleration_tol):
+            msgs.add(
+                "base_limits",
+                f"frame {k + 1}: base accelerates at {acc[k]:.3f} m/s^2 > limit {spec.max_linear_acceleration:.3f}",
+                frame=int(k + 1),
+            )
+        for k in np.flatnonzero(alpha > spec.max_angular_acceleration * cfg.acceleration_tol):
+            msgs.add(
+                "base_limits",
+                f"frame {k + 1}: base yaw accelerates at {alpha[k]:.3f} rad/s^2 > limit "
+                f"{spec.max_angular_acceleration:.3f}",
+                frame=int(k + 1),
+            )
+
+    # ---- replay, cameras, visibility ------------------------------------------------------------------
+    def _check_replay(
+        self, traj: Trajectory, source: SourceTask, T_ee: dict[str, FloatArray], msgs: _Messages
+    ) -> tuple[float, float]:
+        cfg = self.cfg
+        max_pos, max_rot = 0.0, 0.0
+        for seg in traj.segments:
+            if seg.kind != "contact":
+                continue
+            problem = _replay_problem(seg, source)
+            if problem is not None:
+                msgs.add("replay_ee", f"contact segment {seg.label!r}: {problem}")
+                continue
+            assert seg.contact is not None and seg.T_delta is not None
+            contact = source.contacts[seg.contact]
+            T_delta = np.asarray(seg.T_delta, dtype=float)
+            for arm in seg.arms:
+                if arm not in T_ee:
+                    msgs.add(
+                        "replay_ee", f"contact segment {seg.label!r}: {self.robot.id} has no arm {arm!r}"
+                    )
+                    continue
+                target = T_delta @ np.asarray(contact.T_world_ee[arm], dtype=float)
+                pos, rot = pose_distance(T_ee[arm][seg.start : seg.end], target)
+                max_pos, max_rot = max(max_pos, float(pos.max())), max(max_rot, float(rot.max()))
+                bad = (pos > cfg.ee_pos_tol_m) | (rot > cfg.ee_rot_tol_deg)
+                for k in np.flatnonzero(bad):
+                    msgs.add(
+                        "replay_ee",
+                        f"frame {seg.start + k}: {arm} end effector is {1e3 * pos[k]:.2f} mm / {rot[k]:.2f} deg "
+                        f"from its replay target (segment {seg.label!r}, source frame {k})",
+                        frame=int(seg.start + k),
+                    )
+        return max_pos, max_rot
+
+    def _check_cameras(self, traj: Trajectory, T_cam: dict[str, FloatArray], msgs: _Messages) -> None:
+        cfg = self.cfg
+        for cam, T in traj.cameras.items():
+            pos, rot = pose_distance(np.asarray(T, dtype=float), T_cam[cam])
+            for i in np.flatnonzero((pos > cfg.camera_pos_tol_m) | (rot > cfg.camera_rot_tol_deg)):
+                msgs.add(
+                    "camera",
+                    f"frame {i}: camera {cam} pose is {1e3 * pos[i]:.2f} mm / {rot[i]:.2f} deg from the robot's FK",
+                    frame=int(i),
+                )
+
+    def _check_visibility(
+        self, traj: Trajectory, T_head: FloatArray, targets: dict[str, str], msgs: _Messages
+    ) -> dict[str, float]:
+        mount = self.robot.camera(self.robot.spec.head_camera)
+        out: dict[str, float] = {}
+        segs = traj.segments
+        for k, seg in enumerate(segs):
+            if seg.kind != "navigation" or seg.end <= seg.start:
+                continue
+            target = targets.get(seg.label)
+            if target is None:
+                target = next((s.object for s in segs[k + 1 :] if s.kind == "contact"), None)
+            if target is None or target not in traj.objects:
+                continue
+            frames = np.arange(seg.start, seg.end)
+            T_obj = np.asarray(traj.objects[target], dtype=float)[frames]
+            p_obj = T_obj[:, :3, :3] @ self.object_centres[target] + T_obj[:, :3, 3]
+            T_cam = T_head[frames]
+            T_cam_world = rigid_inverse(T_cam)
+            p_cam = np.einsum("nij,nj->ni", T_cam_world[:, :3, :3], p_obj) + T_cam_world[:, :3, 3]
+            visible = in_camera_view(p_cam, mount)
+            visible &= self._line_of_sight(T_cam[:, :3, 3], p_obj, visible)
+            frac = float(visible.mean())
+            out[seg.label] = frac
+            if frac < self.cfg.min_nav_visible_fraction:
+                msgs.add(
+                    "visibility",
+                    f"navigation segment {seg.label!r} (frames {seg.start}-{seg.end - 1}): {target} is visible in "
+                    f"{100 * frac:.0f}% of frames < {100 * self.cfg.min_nav_visible_fraction:.0f}%",
+                )
+        return out
+
+    def _line_of_sight(self, p_from: FloatArray, p_to: FloatArray, todo: BoolArray) -> BoolArray:
+        """(N,) True where the segment from ``p_from`` to ``p_to``, stopped 5 cm short of ``p_to`` (the
+        surface the object rests on), hits no scene triangle. Only rows in ``todo`` are cast."""
+        clear = np.ones(len(p_from), dtype=bool)
+        d = p_to - p_from
+        length = np.linalg.norm(d, axis=1)
+        cast = np.flatnonzero(todo & (length > _RAY_STOP_SHORT_M))
+        if len(cast) == 0 or not self.scene_bodies:
+            return clear
+        end = p_from[cast] + d[cast] * ((length[cast] - _RAY_STOP_SHORT_M) / length[cast])[:, None]
+        for s in range(0, len(cast), _RAY_BATCH):
+            hits = p.rayTestBatch(
+                p_from[cast[s : s + _RAY_BATCH]].tolist(),
+                end[s : s + _RAY_BATCH].tolist(),
+                collisionFilterMask=_GROUP_SCENE,
+                physicsClientId=self.client,
+            )
+            clear[cast[s : s + _RAY_BATCH]] = [h[0] < 0 for h in hits]
+        return clear
+
+    # ---- lifetime -----------------------------------------------------------------------------------
+    def close(self) -> None:
+        if getattr(self, "client", None) is not None and p.isConnected(self.client):
+            p.disconnect(self.client)
+
+    def __enter__(self) -> TrajectoryChecker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _replay_problem(seg: TrajectorySegment, source: SourceTask) -> str | None:
+    if seg.contact is None or not 0 <= seg.contact < len(source.contacts):
+        return f"contact index {seg.contact} is not one of the source task's {len(source.contacts)} contacts"
+    if seg.T_delta is None or np.asarray(seg.T_delta).shape != (4, 4):
+        return "no 4x4 relocation T_delta"
+    contact = source.contacts[seg.contact]
+    if seg.end - seg.start != contact.n_frames:
+        return f"{seg.end - seg.start} frames for the source contact's {contact.n_frames}"
+    missing = [a for a in seg.arms if a not in contact.T_world_ee]
+    if missing:
+        return f"the source contact has no end-effector poses for arms {missing}"
+    return None
+
+
+def _cm(d: float) -> str:
+    return f"{100 * abs(d):.1f} cm"

@@ -1,0 +1,110 @@
+"""configure + plan end to end in embedded mode on a recorded demo: placements on the world's support
+surfaces, every accepted trajectory re-verified, every failed attempt recorded with its cause."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from rich.console import Console
+
+from services.planning.checker import TrajectoryChecker
+from services.planning.source_task import SourceTask
+from services.planning.trajectory import FAILURE_CAUSES, Trajectory
+from services.robots.model import load_robot
+from services.scenes.support import detect_support_surfaces
+from shared.spec import PlanningSpec, ReconstructionSpec, ScenesSpec, TaskSpec
+from wanda.local_run import run_job
+
+
+@pytest.fixture(scope="module")
+def planned(recorded_demo: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> dict:
+    bundle_dir, _ = recorded_demo
+    out = tmp_path_factory.mktemp("plan_run")
+    spec = TaskSpec(
+        stop_after="plan",
+        robots=["tiago_dual", "tiago"],  # the demo's robot and a cross-embodiment target
+        scenes=ScenesSpec(source=True, sim_layouts=[1], placements_per_scene=4),  # + cross-environment
+        trajectories_per_scene=1,
+        plan_shard_size=1,
+        planning=PlanningSpec(attempts_per_trajectory=3),
+        reconstruction=ReconstructionSpec(frame_stride=6, held_out_views=3, splat_spacing_m=0.015),
+    )
+    view = run_job(bundle_dir, spec.model_dump(mode="json"), out, console=Console(quiet=True))
+    return {"view": view, "out": out}
+
+
+def _artifacts(planned: dict, stage: str, name: str) -> list[tuple[int, Path]]:
+    return sorted(
+        ((a["shard"] or 0), Path(planned["out"]) / a["path"])
+        for a in planned["view"]["artifacts"]
+        if a["stage"] == stage and a["name"] == name
+    )
+
+
+def test_job_runs_through_plan(planned: dict) -> None:
+    view = planned["view"]
+    assert view["status"] == "succeeded", view.get("failures")
+    assert [s["name"] for s in view["stages"]] == ["ingest", "reconstruct", "configure", "plan"]
+    assert len(_artifacts(planned, "configure", "placements.json")) == 2  # source + layout 1
+    assert len(_artifacts(planned, "plan", "plan_report.json")) == 4  # 2 worlds x 2 robots x 1 shard
+    assert len(_artifacts(planned, "plan", "base_paths.png")) == 4
+
+
+def test_placements_stand_on_support_surfaces(planned: dict) -> None:
+    [(_, task_json)] = _artifacts(planned, "reconstruct", "source_task.json")
+    source = SourceTask.load(task_json.parent)
+    assert [c.object for c in source.contacts] == ["cola_can", "bin"]
+    assert (
+        source.contacts[1].carried_in == {"cola_can": "right"} and "cola_can" in source.contacts[1].released
+    )
+    for (shard, placements), (_, mesh_path) in zip(
+        _artifacts(planned, "configure", "placements.json"),
+        _artifacts(planned, "reconstruct", "scene_mesh.ply"),
+        strict=True,
+    ):
+        doc = json.loads(placements.read_text())
+        assert doc["configurations"], doc["report"]
+        heights = np.array([s.height for s in detect_support_surfaces(trimesh.load(mesh_path, force="mesh"))])
+        for conf in doc["configurations"]:
+            for k, c in enumerate(source.contacts):
+                T = np.asarray(conf["placement"][str(k)])
+                bottom = T[2, 3] + float(source.objects[c.object].mesh.vertices[:, 2].min())
+                assert np.min(np.abs(heights - bottom)) < 0.02, (shard, k, bottom, heights)
+            assert (
+                np.linalg.norm(
+                    np.asarray(conf["placement"]["0"])[:2, 3] - np.asarray(conf["placement"]["1"])[:2, 3]
+                )
+                > 0.1
+            )
+
+
+def test_every_attempt_is_accounted_for_and_accepted_trajectories_recheck(planned: dict) -> None:
+    [(_, task_json)] = _artifacts(planned, "reconstruct", "source_task.json")
+    source = SourceTask.load(task_json.parent)
+    meshes = dict(_artifacts(planned, "reconstruct", "scene_mesh.ply"))  # shard 0 source, 1 layout 1
+    accepted = 0
+    for _, report_path in _artifacts(planned, "plan", "plan_report.json"):
+        report = json.loads(report_path.read_text())
+        for t in report["trajectories"]:
+            assert t["attempts"]
+            for a in t["attempts"]:
+                assert a["ok"] or a["cause"] in (*FAILURE_CAUSES, "check"), a
+        for traj_path in sorted(report_path.parent.glob("trajectory_*.npz")):
+            traj = Trajectory.load(traj_path)
+            accepted += 1
+            assert traj.robot_id == report["robot"] and traj.feasibility["check"]["ok"]
+            for c in traj.feasibility["contacts"]:
+                assert c["replay_max_pos_err_mm"] <= 2.0 and c["replay_max_rot_err_deg"] <= 1.0
+            world_mesh = trimesh.load(meshes[0 if report["world"] == "source" else 1], force="mesh")
+            with TrajectoryChecker(
+                load_robot(traj.robot_id),
+                world_mesh.vertices,
+                world_mesh.faces,
+                {n: o.mesh for n, o in source.objects.items()},
+            ) as checker:
+                assert checker.check(traj, source).ok
+    print(f"accepted trajectories: {accepted}")

@@ -1,0 +1,304 @@
+"""configure and plan: placements per world, then trajectories in shards.
+
+* ``configure``: one shard per world (same order as reconstruct's shards: the source scene, each sim
+  layout, each import). Reads the world's ``scene_mesh.ply`` and the source task (written by reconstruct's
+  source shard), samples ``scenes.placements_per_scene`` configurations (object placements on support
+  surfaces + a robot start pose) and writes ``placements.json`` and ``placements.png``.
+* ``plan``: shards = worlds x robots x groups of ``plan_shard_size`` trajectories. Each trajectory has a
+  deterministic seed; attempts draw configurations from the world's pool until one plans and passes the
+  independent checker (``planning.attempts_per_trajectory`` attempts). Writes ``trajectory_<i>.npz`` per
+  accepted trajectory, ``plan_report.json`` (every attempt with its cause and timings, check reports) and
+  ``base_paths.png`` (top-down base paths over the scene).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from shared.spec import PlanningSpec, TaskSpec
+from workers.stages.base import PlanContext, ShardContext, artifact_key
+
+if TYPE_CHECKING:
+    from services.planning.planner import PlannerConfig
+
+SOURCE_TASK_FILES = ("source_task.json", "source_task.npz")
+
+
+def world_ids(spec: TaskSpec) -> list[tuple[int, str]]:
+    """``(reconstruct shard position, world id)`` of the job's worlds (the source scene is reconstructed
+    for its objects even when no trajectory is generated in it)."""
+    ids = [(0, "source")] if spec.scenes.source else []
+    ids += [(1 + i, f"sim_layout/{lid}") for i, lid in enumerate(spec.scenes.sim_layouts)]
+    n = 1 + len(spec.scenes.sim_layouts)
+    ids += [(n + i, f"import/{i}") for i in range(len(spec.scenes.imports))]
+    return ids
+
+
+def trajectory_seed(seed: int, world: str, robot: str, index: int) -> int:
+    h = hashlib.sha256(f"{seed}/{world}/{robot}/{index}".encode()).digest()
+    return int.from_bytes(h[:4], "little")
+
+
+def planner_config(p: PlanningSpec, fps: float) -> PlannerConfig:
+    import math
+
+    from services.planning.arm_path import JointPathConfig
+    from services.planning.base_candidates import BaseCandidateConfig
+    from services.planning.base_path import BasePathConfig
+    from services.planning.collision_world import CollisionConfig
+    from services.planning.planner import PlannerConfig
+    from services.planning.visibility import VisibilityWeights
+
+    w = p.visibility.weights
+    return PlannerConfig(
+        policy=p.policy,
+        candidates=BaseCandidateConfig(
+            rings=p.base_candidates.rings,
+            radius_min_m=p.base_candidates.radius_m.min,
+            radius_max_m=p.base_candidates.radius_m.max,
+            rays=p.base_candidates.rays,
+            ray_spread_deg=p.base_candidates.ray_spread_deg,
+            include_source=p.base_candidates.include_source,
+        ),
+        visibility_gate=p.visibility.gate,
+        fov_margin_deg=p.visibility.fov_margin_deg,
+        facing_cos_min=p.visibility.facing_cos_min,
+        occlusion=p.visibility.occlusion,
+        respin=p.visibility.respin,
+        weights=VisibilityWeights(w.visible_ratio, w.facing, w.terminal_facing, w.path_length, w.yaw_change),
+        ik_seeds=p.ik.seeds,
+        ik_max_iters=p.ik.max_iterations,
+        ik_pos_tol_m=p.ik.position_tolerance_m,
+        ik_rot_tol_deg=p.ik.rotation_tolerance_deg,
+        base_path=BasePathConfig(time_limit_s=p.base_rrt.time_limit_s, range_m=p.base_rrt.range_m),
+        joint_path=JointPathConfig(time_limit_s=p.arm_rrt.time_limit_s, range_rad=p.arm_rrt.range_rad),
+        base_v_max=p.base_limits.linear_velocity_m_s,
+        base_w_max=math.radians(p.base_limits.angular_velocity_deg_s),
+        base_a_max=p.base_limits.linear_acceleration_m_s2,
+        base_alpha_max=math.radians(p.base_limits.angular_acceleration_deg_s2),
+        arm_velocity_scale=p.arm_limits.velocity_scale,
+        arm_acceleration=p.arm_limits.acceleration_rad_s2,
+        symmetric_yaw_variants=p.symmetric_yaw_variants,
+        collision=CollisionConfig(scene_margin_m=p.collision_margin_m),
+    )
+
+
+def _fetch(ctx: ShardContext, stage: str, position: int, names: list[str], dest: Path) -> Path:
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        ctx.storage.get_file(artifact_key(ctx.job_id, stage, position, name), dest / name)
+    return dest
+
+
+def load_source_task(ctx: ShardContext, dest: Path) -> Any:
+    from services.planning.source_task import SourceTask
+
+    doc_dir = _fetch(ctx, "reconstruct", 0, ["source_task.json"], dest)
+    doc = json.loads((doc_dir / "source_task.json").read_text())
+    _fetch(ctx, "reconstruct", 0, ["source_task.npz", *(o["mesh"] for o in doc["objects"].values())], dest)
+    return SourceTask.load(dest)
+
+
+def load_world(ctx: ShardContext, world_index: int, dest: Path, robot: Any, source: Any, cfg: Any) -> Any:
+    import trimesh
+
+    from services.planning.planner import base_radius, build_planning_world
+
+    _fetch(ctx, "reconstruct", world_index, ["scene_mesh.ply"], dest)
+    mesh = trimesh.load(dest / "scene_mesh.ply", force="mesh", process=False)
+    assert isinstance(mesh, trimesh.Trimesh)
+    world_id = dict(world_ids(TaskSpec.model_validate(ctx.spec)))[world_index]
+    driven = source.driven_base if world_id == "source" else None
+    return build_planning_world(world_id, mesh, robot, cfg, driven, base_radius(robot) + 0.12)
+
+
+class ConfigureStage:
+    name = "configure"
+
+    def plan(self, ctx: PlanContext) -> list[dict[str, Any]]:
+        spec = TaskSpec.model_validate(ctx.spec)
+        return [{"world": w, "index": i, "position": k} for k, (i, w) in enumerate(world_ids(spec))]
+
+    def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
+        from services.planning.configure import configure_world
+        from services.planning.planner import PlannerConfig, swept_radius
+        from services.robots.model import load_robot
+        from services.scenes.placement import placements_plot
+
+        spec = TaskSpec.model_validate(ctx.spec)
+        with tempfile.TemporaryDirectory(dir=ctx.scratch) as tmp:
+            work = Path(tmp)
+            source = load_source_task(ctx, work / "source")
+            robot = load_robot(spec.robots[0])
+            world = load_world(ctx, int(params["index"]), work / "world", robot, source, PlannerConfig())
+            rng = np.random.default_rng(trajectory_seed(spec.seed, params["world"], "configure", 0))
+            res = configure_world(
+                source,
+                world.mesh,
+                world.grid,
+                swept_radius(robot, robot.new_data(), robot.carried_joints()),
+                spec.scenes.placements_per_scene,
+                rng,
+            )
+            doc = {
+                "world": params["world"],
+                "frame": "world: z up, metres",
+                "configurations": [
+                    {
+                        "placement": {str(k): np.round(T, 6).tolist() for k, T in c["placement"].items()},
+                        "start_base": np.round(c["start_base"], 4).tolist(),
+                        "regions": {str(k): r for k, r in c["regions"].items()},
+                    }
+                    for c in res.configurations
+                ],
+                "report": res.report,
+            }
+            ctx.put_bytes("placements.json", json.dumps(doc, indent=1).encode(), "application/json")
+            from services.scenes.placement import Placement
+
+            confs = [
+                {
+                    f"contact{k}": Placement(f"contact{k}", c["regions"][k], T, 0.0)
+                    for k, T in c["placement"].items()
+                }
+                for c in res.configurations
+            ]
+            png = placements_plot(
+                res.surfaces,
+                [r for regs in res.regions.values() for r in regs],
+                confs,
+                work / "placements.png",
+                np.asarray(world.mesh.vertices)[:: max(1, len(world.mesh.vertices) // 20000)],
+                footprints={f"contact{k}": f for k, f in res.footprints.items()},
+            )
+            ctx.put_file("placements.png", png, "image/png")
+        if not res.configurations:
+            raise ValueError(
+                f"world {params['world']}: no configuration could place every object "
+                f"({res.failures}); the world has no support surface fitting the task's objects"
+            )
+        return {"world": params["world"], "configurations": len(res.configurations), "failures": res.failures}
+
+
+class PlanStage:
+    name = "plan"
+
+    def plan(self, ctx: PlanContext) -> list[dict[str, Any]]:
+        spec = TaskSpec.model_validate(ctx.spec)
+        shards = []
+        for k, (wi, w) in enumerate(world_ids(spec)):
+            for robot in spec.robots:
+                for first in range(0, spec.trajectories_per_scene, spec.plan_shard_size):
+                    last = min(first + spec.plan_shard_size, spec.trajectories_per_scene)
+                    shards.append(
+                        {
+                            "world": w,
+                            "world_index": wi,
+                            "configure_position": k,
+                            "robot": robot,
+                            "trajectories": [first, last],
+                        }
+                    )
+        return shards
+
+    def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
+        from services.planning.checker import CheckConfig, TrajectoryChecker
+        from services.planning.plot import base_paths_plot
+        from services.planning.trajectory import PlanFailure
+        from services.robots.model import load_robot
+
+        spec = TaskSpec.model_validate(ctx.spec)
+        wi = int(params["world_index"])
+        with tempfile.TemporaryDirectory(dir=ctx.scratch) as tmp:
+            work = Path(tmp)
+            source = load_source_task(ctx, work / "source")
+            robot = load_robot(params["robot"])
+            cfg = planner_config(spec.planning, source.fps)
+            world = load_world(ctx, wi, work / "world", robot, source, cfg)
+            _fetch(ctx, "configure", int(params["configure_position"]), ["placements.json"], work)
+            pool = json.loads((work / "placements.json").read_text())["configurations"]
+            from services.planning.planner import TrajectoryPlanner
+
+            planner = TrajectoryPlanner(robot, world, source, cfg)
+            checker = TrajectoryChecker(
+                robot,
+                np.asarray(world.mesh.vertices),
+                np.asarray(world.mesh.faces),
+                {n: o.mesh for n, o in source.objects.items()},
+                CheckConfig(),
+            )
+            report: dict[str, Any] = {"world": params["world"], "robot": robot.id}
+            report["trajectories"] = []
+            accepted, paths = [], []
+            t_shard = time.process_time()
+            try:
+                for t in range(*params["trajectories"]):
+                    ctx.check_cancelled()
+                    seed = trajectory_seed(spec.seed, params["world"], robot.id, t)
+                    rng = np.random.default_rng(seed)
+                    attempts: list[dict[str, Any]] = []
+                    for a in range(spec.planning.attempts_per_trajectory):
+                        conf = pool[int(rng.integers(len(pool)))]
+                        placement = {int(k): np.asarray(T) for k, T in conf["placement"].items()}
+                        t0 = time.process_time()
+                        res = planner.plan(placement, np.asarray(conf["start_base"]), seed + a)
+                        plan_s = time.process_time() - t0
+                        if isinstance(res, PlanFailure):
+                            attempts.append(
+                                {"ok": False, "cause": res.cause, "detail": res.detail, "cpu_s": plan_s}
+                            )
+                            continue
+                        t0 = time.process_time()
+                        check = checker.check(res, source)
+                        check_s = time.process_time() - t0
+                        if not check.ok:
+                            attempts.append(
+                                {
+                                    "ok": False,
+                                    "cause": "collision" if check.counts.get("robot_scene") else "check",
+                                    "detail": "; ".join(check.violations[:3]),
+                                    "cpu_s": plan_s + check_s,
+                                    "check": check.to_json(),
+                                }
+                            )
+                            continue
+                        res.feasibility["check"] = check.to_json()
+                        name = f"trajectory_{t:05d}.npz"
+                        ctx.put_bytes(name, res.to_bytes(), "application/octet-stream")
+                        attempts.append(
+                            {
+                                "ok": True,
+                                "cpu_s": plan_s + check_s,
+                                "plan_cpu_s": plan_s,
+                                "check_cpu_s": check_s,
+                                "frames": res.n_frames,
+                                "data_s": round(res.duration_s, 3),
+                            }
+                        )
+                        accepted.append(res.duration_s)
+                        paths.append(res.base)
+                        break
+                    report["trajectories"].append({"index": t, "seed": seed, "attempts": attempts})
+            finally:
+                checker.close()
+            cpu_s = time.process_time() - t_shard
+            report["summary"] = {
+                "accepted": len(accepted),
+                "requested": params["trajectories"][1] - params["trajectories"][0],
+                "data_s": round(sum(accepted), 3),
+                "cpu_s": round(cpu_s, 3),
+                "data_s_per_core_s": round(sum(accepted) / cpu_s, 3) if cpu_s > 0 else None,
+            }
+            ctx.put_bytes("plan_report.json", json.dumps(report, indent=1).encode(), "application/json")
+            png = base_paths_plot(
+                world.mesh, world.grid, paths, work / "base_paths.png", title=f"{params['world']} {robot.id}"
+            )
+            ctx.put_file("base_paths.png", png, "image/png")
+        return {"world": params["world"], "robot": robot.id, **report["summary"]}
