@@ -1,11 +1,12 @@
 """The independent trajectory checker (pybullet) against trajectories built by hand.
 
 The valid trajectory: TIAGo++ drives 0.8 m toward a table (trapezoid at 0.4 m/s, 0.4 m/s^2), brings its
-right arm from the carried posture to a pre-contact posture (synchronised trapezoid within half the
-velocity limits), then replays a hand-made contact motion (min-jerk, 2 s) that lowers the hand toward a box
-on the table. The source task's end-effector poses are pinocchio FK of the same joints at the source base
-``Delta^-1 b``, with ``Delta`` a pure yaw about a point: FK commutes with a rigid world motion, so the
-replay targets ``Delta T_world_ee_src`` are met exactly. Each failure case edits a copy of it.
+right arm from the carried posture to a pre-contact posture (one triangular profile for all joints: at most
+1.9 rad/s^2, the fastest joint peaking near 0.6 of its velocity limit), then replays a hand-made contact
+motion (min-jerk, 40 frames at 30 fps) that lowers the hand onto a box on the table. The source task's
+end-effector poses are pinocchio FK of the same joints at the source base ``Delta^-1 b``, with ``Delta`` a
+pure yaw about a point: FK commutes with a rigid world motion, so the replay targets
+``Delta T_world_ee_src`` are met exactly. Each failure case edits a copy of it.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -30,7 +32,6 @@ from services.planning.checker import (
     matrix_to_quat_xyzw,
     pose_distance,
     quat_xyzw_to_matrix,
-    wrap,
 )
 from services.planning.source_task import ContactInput, SourceSegment, SourceTask, assemble_source_task
 from services.planning.trajectory import Trajectory, TrajectorySegment
@@ -69,7 +70,9 @@ def make_scene() -> trimesh.Trimesh:
     table = _box((*TABLE_CENTER_XY, TABLE_TOP_Z - 0.02), (*TABLE_SIZE_XY, 0.04))
     wall = _box((WALL_X, 0.0, 1.0), (0.1, 4.0, 2.0))
     post = _box((*POST_XY, 1.0), (0.05, 0.05, 2.0))
-    return trimesh.util.concatenate([floor, table, wall, post])
+    scene = trimesh.util.concatenate([floor, table, wall, post])
+    assert isinstance(scene, trimesh.Trimesh)
+    return scene
 
 
 def yaw_pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:
@@ -101,7 +104,10 @@ def with_cameras(robot: Robot, traj: Trajectory) -> Trajectory:
     data = robot.new_data()
     for cam in CAMERAS:
         traj.cameras[cam] = np.stack(
-            [camera_pose(robot, data, robot.q(b, q), cam) for b, q in zip(traj.base, traj.joints, strict=True)]
+            [
+                camera_pose(robot, data, robot.q(b, q), cam)
+                for b, q in zip(traj.base, traj.joints, strict=True)
+            ]
         )
     return traj
 
@@ -111,9 +117,13 @@ def make_source(robot: Robot) -> SourceTask:
     data = robot.new_data()
     s = min_jerk(np.linspace(0.0, 1.0, N_CONTACT))
     joints = np.stack([arm_joints(robot, ARM_PRE + si * (ARM_END - ARM_PRE)) for si in s])
-    T_src_base = np.linalg.inv(delta()) @ yaw_pose(*BASE_CONTACT[:2], 0.0, BASE_CONTACT[2])
+    x, y, yaw = BASE_CONTACT
+    T_src_base = np.linalg.inv(delta()) @ yaw_pose(x, y, 0.0, yaw)
     b_src = base_of(T_src_base)
-    ee = {arm: np.stack([ee_pose(robot, data, robot.q(b_src, q), arm) for q in joints]) for arm in ("right", "left")}
+    ee = {
+        arm: np.stack([ee_pose(robot, data, robot.q(b_src, q), arm) for q in joints])
+        for arm in ("right", "left")
+    }
     T_obj_src = np.linalg.inv(delta()) @ object_pose_target()
     ci = ContactInput(
         segment_index=1,
@@ -187,7 +197,9 @@ def make_trajectory(robot: Robot, source: SourceTask, approach_time_scale: float
         segments=[
             TrajectorySegment("navigation", 0, n_nav, "go to table"),
             TrajectorySegment("approach", n_nav, n_nav + n_app, "approach box", ["right"], OBJECT, 0),
-            TrajectorySegment("contact", n_nav + n_app, n, "touch box", ["right"], OBJECT, 0, delta().tolist()),
+            TrajectorySegment(
+                "contact", n_nav + n_app, n, "touch box", ["right"], OBJECT, 0, delta().tolist()
+            ),
         ],
     )
     return with_cameras(robot, traj)
@@ -218,10 +230,12 @@ def valid(robot: Robot, source: SourceTask) -> Trajectory:
 
 
 @pytest.fixture(scope="module")
-def checker(robot: Robot, source: SourceTask):  # type: ignore[no-untyped-def]
+def checker(robot: Robot, source: SourceTask) -> Iterator[TrajectoryChecker]:
     scene = make_scene()
     meshes = {OBJECT: source.objects[OBJECT].mesh, HIDDEN: _box((0.0, 0.0, 0.0), OBJECT_EXTENTS)}
-    with TrajectoryChecker(robot, scene.vertices, scene.faces, meshes, CheckConfig(min_nav_visible_fraction=0.5)) as ch:
+    with TrajectoryChecker(
+        robot, scene.vertices, scene.faces, meshes, CheckConfig(min_nav_visible_fraction=0.5)
+    ) as ch:
         yield ch
 
 
@@ -242,13 +256,24 @@ def pinhole_visible(robot: Robot, T_world_cam: np.ndarray, p_world: np.ndarray) 
     return (z > 0) & (np.abs(p[:, 0]) <= tan_h * z) & (np.abs(p[:, 1]) <= tan_v * z)
 
 
-def test_valid_trajectory_passes(robot: Robot, source: SourceTask, valid: Trajectory, checker) -> None:  # type: ignore[no-untyped-def]
+def test_valid_trajectory_passes(
+    robot: Robot, source: SourceTask, valid: Trajectory, checker: TrajectoryChecker
+) -> None:
     report = checker.check(valid, source)
     assert report.ok, report.violations
     assert report.violations == []
     assert set(report.counts) == {
-        "robot_scene", "self", "robot_object", "object_scene", "joint_limits", "velocity", "acceleration",
-        "base_limits", "replay_ee", "camera", "visibility",
+        "robot_scene",
+        "self",
+        "robot_object",
+        "object_scene",
+        "joint_limits",
+        "velocity",
+        "acceleration",
+        "base_limits",
+        "replay_ee",
+        "camera",
+        "visibility",
     }
     assert not any(report.counts.values())
     assert report.max_ee_pos_err_m < 1e-4 and report.max_ee_rot_err_deg < 0.01
@@ -264,7 +289,9 @@ def test_valid_trajectory_passes(robot: Robot, source: SourceTask, valid: Trajec
     assert doc["ok"] is True and doc["checked_states"] == report.checked_states
 
 
-def test_base_in_wall_fails_at_exactly_those_frames(robot: Robot, source: SourceTask, valid: Trajectory, checker) -> None:  # type: ignore[no-untyped-def]
+def test_base_in_wall_fails_at_exactly_those_frames(
+    robot: Robot, source: SourceTask, valid: Trajectory, checker: TrajectoryChecker
+) -> None:
     traj = edited(valid)
     traj.base[5:9] = (WALL_X, 0.0, 0.0)
     with_cameras(robot, traj)
@@ -272,11 +299,15 @@ def test_base_in_wall_fails_at_exactly_those_frames(robot: Robot, source: Source
     assert not report.ok
     assert report.frames["robot_scene"] == [5, 6, 7, 8]
     assert set(report.dense_between["robot_scene"]) <= {4, 8}  # entering and leaving the wall
-    assert any(m.startswith("frame 5: robot link base_link penetrates the scene by ") for m in report.violations)
+    assert any(
+        m.startswith("frame 5: robot link base_link penetrates the scene by ") for m in report.violations
+    )
     assert report.counts["self"] == report.counts["replay_ee"] == report.counts["camera"] == 0
 
 
-def test_joint_beyond_limit(robot: Robot, source: SourceTask, valid: Trajectory, checker) -> None:  # type: ignore[no-untyped-def]
+def test_joint_beyond_limit(
+    robot: Robot, source: SourceTask, valid: Trajectory, checker: TrajectoryChecker
+) -> None:
     traj = edited(valid)
     j = robot.joint_index("arm_right_4_joint")
     traj.joints[100, j] = robot.upper_limits[j] + 0.05  # pinocchio reads the same URDF limit
@@ -286,7 +317,9 @@ def test_joint_beyond_limit(robot: Robot, source: SourceTask, valid: Trajectory,
     assert f"joint arm_right_4_joint = {robot.upper_limits[j] + 0.05:.4f}" in " ".join(report.violations)
 
 
-def test_twice_too_fast_arm_motion_fails_velocity(robot: Robot, source: SourceTask, checker) -> None:  # type: ignore[no-untyped-def]
+def test_twice_too_fast_arm_motion_fails_velocity(
+    robot: Robot, source: SourceTask, checker: TrajectoryChecker
+) -> None:
     slow = make_trajectory(robot, source)
     fast = make_trajectory(robot, source, approach_time_scale=2.0)
     ratio_slow = np.abs(np.diff(slow.joints, axis=0)) * FPS / robot.velocity_limits
@@ -302,7 +335,9 @@ def test_twice_too_fast_arm_motion_fails_velocity(robot: Robot, source: SourceTa
     assert report.counts["robot_scene"] == report.counts["replay_ee"] == 0
 
 
-def test_folded_arm_fails_self_collision(robot: Robot, source: SourceTask, valid: Trajectory, checker) -> None:  # type: ignore[no-untyped-def]
+def test_folded_arm_fails_self_collision(
+    robot: Robot, source: SourceTask, valid: Trajectory, checker: TrajectoryChecker
+) -> None:
     traj = edited(valid)
     traj.joints[10:13, robot.arm_joint_indices("right")] = FOLDED_RIGHT_ARM
     with_cameras(robot, traj)
@@ -315,11 +350,14 @@ def test_folded_arm_fails_self_collision(robot: Robot, source: SourceTask, valid
     report = checker.check(traj, source)
     assert report.frames["self"] == [10, 11, 12]
     assert any(
-        m.startswith("frame 10: robot links ") and "arm_right_5_link" in m and "torso" in m for m in report.violations
+        m.startswith("frame 10: robot links ") and "arm_right_5_link" in m and "torso" in m
+        for m in report.violations
     )
 
 
-def test_object_inside_table_fails_unless_in_contact(source: SourceTask, valid: Trajectory, checker) -> None:  # type: ignore[no-untyped-def]
+def test_object_inside_table_fails_unless_in_contact(
+    source: SourceTask, valid: Trajectory, checker: TrajectoryChecker
+) -> None:
     traj = edited(valid)
     traj.objects[OBJECT][3:7, 2, 3] -= 0.03  # 3 cm of the box below the table top
     report = checker.check(traj, source)
@@ -330,7 +368,9 @@ def test_object_inside_table_fails_unless_in_contact(source: SourceTask, valid: 
     assert checker.check(traj, source).ok
 
 
-def test_replay_joint_offset_fails_replay_ee(robot: Robot, source: SourceTask, valid: Trajectory, checker) -> None:  # type: ignore[no-untyped-def]
+def test_replay_joint_offset_fails_replay_ee(
+    robot: Robot, source: SourceTask, valid: Trajectory, checker: TrajectoryChecker
+) -> None:
     traj = edited(valid)
     seg = traj.segments[2]
     i = seg.start + 10
@@ -346,7 +386,9 @@ def test_replay_joint_offset_fails_replay_ee(robot: Robot, source: SourceTask, v
     assert report.counts["robot_scene"] == report.counts["camera"] == 0
 
 
-def test_stale_camera_pose_fails_camera(source: SourceTask, valid: Trajectory, checker) -> None:  # type: ignore[no-untyped-def]
+def test_stale_camera_pose_fails_camera(
+    source: SourceTask, valid: Trajectory, checker: TrajectoryChecker
+) -> None:
     traj = edited(valid)
     assert np.linalg.norm(traj.base[45, :2] - traj.base[44, :2]) > 0.013  # cruising at 0.4 m/s
     traj.cameras["head"][45] = traj.cameras["head"][44]
@@ -375,7 +417,10 @@ def _standing(robot: Robot, valid: Trajectory, bases: np.ndarray) -> Trajectory:
 
 
 def test_teleport_fails_base_limits_and_dense_check_finds_the_post(
-    robot: Robot, source: SourceTask, valid: Trajectory, checker  # type: ignore[no-untyped-def]
+    robot: Robot,
+    source: SourceTask,
+    valid: Trajectory,
+    checker: TrajectoryChecker,
 ) -> None:
     x0 = POST_XY[0] - 0.25
     bases = np.array([(x0, TELEPORT_Y, 0.0)] * 3 + [(x0 + 0.5, TELEPORT_Y, 0.0)] * 3)
@@ -391,7 +436,9 @@ def test_teleport_fails_base_limits_and_dense_check_finds_the_post(
     assert failing(far) == {"base_limits": 2}
 
 
-def test_navigation_visibility(robot: Robot, source: SourceTask, valid: Trajectory, checker) -> None:  # type: ignore[no-untyped-def]
+def test_navigation_visibility(
+    robot: Robot, source: SourceTask, valid: Trajectory, checker: TrajectoryChecker
+) -> None:
     # the target under the table top is inside the image on every navigation frame but occluded
     nav = valid.segments[0]
     assert pinhole_visible(robot, valid.cameras["head"][nav.start : nav.end], HIDDEN_POSE[:3, 3]).all()
@@ -409,7 +456,9 @@ def test_navigation_visibility(robot: Robot, source: SourceTask, valid: Trajecto
     assert report.counts["visibility"] == 1
 
 
-def test_bad_input_is_a_typed_error(robot: Robot, source: SourceTask, valid: Trajectory, checker) -> None:  # type: ignore[no-untyped-def]
+def test_bad_input_is_a_typed_error(
+    robot: Robot, source: SourceTask, valid: Trajectory, checker: TrajectoryChecker
+) -> None:
     traj = edited(valid)
     traj.robot_id = "tiago"
     with pytest.raises(TrajectoryCheckError, match="robot 'tiago'"):

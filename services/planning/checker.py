@@ -124,7 +124,8 @@ class CheckConfig:
                 raise TrajectoryCheckError(f"CheckConfig.{name} must be finite and > 0, got {v}")
         if not 0.0 <= self.min_nav_visible_fraction <= 1.0:
             raise TrajectoryCheckError(
-                f"CheckConfig.min_nav_visible_fraction must lie in [0, 1], got {self.min_nav_visible_fraction}"
+                "CheckConfig.min_nav_visible_fraction must lie in [0, 1], "
+                f"got {self.min_nav_visible_fraction}"
             )
         if self.acceleration_limit is not None and not self.acceleration_limit > 0.0:
             raise TrajectoryCheckError(
@@ -168,9 +169,9 @@ class CheckReport:
 # ---- pure math (numpy) -------------------------------------------------------------------------------
 
 
-def quat_xyzw_to_matrix(q: ArrayLike) -> FloatArray:
+def quat_xyzw_to_matrix(quat_xyzw: ArrayLike) -> FloatArray:
     """Rotation matrices (..., 3, 3) of unit quaternions (..., 4) in pybullet's ``(x, y, z, w)`` order."""
-    q = np.asarray(q, dtype=float)
+    q = np.asarray(quat_xyzw, dtype=float)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     R = np.empty((*q.shape[:-1], 3, 3))
@@ -186,13 +187,18 @@ def quat_xyzw_to_matrix(q: ArrayLike) -> FloatArray:
     return R
 
 
-def matrix_to_quat_xyzw(R: ArrayLike) -> FloatArray:
+def matrix_to_quat_xyzw(rotation: ArrayLike) -> FloatArray:
     """Unit quaternion ``(x, y, z, w)`` of one rotation matrix (3, 3) (Shepperd's method)."""
-    R = np.asarray(R, dtype=float)
+    R = np.asarray(rotation, dtype=float)
     tr = float(np.trace(R))
     if tr > 0:
         s = 2.0 * math.sqrt(tr + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+        q = [
+            float(R[2, 1] - R[1, 2]) / s,
+            float(R[0, 2] - R[2, 0]) / s,
+            float(R[1, 0] - R[0, 1]) / s,
+            0.25 * s,
+        ]
     else:
         i = int(np.argmax(np.diag(R)))
         j, k = (i + 1) % 3, (i + 2) % 3
@@ -201,24 +207,24 @@ def matrix_to_quat_xyzw(R: ArrayLike) -> FloatArray:
         v[i] = 0.25 * s
         v[j] = (R[j, i] + R[i, j]) / s
         v[k] = (R[k, i] + R[i, k]) / s
-        q = [v[0], v[1], v[2], (R[k, j] - R[j, k]) / s]
+        q = [float(v[0]), float(v[1]), float(v[2]), float(R[k, j] - R[j, k]) / s]
     out = np.asarray(q, dtype=float)
     return out / np.linalg.norm(out)
 
 
 def poses_from_pybullet(pos: ArrayLike, quat_xyzw: ArrayLike) -> FloatArray:
     """4x4 poses (..., 4, 4) from positions (..., 3) and pybullet quaternions (..., 4)."""
-    pos = np.asarray(pos, dtype=float)
-    T = np.zeros((*pos.shape[:-1], 4, 4))
+    p_world = np.asarray(pos, dtype=float)
+    T = np.zeros((*p_world.shape[:-1], 4, 4))
     T[..., :3, :3] = quat_xyzw_to_matrix(quat_xyzw)
-    T[..., :3, 3] = pos
+    T[..., :3, 3] = p_world
     T[..., 3, 3] = 1.0
     return T
 
 
-def rigid_inverse(T: ArrayLike) -> FloatArray:
-    """Inverse of rigid transforms (..., 4, 4)."""
-    T = np.asarray(T, dtype=float)
+def rigid_inverse(T_a_b: ArrayLike) -> FloatArray:
+    """``T_b_a`` from rigid transforms ``T_a_b`` (..., 4, 4)."""
+    T = np.asarray(T_a_b, dtype=float)
     Rt = np.swapaxes(T[..., :3, :3], -1, -2)
     out = np.zeros_like(T)
     out[..., :3, :3] = Rt
@@ -379,7 +385,6 @@ class TrajectoryChecker:
         self.link_index[base_name] = -1
         self.link_name = {j: name for name, j in self.link_index.items()}
         self._parent = {j: int(info[16]) for j, info in enumerate(infos)}
-        self._joint_type = {j: int(info[2]) for j, info in enumerate(infos)}
         self._limits = {j: (float(info[8]), float(info[9]), float(info[11])) for j, info in enumerate(infos)}
         self.collision_links = [
             j for j in range(-1, n) if p.getCollisionShapeData(self.body, j, physicsClientId=c)
@@ -400,8 +405,8 @@ class TrajectoryChecker:
         self._actuated = {self.joint_index[n] for n in self.robot.joint_names if n in self.joint_index}
 
     def _static_mesh_bodies(self, V: FloatArray, F: NDArray[np.int64], group: int, mask: int) -> list[int]:
-        """Concave static triangle-mesh bodies (chunked to fit pybullet's command buffer, faces sorted along
-        x so each chunk's bounding box stays compact for the broadphase)."""
+        """Concave static triangle-mesh bodies, chunked to fit pybullet's command buffer (faces sorted along
+        x, so each chunk is compact and a query far from it ends at its BVH root)."""
         if len(F) == 0:
             return []
         c = self.client
@@ -457,13 +462,12 @@ class TrajectoryChecker:
         for a_i, a in enumerate(links):
             for b in links[a_i + 1 :]:
                 ma, mb_ = mb[a], mb[b]
-                if ma == mb_ or parent_mb[ma] == mb_ or parent_mb[mb_] == ma:
-                    excluded.add((a, b))
-                elif frozenset((self.link_name[a], self.link_name[b])) in skip:
+                rigid_or_adjacent = ma == mb_ or parent_mb[ma] == mb_ or parent_mb[mb_] == ma
+                if rigid_or_adjacent or frozenset((self.link_name[a], self.link_name[b])) in skip:
                     excluded.add((a, b))
         for a, b in excluded:
             p.setCollisionFilterPair(body, body, a, b, 0, physicsClientId=c)
-        self._set_robot(np.zeros(3), self.robot.neutral_joints(), list(self.robot.joint_names))
+        self._reset_posture()
         p.performCollisionDetection(physicsClientId=c)
         structural = set()
         for cp in p.getContactPoints(body, body, physicsClientId=c):
@@ -476,6 +480,7 @@ class TrajectoryChecker:
 
     # ---- state --------------------------------------------------------------------------------------
     def _set_base(self, base: FloatArray) -> None:
+        """Planar base pose ``(x, y, yaw)`` (world); pybullet places the base's inertial frame."""
         x, y, yaw = (float(v) for v in base)
         T = np.eye(4)
         T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
@@ -485,10 +490,21 @@ class TrajectoryChecker:
             self.body, T[:3, 3].tolist(), matrix_to_quat_xyzw(T[:3, :3]).tolist(), physicsClientId=self.client
         )
 
-    def _set_robot(self, base: FloatArray, joints: FloatArray, names: list[str]) -> None:
+    def _set_robot(self, base: FloatArray, joints: FloatArray, idx: list[int]) -> None:
+        """Base pose and the joints at pybullet joint indices ``idx``."""
         self._set_base(base)
-        idx = [self.joint_index[n] for n in names]
         p.resetJointStatesMultiDof(self.body, idx, [[float(v)] for v in joints], physicsClientId=self.client)
+
+    def _reset_posture(self) -> None:
+        """Neutral joints and open hands: nothing a trajectory leaves out keeps a previous check's value."""
+        idx = [self.joint_index[n] for n in self.robot.joint_names if n in self.joint_index]
+        values = [
+            v
+            for n, v in zip(self.robot.joint_names, self.robot.neutral_joints(), strict=True)
+            if n in self.joint_index
+        ]
+        self._set_robot(np.zeros(3), np.asarray(values), idx)
+        self._set_grippers(dict.fromkeys(self.robot.spec.arms, 0.0))
 
     def _set_grippers(self, closures: dict[str, float]) -> None:
         for arm, closure in closures.items():
@@ -525,11 +541,21 @@ class TrajectoryChecker:
             best = min(best, found)
         return best
 
-    def _self(self) -> tuple[float, int, int]:
+    def _self(self, tol: float) -> tuple[float, int, int]:
+        """Deepest self-contact deeper than ``tol`` (inf if none) and its links. The broadphase's contact
+        manifolds find candidate pairs; each is confirmed by a fresh closest-point query."""
+        c, body = self.client, self.body
+        deepest: dict[tuple[int, int], float] = {}
+        for cp in p.getContactPoints(body, body, physicsClientId=c):
+            if cp[8] < -tol:
+                pair = (int(cp[3]), int(cp[4]))
+                deepest[pair] = min(deepest.get(pair, 0.0), float(cp[8]))
         d, a, b = math.inf, -2, -2
-        for cp in p.getContactPoints(self.body, self.body, physicsClientId=self.client):
-            if cp[8] < d:
-                d, a, b = float(cp[8]), int(cp[3]), int(cp[4])
+        for la, lb in deepest:
+            fresh = p.getClosestPoints(body, body, 0.0, linkIndexA=la, linkIndexB=lb, physicsClientId=c)
+            df = min((float(x[8]) for x in fresh), default=math.inf)
+            if df < d:
+                d, a, b = df, la, lb
         return d, a, b
 
     # ---- the check ----------------------------------------------------------------------------------
@@ -548,7 +574,8 @@ class TrajectoryChecker:
         msgs = _Messages(cfg)
         tol = cfg.penetration_tol_m
         n = traj.n_frames
-        names = list(traj.joint_names)
+        idx = [self.joint_index[name] for name in traj.joint_names]
+        self._reset_posture()
         base = np.asarray(traj.base, dtype=float)
         joints = np.asarray(traj.joints, dtype=float)
 
@@ -567,7 +594,7 @@ class TrajectoryChecker:
         checked = 0
         grip_last: dict[str, float] = {}
         for i in range(n):
-            self._set_robot(base[i], joints[i], names)
+            self._set_robot(base[i], joints[i], idx)
             grip = {a: float(g[i]) for a, g in traj.grippers.items()}
             if grip != grip_last:
                 self._set_grippers(grip)
@@ -589,11 +616,12 @@ class TrajectoryChecker:
                     f"frame {i}: robot link {self.link_name[link]} penetrates the scene by {_cm(d)}",
                     frame=i,
                 )
-            ds, la, lb = self._self()
+            ds, la, lb = self._self(tol)
             if ds < -tol:
                 msgs.add(
                     "self",
-                    f"frame {i}: robot links {self.link_name[la]} and {self.link_name[lb]} overlap by {_cm(ds)}",
+                    f"frame {i}: robot links {self.link_name[la]} and {self.link_name[lb]} "
+                    f"overlap by {_cm(ds)}",
                     frame=i,
                 )
             for name in objects:
@@ -622,7 +650,7 @@ class TrajectoryChecker:
                     base[i], base[i + 1], joints[i], joints[i + 1], int(substeps[i])
                 )
                 for s, bm, qm in zip(fr, b_mid, q_mid, strict=True):
-                    self._set_robot(bm, qm, names)
+                    self._set_robot(bm, qm, idx)
                     p.performCollisionDetection(physicsClientId=c)
                     checked += 1
                     d, link = self._robot_scene()
@@ -633,12 +661,12 @@ class TrajectoryChecker:
                             f"penetrates the scene by {_cm(d)}",
                             between=i,
                         )
-                    ds, la, lb = self._self()
+                    ds, la, lb = self._self(tol)
                     if ds < -tol:
                         msgs.add(
                             "self",
-                            f"between frames {i} and {i + 1} (at {s:.2f}): robot links {self.link_name[la]} and "
-                            f"{self.link_name[lb]} overlap by {_cm(ds)}",
+                            f"between frames {i} and {i + 1} (at {s:.2f}): robot links "
+                            f"{self.link_name[la]} and {self.link_name[lb]} overlap by {_cm(ds)}",
                             between=i,
                         )
 
@@ -721,7 +749,8 @@ class TrajectoryChecker:
                 j = int(np.argmax(ratio[i]))
                 msgs.add(
                     "velocity",
-                    f"frame {i}->{i + 1}: joint {names[j]} moves at {abs(v[i, j]):.3f}/s > limit {vmax[j]:.3f}/s",
+                    f"frame {i}->{i + 1}: joint {names[j]} moves at {abs(v[i, j]):.3f}/s "
+                    f"> limit {vmax[j]:.3f}/s",
                     frame=int(i),
                 )
         if len(q) >= 3:
@@ -731,7 +760,8 @@ class TrajectoryChecker:
                 j = int(np.argmax(np.abs(a[k])))
                 msgs.add(
                     "acceleration",
-                    f"frame {k + 1}: joint {names[j]} accelerates at {abs(a[k, j]):.3f}/s^2 > limit {amax:.3f}/s^2",
+                    f"frame {k + 1}: joint {names[j]} accelerates at {abs(a[k, j]):.3f}/s^2 "
+                    f"> limit {amax:.3f}/s^2",
                     frame=int(k + 1),
                 )
         self._check_base_limits(np.asarray(traj.base, dtype=float), fps, msgs)
@@ -746,13 +776,15 @@ class TrajectoryChecker:
         for i in np.flatnonzero(speed > spec.max_linear_velocity * cfg.velocity_tol):
             msgs.add(
                 "base_limits",
-                f"frame {i}->{i + 1}: base moves at {speed[i]:.3f} m/s > limit {spec.max_linear_velocity:.3f} m/s",
+                f"frame {i}->{i + 1}: base moves at {speed[i]:.3f} m/s "
+                f"> limit {spec.max_linear_velocity:.3f} m/s",
                 frame=int(i),
             )
         for i in np.flatnonzero(np.abs(w) > spec.max_angular_velocity * cfg.velocity_tol):
             msgs.add(
                 "base_limits",
-                f"frame {i}->{i + 1}: base turns at {abs(w[i]):.3f} rad/s > limit {spec.max_angular_velocity:.3f}",
+                f"frame {i}->{i + 1}: base turns at {abs(w[i]):.3f} rad/s "
+                f"> limit {spec.max_angular_velocity:.3f} rad/s",
                 frame=int(i),
             )
         if len(base) < 3:
@@ -762,7 +794,8 @@ class TrajectoryChecker:
         for k in np.flatnonzero(acc > spec.max_linear_acceleration * cfg.acceleration_tol):
             msgs.add(
                 "base_limits",
-                f"frame {k + 1}: base accelerates at {acc[k]:.3f} m/s^2 > limit {spec.max_linear_acceleration:.3f}",
+                f"frame {k + 1}: base accelerates at {acc[k]:.3f} m/s^2 "
+                f"> limit {spec.max_linear_acceleration:.3f} m/s^2",
                 frame=int(k + 1),
             )
         for k in np.flatnonzero(alpha > spec.max_angular_acceleration * cfg.acceleration_tol):
@@ -802,8 +835,8 @@ class TrajectoryChecker:
                 for k in np.flatnonzero(bad):
                     msgs.add(
                         "replay_ee",
-                        f"frame {seg.start + k}: {arm} end effector is {1e3 * pos[k]:.2f} mm / {rot[k]:.2f} deg "
-                        f"from its replay target (segment {seg.label!r}, source frame {k})",
+                        f"frame {seg.start + k}: {arm} end effector is {1e3 * pos[k]:.2f} mm / "
+                        f"{rot[k]:.2f} deg from its replay target (segment {seg.label!r}, source frame {k})",
                         frame=int(seg.start + k),
                     )
         return max_pos, max_rot
@@ -815,7 +848,8 @@ class TrajectoryChecker:
             for i in np.flatnonzero((pos > cfg.camera_pos_tol_m) | (rot > cfg.camera_rot_tol_deg)):
                 msgs.add(
                     "camera",
-                    f"frame {i}: camera {cam} pose is {1e3 * pos[i]:.2f} mm / {rot[i]:.2f} deg from the robot's FK",
+                    f"frame {i}: camera {cam} pose is {1e3 * pos[i]:.2f} mm / {rot[i]:.2f} deg "
+                    "from the robot's FK",
                     frame=int(i),
                 )
 
@@ -846,8 +880,9 @@ class TrajectoryChecker:
             if frac < self.cfg.min_nav_visible_fraction:
                 msgs.add(
                     "visibility",
-                    f"navigation segment {seg.label!r} (frames {seg.start}-{seg.end - 1}): {target} is visible in "
-                    f"{100 * frac:.0f}% of frames < {100 * self.cfg.min_nav_visible_fraction:.0f}%",
+                    f"navigation segment {seg.label!r} (frames {seg.start}-{seg.end - 1}): "
+                    f"{target} is visible in {100 * frac:.0f}% of frames "
+                    f"< {100 * self.cfg.min_nav_visible_fraction:.0f}%",
                 )
         return out
 
