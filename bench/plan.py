@@ -68,6 +68,12 @@ def main() -> None:
     ap.add_argument("--placements", type=int, default=200)
     ap.add_argument("--robot", default="tiago_dual")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--layout",
+        type=int,
+        default=None,
+        help="plan in this exported sim layout instead of the source world",
+    )
     args = ap.parse_args()
 
     from services.demo.reader import open_bundle
@@ -93,10 +99,25 @@ def main() -> None:
             b, load_robot(b.manifest.robot_id), root / "recon/scene", root / "recon/objects"
         )
     robot = load_robot(args.robot)
-    mesh = trimesh.load(root / "recon/scene/scene_mesh.ply", force="mesh", process=False)
-    assert isinstance(mesh, trimesh.Trimesh)
     cfg = PlannerConfig()
-    world = build_planning_world("source", mesh, robot, cfg, source.driven_base, base_radius(robot) + 0.12)
+    if args.layout is None:
+        mesh = trimesh.load(root / "recon/scene/scene_mesh.ply", force="mesh", process=False)
+        assert isinstance(mesh, trimesh.Trimesh)
+        world = build_planning_world(
+            "source", mesh, robot, cfg, source.driven_base, base_radius(robot) + 0.12
+        )
+        start_near = source.driven_base
+    else:
+        import tempfile
+
+        from services.demo.sim.world_export import COLLIDER, SPLATS, export_world
+        from services.reconstruction.importers import import_splat_world
+
+        with tempfile.TemporaryDirectory() as tmp:
+            export_world(args.layout, Path(tmp))
+            mesh = import_splat_world(Path(tmp) / SPLATS, Path(tmp) / COLLIDER, metres_per_unit=1.0).mesh
+        world = build_planning_world(f"sim_layout/{args.layout}", mesh, robot, cfg)
+        start_near = None
     rng = np.random.default_rng(args.seed)
     confs = configure_world(
         source,
@@ -105,6 +126,8 @@ def main() -> None:
         swept_radius(robot, robot.new_data(), robot.carried_joints()),
         args.placements,
         rng,
+        robot_radius_floor_m=base_radius(robot),
+        start_near=start_near,
     )
     checker = TrajectoryChecker(
         robot, mesh.vertices, mesh.faces, {n: o.mesh for n, o in source.objects.items()}

@@ -27,10 +27,10 @@ def planned(recorded_demo: tuple[Path, Path], tmp_path_factory: pytest.TempPathF
     spec = TaskSpec(
         stop_after="plan",
         robots=["tiago_dual", "tiago"],  # the demo's robot and a cross-embodiment target
-        scenes=ScenesSpec(source=True, sim_layouts=[1], placements_per_scene=4),  # + cross-environment
+        scenes=ScenesSpec(source=True, sim_layouts=[1], placements_per_scene=8),  # + cross-environment
         trajectories_per_scene=1,
         plan_shard_size=1,
-        planning=PlanningSpec(attempts_per_trajectory=3),
+        planning=PlanningSpec(attempts_per_trajectory=6),
         reconstruction=ReconstructionSpec(frame_stride=6, held_out_views=3, splat_spacing_m=0.015),
     )
     view = run_job(bundle_dir, spec.model_dump(mode="json"), out, console=Console(quiet=True))
@@ -86,16 +86,17 @@ def test_every_attempt_is_accounted_for_and_accepted_trajectories_recheck(planne
     [(_, task_json)] = _artifacts(planned, "reconstruct", "source_task.json")
     source = SourceTask.load(task_json.parent)
     meshes = dict(_artifacts(planned, "reconstruct", "scene_mesh.ply"))  # shard 0 source, 1 layout 1
-    accepted = 0
+    accepted: dict[tuple[str, str], int] = {}
     for _, report_path in _artifacts(planned, "plan", "plan_report.json"):
         report = json.loads(report_path.read_text())
+        accepted.setdefault((report["world"], report["robot"]), 0)
         for t in report["trajectories"]:
             assert t["attempts"]
             for a in t["attempts"]:
                 assert a["ok"] or a["cause"] in (*FAILURE_CAUSES, "check"), a
         for traj_path in sorted(report_path.parent.glob("trajectory_*.npz")):
             traj = Trajectory.load(traj_path)
-            accepted += 1
+            accepted[(report["world"], report["robot"])] += 1
             assert traj.robot_id == report["robot"] and traj.feasibility["check"]["ok"]
             for c in traj.feasibility["contacts"]:
                 assert c["replay_max_pos_err_mm"] <= 2.0 and c["replay_max_rot_err_deg"] <= 1.0
@@ -108,3 +109,47 @@ def test_every_attempt_is_accounted_for_and_accepted_trajectories_recheck(planne
             ) as checker:
                 assert checker.check(traj, source).ok
     print(f"accepted trajectories: {accepted}")
+    # drop_trash generated in the exported second world (cross-environment), for the demo's robot and
+    # for the one-armed tiago (cross-embodiment)
+    assert accepted[("sim_layout/1", "tiago_dual")] >= 1, accepted
+    assert accepted[("sim_layout/1", "tiago")] >= 1, accepted
+
+
+def _walled_world() -> trimesh.Trimesh:
+    """An 8 x 8 m floor with a 2 x 2 m closet walled on all four sides, a 0.75 m table inside it."""
+    parts = [trimesh.creation.box((8.0, 8.0, 0.02), transform=_at(0.0, 0.0, -0.01))]
+    for x, y, sx, sy in [
+        (2.0, 1.0, 2.2, 0.1),
+        (2.0, -1.0, 2.2, 0.1),
+        (1.0, 0.0, 0.1, 2.0),
+        (3.0, 0.0, 0.1, 2.0),
+    ]:
+        parts.append(trimesh.creation.box((sx, sy, 2.0), transform=_at(x, y, 1.0)))
+    parts.append(trimesh.creation.box((0.8, 0.8, 0.04), transform=_at(2.0, 0.0, 0.73)))
+    return trimesh.util.concatenate(parts)
+
+
+def _at(x: float, y: float, z: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def test_placement_behind_a_wall_is_a_recorded_failure(planned: dict) -> None:
+    from services.planning.planner import TrajectoryPlanner, build_planning_world
+    from services.planning.trajectory import PlanFailure
+
+    [(_, task_json)] = _artifacts(planned, "reconstruct", "source_task.json")
+    source = SourceTask.load(task_json.parent)
+    robot = load_robot("tiago_dual")
+    world = build_planning_world("walled", _walled_world(), robot)
+    planner = TrajectoryPlanner(robot, world, source)
+    can, bin_ = source.contacts[0], source.contacts[1]
+    bottom = float(source.objects["cola_can"].mesh.vertices[:, 2].min())
+    T_can = _at(2.0, 0.0, 0.75 - bottom + 0.002)
+    T_can[:3, :3] = can.T_world_obj_ref[:3, :3]
+    T_bin = bin_.T_world_obj_ref.copy()
+    T_bin[:2, 3] = (-2.0, -2.0)
+    res = planner.plan({0: T_can, 1: T_bin}, np.array([-1.0, 0.0, 0.0]), seed=0)
+    assert isinstance(res, PlanFailure), "a can inside a closed closet must not yield a trajectory"
+    assert res.contact == 0 and res.cause in FAILURE_CAUSES

@@ -30,10 +30,10 @@ class BaseCandidateConfig:
     (planar object-to-base distance, m), ``rays`` bearings fanned over +-``ray_spread_deg`` about the
     reference pose's bearing from the object; ``include_source`` puts the reference pose itself first."""
 
-    rings: int = 4
+    rings: int = 6
     radius_min_m: float = 0.45
     radius_max_m: float = 1.0
-    rays: int = 12
+    rays: int = 16
     ray_spread_deg: float = 180.0
     include_source: bool = True
 

@@ -81,6 +81,7 @@ _GROUP_ROBOT = 32
 _MAX_CHUNK_FACES = 40_000
 _RAY_BATCH = 16_000  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE is 16384
 _LIMIT_EPS = 1e-6  # rad or m: float noise allowed past a position limit
+CONTACT_ACCEL_FACTOR = 1.5
 _RAY_STOP_SHORT_M = 0.05
 
 
@@ -93,6 +94,9 @@ class CheckConfig:
     """Tolerances of :class:`TrajectoryChecker` (metres, degrees, radians; ratios are over the limits)."""
 
     penetration_tol_m: float = 0.002  # deeper than this is a collision
+    # pybullet collides the convex hulls of link meshes, which overlap where the meshes (what the planner
+    # checks, keeping 1 cm between links) do not, e.g. torso vs upper arm by up to ~6 mm
+    self_penetration_tol_m: float = 0.01
     ee_pos_tol_m: float = 0.002
     ee_rot_tol_deg: float = 1.0
     min_nav_visible_fraction: float = 0.0
@@ -109,6 +113,7 @@ class CheckConfig:
     def __post_init__(self) -> None:
         positive = (
             "penetration_tol_m",
+            "self_penetration_tol_m",
             "ee_pos_tol_m",
             "ee_rot_tol_deg",
             "dense_max_joint_step_rad",
@@ -579,7 +584,7 @@ class TrajectoryChecker:
         base = np.asarray(traj.base, dtype=float)
         joints = np.asarray(traj.joints, dtype=float)
 
-        self._check_limits(traj, msgs)
+        self._check_limits(traj, msgs, source)
 
         ee_links = {arm: self.link_index[spec.ee_frame] for arm, spec in self.robot.spec.arms.items()}
         cam_links = {cam: self.link_index[self.robot.camera(cam).frame] for cam in traj.cameras}
@@ -616,7 +621,7 @@ class TrajectoryChecker:
                     f"frame {i}: robot link {self.link_name[link]} penetrates the scene by {_cm(d)}",
                     frame=i,
                 )
-            ds, la, lb = self._self(tol)
+            ds, la, lb = self._self(cfg.self_penetration_tol_m)
             if ds < -tol:
                 msgs.add(
                     "self",
@@ -661,7 +666,7 @@ class TrajectoryChecker:
                             f"penetrates the scene by {_cm(d)}",
                             between=i,
                         )
-                    ds, la, lb = self._self(tol)
+                    ds, la, lb = self._self(cfg.self_penetration_tol_m)
                     if ds < -tol:
                         msgs.add(
                             "self",
@@ -723,7 +728,7 @@ class TrajectoryChecker:
                 )
 
     # ---- limits -------------------------------------------------------------------------------------
-    def _check_limits(self, traj: Trajectory, msgs: _Messages) -> None:
+    def _check_limits(self, traj: Trajectory, msgs: _Messages, source: SourceTask | None = None) -> None:
         cfg, fps = self.cfg, float(traj.fps)
         q = np.asarray(traj.joints, dtype=float)
         names = list(traj.joint_names)
@@ -755,13 +760,30 @@ class TrajectoryChecker:
                 )
         if len(q) >= 3:
             amax = cfg.acceleration_limit or self.robot.spec.joint_acceleration_limit
+            # replayed contact frames are held to the demo's own peak acceleration there (x1.5) when it is
+            # higher: a replay cannot be smoother than the demonstration it replays
+            amax_frame = np.full(len(q), float(amax))
+            if source is not None:
+                for seg in traj.segments:
+                    if (
+                        seg.kind != "contact"
+                        or seg.contact is None
+                        or not 0 <= seg.contact < len(source.contacts)
+                    ):
+                        continue
+                    js = np.asarray(source.contacts[seg.contact].joints, dtype=float)
+                    js = js[seg.source_start : seg.source_start + (seg.end - seg.start)]
+                    peak = float(np.abs(np.diff(js, 2, axis=0)).max()) * fps * fps if len(js) >= 3 else 0.0
+                    lo, hi = max(seg.start - 1, 0), min(seg.end + 1, len(q))
+                    amax_frame[lo:hi] = np.maximum(amax_frame[lo:hi], CONTACT_ACCEL_FACTOR * peak)
             a = (q[2:] - 2 * q[1:-1] + q[:-2]) * fps * fps
-            for k in np.flatnonzero((np.abs(a) > amax * cfg.acceleration_tol).any(axis=1)):
+            limit = amax_frame[1:-1, None]
+            for k in np.flatnonzero((np.abs(a) > limit * cfg.acceleration_tol).any(axis=1)):
                 j = int(np.argmax(np.abs(a[k])))
                 msgs.add(
                     "acceleration",
                     f"frame {k + 1}: joint {names[j]} accelerates at {abs(a[k, j]):.3f}/s^2 "
-                    f"> limit {amax:.3f}/s^2",
+                    f"> limit {amax_frame[k + 1]:.3f}/s^2",
                     frame=int(k + 1),
                 )
         self._check_base_limits(np.asarray(traj.base, dtype=float), fps, msgs)
@@ -828,7 +850,8 @@ class TrajectoryChecker:
                         "replay_ee", f"contact segment {seg.label!r}: {self.robot.id} has no arm {arm!r}"
                     )
                     continue
-                target = T_delta @ np.asarray(contact.T_world_ee[arm], dtype=float)
+                window = slice(seg.source_start, seg.source_start + (seg.end - seg.start))
+                target = T_delta @ np.asarray(contact.T_world_ee[arm], dtype=float)[window]
                 pos, rot = pose_distance(T_ee[arm][seg.start : seg.end], target)
                 max_pos, max_rot = max(max_pos, float(pos.max())), max(max_rot, float(rot.max()))
                 bad = (pos > cfg.ee_pos_tol_m) | (rot > cfg.ee_rot_tol_deg)
@@ -924,8 +947,11 @@ def _replay_problem(seg: TrajectorySegment, source: SourceTask) -> str | None:
     if seg.T_delta is None or np.asarray(seg.T_delta).shape != (4, 4):
         return "no 4x4 relocation T_delta"
     contact = source.contacts[seg.contact]
-    if seg.end - seg.start != contact.n_frames:
-        return f"{seg.end - seg.start} frames for the source contact's {contact.n_frames}"
+    if seg.source_start < 0 or seg.source_start + (seg.end - seg.start) > contact.n_frames:
+        return (
+            f"frames {seg.source_start}..{seg.source_start + seg.end - seg.start} of the source contact's "
+            f"{contact.n_frames}"
+        )
     missing = [a for a in seg.arms if a not in contact.T_world_ee]
     if missing:
         return f"the source contact has no end-effector poses for arms {missing}"

@@ -30,6 +30,8 @@ from services.scenes.mesh_collision import MeshBody, bvh_from_arrays
 
 IntArray = NDArray[np.int64]
 
+SELF_MARGIN_M = 0.01
+
 
 @dataclass(frozen=True)
 class CollisionConfig:
@@ -74,6 +76,7 @@ class CollisionWorld:
         self.cfg = cfg
         checker = self_checker or SelfCollisionChecker(robot)
         self._self_pairs = [(p.first, p.second) for p in checker.geom_model.collisionPairs]
+        self._self_margins = _self_margins(robot, checker)
         self._base = checker.geom_model.copy()
         self._base.removeAllCollisionPairs()
         self.n_robot_geoms = len(self._base.geometryObjects)
@@ -118,7 +121,10 @@ class CollisionQuery:
         gm = world._base.copy()
         n_rob = world.n_robot_geoms
         self._object_pairs: dict[str, list[int]] = {}
-        pairs: list[tuple[int, int, float]] = [(a, b, 0.0) for a, b in world._self_pairs]
+        # self pairs keep SELF_MARGIN_M: the checker (and a real controller) sees convex hulls of the links
+        pairs: list[tuple[int, int, float]] = [
+            (a, b, m) for (a, b), m in zip(world._self_pairs, world._self_margins, strict=True)
+        ]
         pairs += [(i, t, cfg.scene_margin_m) for i in range(n_rob) for t in world._tiles]
         obj_ids: dict[str, int] = {}
         for name, (body, T) in placed.items():
@@ -189,6 +195,21 @@ class CollisionQuery:
                 p = gm.collisionPairs[k]
                 out.append((self._names[p.first], self._names[p.second]))
         return out
+
+
+def _self_margins(robot: Robot, checker: SelfCollisionChecker) -> list[float]:
+    """Per self-collision pair: ``SELF_MARGIN_M``, or 0 for pairs already that close in the neutral or the
+    carried posture (links two joints apart along an arm, always near each other)."""
+    gm = checker.geom_model.copy()
+    gd = pin.GeometryData(gm)
+    for k in range(len(gm.collisionPairs)):
+        gd.collisionRequests[k].security_margin = SELF_MARGIN_M
+    data = robot.new_data()
+    close: set[int] = set()
+    for joints in (robot.neutral_joints(), robot.carried_joints()):
+        pin.computeCollisions(robot.model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints), False)
+        close |= {k for k, r in enumerate(gd.collisionResults) if r.isCollision()}
+    return [0.0 if k in close else SELF_MARGIN_M for k in range(len(gm.collisionPairs))]
 
 
 def _hand_links(robot: Robot, arm: str) -> set[str]:

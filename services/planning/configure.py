@@ -12,14 +12,16 @@ occupancy grid, 1-4 m from the first contact's object, with a random heading.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import trimesh
+from scipy import ndimage
 
 from services.planning.occupancy import OccupancyGrid2D
-from services.planning.source_task import SourceTask
+from services.planning.source_task import SourceContact, SourceTask
 from services.planning.transforms import rot_z, yaw_of
 from services.scenes.mesh_collision import MeshBody
 from services.scenes.placement import PlacementConfig, sample_configurations
@@ -34,8 +36,12 @@ from services.scenes.regions import (
 from services.scenes.support import SupportSurface, detect_support_surfaces
 
 FloatArray = np.ndarray
+BoolArray = np.ndarray
 
 FLOOR_HEIGHT_M = 0.12  # a source support lower than this is the floor
+REACH_SLACK_M = 0.03
+FINAL_APPROACH_M = 0.6  # as the planner's: the last leg to a base goal is driven straight in
+REACH_OVERSAMPLE = 3
 
 
 @dataclass
@@ -67,12 +73,15 @@ def sample_start_base(
     radius_m: float,
     rng: np.random.Generator,
     distance_m: tuple[float, float] = (1.0, 4.0),
-    tries: int = 500,
+    near: FloatArray | None = None,
+    region: BoolArray | None = None,
 ) -> FloatArray | None:
-    """A free base pose ``(x, y, yaw)`` between ``distance_m`` from ``target_xy``, clear by ``radius_m``
-    (the robot's sweep when it turns in place); ``None`` when none is found."""
-    h, w = grid.shape
-    free = np.argwhere(grid.clearance_m >= radius_m)
+    """A base pose ``(x, y, yaw)`` on a cell clear by ``radius_m`` (the robot's sweep when it turns in
+    place), ``distance_m`` from ``target_xy`` when possible, with a random heading; ``None`` when no cell is
+    clear. With ``near`` (M, 2) only cells within 0.5 m of those points count (the source world: where the
+    demo's robot drove, in the parts of the house it was seen to fit); with ``region`` only its cells."""
+    clear = grid.clearance_m >= radius_m
+    free = np.argwhere(clear & region if region is not None else clear)
     if len(free) == 0:
         return None
     centres = np.column_stack(
@@ -81,14 +90,78 @@ def sample_start_base(
             grid.origin_xy[1] + (free[:, 0] + 0.5) * grid.resolution_m,
         ]
     )
+    if near is not None and len(near):
+        close = (
+            np.min(np.linalg.norm(centres[:, None] - np.asarray(near)[None, :, :2], axis=2), axis=1) <= 0.5
+        )
+        if close.any():
+            centres = centres[close]
     d = np.linalg.norm(centres - np.asarray(target_xy)[None], axis=1)
     pool = centres[(d >= distance_m[0]) & (d <= distance_m[1])]
     if len(pool) == 0:
         pool = centres
-    for _ in range(tries):
-        xy = pool[rng.integers(len(pool))]
-        return np.array([xy[0], xy[1], rng.uniform(-math.pi, math.pi)])
-    return None
+    xy = pool[rng.integers(len(pool))]
+    return np.array([xy[0], xy[1], rng.uniform(-math.pi, math.pi)])
+
+
+def source_reach(contact: SourceContact) -> float:
+    """Planar distance (m) from the source base to the target object at the segment's reference frame."""
+    i = contact.ref
+    return float(np.linalg.norm(contact.base[i, :2] - contact.T_world_obj[i, :2, 3]))
+
+
+def drivable_region(grid: OccupancyGrid2D, radius_m: float, near: FloatArray | None = None) -> BoolArray:
+    """Cells a base of ``radius_m`` fits in and can drive between: the connected component of such cells
+    holding most of the points ``near`` (M, 2) (the demo's base path in the source world), else the
+    largest one. Objects placed out of reach of it could never be reached."""
+    fits = grid.clearance_m >= radius_m
+    labels, n = ndimage.label(fits)
+    if n == 0:
+        return fits
+    counts = np.bincount(labels.reshape(-1), minlength=n + 1)
+    counts[0] = 0
+    if near is not None and len(near):
+        rc = grid.cell_of(np.asarray(near)[:, :2])
+        h, w = grid.shape
+        inside = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
+        hit = np.bincount(labels[rc[inside, 0], rc[inside, 1]], minlength=n + 1)
+        hit[0] = 0
+        if hit.any():
+            counts = hit
+    return np.asarray(labels == int(np.argmax(counts)))
+
+
+def reachable_from(
+    grid: OccupancyGrid2D, region: BoolArray, base_radius_m: float
+) -> Callable[[FloatArray, float], bool]:
+    """``f(xy, reach)``: whether a base can stand ``reach`` (m) from the world point ``xy`` after driving
+    straight in from the nearest cell of ``region`` (the leg must clear the footprint radius)."""
+    if not region.any():
+        return lambda xy, reach: False
+    _, (rows, cols) = ndimage.distance_transform_edt(~region, return_indices=True)
+
+    def f(xy: FloatArray, reach: float) -> bool:
+        p = np.asarray(xy, dtype=float)[:2]
+        rc = grid.cell_of(p[None])[0]
+        h, w = grid.shape
+        if not (0 <= rc[0] < h and 0 <= rc[1] < w):
+            return False
+        r, c = rows[rc[0], rc[1]], cols[rc[0], rc[1]]
+        start = np.array(
+            [
+                grid.origin_xy[0] + (c + 0.5) * grid.resolution_m,
+                grid.origin_xy[1] + (r + 0.5) * grid.resolution_m,
+            ]
+        )
+        d = float(np.linalg.norm(p - start))
+        if d <= reach:
+            return True
+        if d > reach + FINAL_APPROACH_M:
+            return False
+        end = start + (p - start) * (d - reach) / d
+        return bool(grid.segment_free(start, end, base_radius_m))
+
+    return f
 
 
 def configure_world(
@@ -100,8 +173,13 @@ def configure_world(
     rng: np.random.Generator,
     proposer: RegionProposer | None = None,
     cfg: PlacementConfig | None = None,
+    robot_radius_floor_m: float = 0.3,
+    start_near: FloatArray | None = None,
 ) -> WorldConfigurations:
-    """``n`` configurations of ``mesh``'s world for the task (see the module docstring)."""
+    """``n`` configurations of ``mesh``'s world for the task (see the module docstring). A configuration
+    whose object lies farther from every cell a base of ``robot_radius_floor_m`` fits in than the source
+    base stood from it (plus ``REACH_SLACK_M``) is out of reach and skipped ("reachable by the robot"):
+    a can in the middle of a large table."""
     proposer = proposer or GeometricProposer()
     surfaces = detect_support_surfaces(mesh)
     requests = contact_requests(source)
@@ -111,12 +189,31 @@ def configure_world(
     # larger objects first: they are harder to fit
     order = sorted(requests, key=lambda k: -requests[k].object.radius_m)
     configs, failures = sample_configurations(
-        [(requests[k].object, regions[k], bodies[k]) for k in order], n, rng, scene, cfg
+        [(requests[k].object, regions[k], bodies[k]) for k in order],
+        REACH_OVERSAMPLE * n,
+        rng,
+        scene,
+        cfg,
+        max_attempts=2 * REACH_OVERSAMPLE * n,
     )
     failures = dict(failures)
     failures.setdefault("no_start_pose", 0)
-    out = []
+    failures.setdefault("out_of_reach", 0)
+    reach = {k: source_reach(c) + REACH_SLACK_M for k, c in enumerate(source.contacts)}
+    # where the robot can drive with its arms held (it turns in place at waypoints, sweeping its whole
+    # radius) and connected to the start: every object must be reachable from there by the final
+    # straight-in leg (FINAL_APPROACH_M, footprint only) and the source's own base-object distance
+    drivable = drivable_region(grid, robot_radius_m, start_near)
+    reachable = reachable_from(grid, drivable, robot_radius_floor_m)
+    out: list[dict[str, Any]] = []
     for conf in configs:
+        if len(out) == n:
+            break
+        if not all(
+            reachable(conf[f"contact{k}"].T_world_obj[:2, 3], reach[k]) for k in range(len(source.contacts))
+        ):
+            failures["out_of_reach"] += 1
+            continue
         placement = {}
         for k, c in enumerate(source.contacts):
             p = conf[f"contact{k}"]
@@ -126,7 +223,9 @@ def configure_world(
             T[:3, :3] = rot_z(p.yaw) @ rot_z(-yaw_of(T_src)) @ T_src[:3, :3]
             T[:3, 3] = p.T_world_obj[:3, 3]
             placement[k] = T
-        start = sample_start_base(grid, placement[0][:2, 3], robot_radius_m, rng)
+        start = sample_start_base(
+            grid, placement[0][:2, 3], robot_radius_m, rng, near=start_near, region=drivable
+        )
         if start is None:
             failures["no_start_pose"] += 1
             continue

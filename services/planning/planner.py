@@ -32,7 +32,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -44,7 +45,7 @@ from services.planning.base_candidates import BaseCandidateConfig, base_candidat
 from services.planning.base_path import BasePathConfig, plan_base_path, retime_base_path
 from services.planning.collision_world import CollisionConfig, CollisionQuery, CollisionWorld
 from services.planning.occupancy import OccupancyGrid2D, occupancy_from_mesh, with_known_floor
-from services.planning.source_task import SourceContact, SourceTask
+from services.planning.source_task import APPROACH_WINDOW_M, SourceContact, SourceTask, contact_window
 from services.planning.trajectory import PlanFailure, Trajectory, TrajectorySegment
 from services.planning.transforms import invert, pose_error, rot_z, wrap_angle
 from services.planning.visibility import (
@@ -63,6 +64,9 @@ from services.scenes.mesh_collision import MeshBody
 
 GRAVITY = 9.81
 FINAL_APPROACH_M = 0.6
+SWEEP_STRIDE = 3  # candidate paths are swept every 3rd frame; the committed one on every frame
+SWEEP_MARGIN_M = 0.005
+HEAD_LIMIT_MARGIN_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -89,7 +93,7 @@ class PlannerConfig:
     arm_acceleration: float = 2.0
     symmetric_yaw_variants: int = 4
     collision: CollisionConfig = CollisionConfig()
-    commit_tries: int = 4  # feasible candidates tried in cost order before the segment fails
+    commit_tries: int = 8  # feasible candidates tried in cost order before the segment fails
     grid_resolution_m: float = 0.05
     pause_s: float = 0.3  # still frames between phases (the robot settles, like an operator)
 
@@ -142,17 +146,21 @@ def base_radius(robot: Robot) -> float:
 
 
 def swept_radius(robot: Robot, data: Any, joints: FloatArray, margin_m: float = 0.05) -> float:
-    """Radius (m) of the disc about the base origin that the whole robot stays in while it turns in place
-    with ``joints`` held: the farthest point of its collision geometry's origins from the base z axis
-    (frames without geometry, like virtual sensor frames, do not count) plus ``margin_m``, at least the
-    footprint's radius."""
+    """Radius (m) of the disc about the base z axis that the whole robot stays in while it turns in place
+    with ``joints`` held: the farthest bounding sphere of its collision geometries (frames without
+    geometry, like virtual sensor frames, do not count) plus ``margin_m`` (the occupancy grid measures
+    clearance between cell centres), at least the footprint's radius."""
     import pinocchio as pin
 
-    gd = pin.GeometryData(robot.collision_model)
-    pin.updateGeometryPlacements(
-        robot.model, data, robot.collision_model, gd, robot.q((0.0, 0.0, 0.0), joints)
-    )
-    r = max(float(np.hypot(*g.translation[:2])) for g in gd.oMg)
+    gm = robot.collision_model
+    gd = pin.GeometryData(gm)
+    pin.updateGeometryPlacements(robot.model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints))
+    r = 0.0
+    for g, M in zip(gm.geometryObjects, gd.oMg, strict=True):
+        geom = g.geometry
+        geom.computeLocalAABB()
+        centre = M.act(np.asarray(geom.aabb_center, dtype=float))
+        r = max(r, float(np.hypot(centre[0], centre[1])) + float(geom.aabb_radius))
     return max(base_radius(robot), r + margin_m)
 
 
@@ -197,7 +205,6 @@ class TrajectoryPlanner:
         self.robot = robot
         self.world = world
         self.source = source
-        self.cfg = cfg
         self.data = robot.new_data()
         self.bodies = {n: MeshBody.from_trimesh(o.mesh) for n, o in source.objects.items()}
         self.radius = base_radius(robot)
@@ -206,6 +213,15 @@ class TrajectoryPlanner:
             head.hfov_deg, cfg.fov_margin_deg, cfg.facing_cos_min, cfg.occlusion, cfg.weights
         )
         self.same_robot = robot.id == source.robot_id
+        lim = robot.spec.base
+        cfg = replace(  # the spec's base limits, capped by the robot's own
+            cfg,
+            base_v_max=min(cfg.base_v_max, lim.max_linear_velocity),
+            base_w_max=min(cfg.base_w_max, lim.max_angular_velocity),
+            base_a_max=min(cfg.base_a_max, lim.max_linear_acceleration),
+            base_alpha_max=min(cfg.base_alpha_max, lim.max_angular_acceleration),
+        )
+        self.cfg = cfg
         self.v_max = robot.velocity_limits * cfg.arm_velocity_scale
         self.a_max = np.full(robot.n_joints, min(cfg.arm_acceleration, robot.spec.joint_acceleration_limit))
         pan = robot.spec.head[0] if robot.spec.head else None
@@ -250,6 +266,7 @@ class TrajectoryPlanner:
             feas["contacts"].append(record)
         timings["total"] = time.perf_counter() - t0
         feas["timings_s"] = _rounded(timings)
+        joints = self._smooth_head(np.asarray(roll.joints))
         traj = Trajectory(
             robot_id=self.robot.id,
             world=self.world.world_id,
@@ -257,11 +274,11 @@ class TrajectoryPlanner:
             seed=seed,
             joint_names=list(self.robot.joint_names),
             base=np.asarray(roll.base),
-            joints=np.asarray(roll.joints),
+            joints=joints,
             grippers={a: np.asarray(g) for a, g in roll.grippers.items()},
             objects={n: np.asarray(T) for n, T in roll.objects.items()},
             object_contact={n: np.asarray(c, dtype=bool) for n, c in roll.contact.items()},
-            cameras=self._cameras(np.asarray(roll.base), np.asarray(roll.joints)),
+            cameras=self._cameras(np.asarray(roll.base), joints),
             segments=roll.segments,
             feasibility=feas,
             placement={str(k): np.round(T, 6).tolist() for k, T in placement.items()},
@@ -303,7 +320,8 @@ class TrajectoryPlanner:
     ) -> dict[str, Any]:
         cfg = self.cfg
         t = time.perf_counter()
-        p_obj = (delta @ c.T_world_obj[0])[:3, 3]
+        s0, _ = contact_window(c)
+        p_obj = (delta @ c.T_world_obj[s0])[:3, 3]
         variants = [delta]
         if self.source.objects[c.object].symmetric and cfg.symmetric_yaw_variants > 1 and not c.carried_in:
             for j in range(1, cfg.symmetric_yaw_variants):
@@ -312,11 +330,26 @@ class TrajectoryPlanner:
                 about = np.eye(4)
                 about[:3, 3] = p_obj
                 variants.append(about @ R @ invert(about) @ delta)
-        # everything that is not in the hand and not this segment's object is an obstacle for the nav IK
-        nav_query = self._query(state, exclude=set())
         contact_ignore = frozenset({c.object, *c.carried_in})
         feasible: list[tuple[float, dict[str, Any]]] = []
-        tried: dict[str, int] = {"footprint": 0, "ik": 0, "nav_plan": 0, "visibility": 0}
+        tried: dict[str, int] = {
+            "footprint": 0,
+            "goal_collision": 0,
+            "path_collision": 0,
+            "nav_plan": 0,
+            "ik": 0,
+            "reach": 0,
+            "replay_ik": 0,
+            "replay_collision": 0,
+            "visibility": 0,
+        }
+        sweep = self._sweep_query(state)
+        # the replayed contact is the demo's own: checked for penetration, without clearance margins
+        replay_query = self.world.collision.query(
+            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
+            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
+            margins=(0.0, 0.0),
+        )
         n_cand = 0
         for vi, dv in enumerate(variants):
             T_obj0 = dv @ c.T_world_obj[0]
@@ -326,25 +359,47 @@ class TrajectoryPlanner:
             tried["footprint"] += int((~ok).sum())
             for cand in cands[ok]:
                 n_cand += 1
-                targets = {a: dv @ c.T_world_ee[a][0] for a in c.arms}
+                # cheap tests first: the robot as it drives (arms held) must fit at the goal and along the
+                # retimed path; only then the whole-body IK to the segment's first targets
+                if sweep.in_collision(self._q(cand, state.joints)):
+                    tried["goal_collision"] += 1
+                    continue
+                waypoints, base, n_paths = None, None, 0
+                for wp in self._base_paths(state, cand):
+                    n_paths += 1
+                    retimed = retime_base_path(
+                        wp,
+                        float(state.base[2]),
+                        float(cand[2]),
+                        self.source.fps,
+                        cfg.base_v_max,
+                        cfg.base_w_max,
+                        cfg.base_a_max,
+                        cfg.base_alpha_max,
+                    )
+                    if not any(
+                        sweep.in_collision(self._q(b, state.joints)) for b in retimed[:: max(1, SWEEP_STRIDE)]
+                    ):
+                        waypoints, base = wp, retimed
+                        break
+                if base is None or waypoints is None:
+                    tried["nav_plan" if n_paths == 0 else "path_collision"] += 1
+                    continue
+                targets = {a: dv @ c.T_world_ee[a][s0] for a in c.arms}
                 ik = self._solve_start(cand, targets, c, state, rng)
-                if ik is None or nav_query.in_collision(ik, ignore=contact_ignore):
+                if ik is None or replay_query.in_collision(ik, ignore=contact_ignore):
                     tried["ik"] += 1
                     continue
-                path = self._base_path(state, cand)
-                if path.waypoints is None:
-                    tried["nav_plan"] += 1
+                if not self._segment_reachable(ik, dv, c):
+                    tried["reach"] += 1
                     continue
-                base = retime_base_path(
-                    path.waypoints,
-                    float(state.base[2]),
-                    float(cand[2]),
-                    self.source.fps,
-                    cfg.base_v_max,
-                    cfg.base_w_max,
-                    cfg.base_a_max,
-                    cfg.base_alpha_max,
-                )
+                # the IK gate covers the whole contact segment: replayed frame by frame, collision-checked
+                q_goal = look_at(self.robot, self.data, ik, self.robot.spec.head_camera, p_obj)
+                try:
+                    replayed = self._replay_joints(k, c, dv, cand, q_goal, replay_query)
+                except _Fail as f:
+                    tried["replay_ik" if f.cause == "replay_ik" else "replay_collision"] += 1
+                    continue
                 p_head, d_head = self._head_model(base, state.joints, p_obj)
                 vc = visibility_cost(base, p_head, d_head, p_obj, self.vis_cfg, self.world.raycaster)
                 if cfg.visibility_gate and vc.rho_vis < 1.0:
@@ -357,9 +412,10 @@ class TrajectoryPlanner:
                             "variant": vi,
                             "delta": dv,
                             "base_goal": cand,
-                            "q_ik": ik,
+                            "q_ik": q_goal,
+                            "replayed": replayed,
                             "base_path": base,
-                            "waypoints": path.waypoints,
+                            "waypoints": waypoints,
                             "vis": vc,
                         },
                     )
@@ -370,11 +426,14 @@ class TrajectoryPlanner:
                 break
         timings[f"contact{k}_candidates"] = time.perf_counter() - t
         if not feasible:
-            cause = (
-                "no_base_pose"
-                if n_cand == 0
-                else max(("ik", "nav_plan", "visibility"), key=lambda s: tried[s])
-            )
+            cause = "no_base_pose" if n_cand == 0 else max(tried, key=lambda s: (s != "footprint", tried[s]))
+            cause = {
+                "reach": "ik",
+                "replay_collision": "collision",
+                "goal_collision": "no_base_pose",
+                "path_collision": "collision",
+                "footprint": "no_base_pose",
+            }.get(cause, cause)
             raise _Fail(cause, f"contact {k} ({c.label}): no feasible base candidate of {n_cand} ({tried})")
         first = select_candidate([f[0] for f in feasible], cfg.policy)  # type: ignore[arg-type]
         order = [0 if first is None else first]
@@ -394,23 +453,55 @@ class TrajectoryPlanner:
         assert last is not None
         raise last
 
-    def _base_path(self, state: _State, cand: FloatArray) -> Any:
-        """RRT-Connect for a disc as large as the robot's sweep (arms held), to a point ``FINAL_APPROACH_M``
-        before the goal on its heading, then straight in (the footprint alone must clear that last leg,
-        which the whole-body sweep check verifies): the way an operator parks at furniture."""
+    def _sweep_query(self, state: _State) -> CollisionQuery:
+        """Collision query for the driving robot: the base path keeps the footprint clear, so this guards
+        against penetration only (a reconstructed table edge is a centimetre noisy; a full margin would
+        forbid parking at it)."""
+        return self.world.collision.query(
+            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
+            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
+            margins=(SWEEP_MARGIN_M, SWEEP_MARGIN_M),
+        )
+
+    def _base_paths(self, state: _State, cand: FloatArray) -> Iterator[FloatArray]:
+        """Base paths (waypoints, K x 2) to ``cand``, most conservative first: RRT-Connect for discs from
+        the robot's whole sweep (arms held) down to its footprint, each to a point ``FINAL_APPROACH_M``
+        before the goal on its heading then straight in (the way an operator parks at furniture), and
+        finally to the goal itself. The caller keeps the first whose retimed whole-body sweep is free."""
         grid, cfg = self.world.grid, self.cfg
         r_swept = swept_radius(self.robot, self.data, state.joints)
         pre = cand[:2] - FINAL_APPROACH_M * np.array([np.cos(cand[2]), np.sin(cand[2])])
-        if (
-            grid.free(state.base[None, :2], r_swept)[0]
-            and grid.free(pre[None], r_swept)[0]
-            and grid.segment_free(pre, cand[:2], self.radius)
-        ):
-            path = plan_base_path(grid, state.base[:2], pre, r_swept, cfg.base_path)
-            if path.waypoints is not None:
-                path.waypoints = np.vstack([path.waypoints, cand[None, :2]])
-                return path
-        return plan_base_path(grid, state.base[:2], cand[:2], self.radius, cfg.base_path)
+        straight_in = grid.segment_free(pre, cand[:2], self.radius)
+        for r in np.linspace(r_swept, self.radius, 3):
+            if straight_in and grid.free(pre[None], r)[0] and grid.free(state.base[None, :2], r)[0]:
+                path = plan_base_path(grid, state.base[:2], pre, float(r), cfg.base_path)
+                if path.waypoints is not None:
+                    yield np.vstack([path.waypoints, cand[None, :2]])
+        for r in (0.5 * (r_swept + self.radius), self.radius):
+            if grid.free(state.base[None, :2], r)[0]:
+                path = plan_base_path(grid, state.base[:2], cand[:2], float(r), cfg.base_path)
+                if path.waypoints is not None:
+                    yield path.waypoints
+
+    def _segment_reachable(self, q_start: FloatArray, delta: FloatArray, c: SourceContact) -> bool:
+        """Whether IK (seeded along the way) reaches the relocated targets at a few keyframes of the
+        segment from this base: the first-frame IK alone admits bases from which the lift or the drop
+        is out of reach."""
+        q = q_start
+        s0, s1 = contact_window(c)
+        n = s1 - s0
+        for i in sorted({s0 + n // 3, s0 + (2 * n) // 3, s1 - 1} - {s0}):
+            res = solve_ik(
+                self.robot,
+                self.data,
+                {a: delta @ c.T_world_ee[a][i] for a in c.arms},
+                q,
+                replace(self.cfg.ik, use_torso=False),
+            )
+            if not res.success:
+                return False
+            q = res.q
+        return True
 
     def _solve_start(
         self,
@@ -466,17 +557,16 @@ class TrajectoryPlanner:
     ) -> dict[str, Any]:
         cfg = self.cfg
         t = time.perf_counter()
-        p_obj = (cand["delta"] @ c.T_world_obj[0])[:3, 3]
+        p_obj = (cand["delta"] @ c.T_world_obj[contact_window(c)[0]])[:3, 3]
         base = cand["base_path"]
         base, spins = self._respin(base, cand["waypoints"], state.joints, p_obj, float(cand["base_goal"][2]))
-        query = self._query(state, exclude=set())
-        # the base path already keeps the footprint clear; the sweep check only guards against penetration
-        # (a reconstructed table edge is a centimetre noisy, so a full margin would reject parking at it)
-        sweep = self.world.collision.query(
+        # the approach ends at the replayed window's first posture, itself checked for penetration only
+        query = self.world.collision.query(
             {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
             {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
-            margins=(0.005, 0.005),
+            margins=(0.0, 0.0),
         )
+        sweep = self._sweep_query(state)
         nav_joints = []
         joints = state.joints.copy()
         for b in base:
@@ -499,7 +589,7 @@ class TrajectoryPlanner:
 
         # arm approach
         t = time.perf_counter()
-        q_goal = look_at(self.robot, self.data, cand["q_ik"], self.robot.spec.head_camera, p_obj)
+        q_goal = cand["q_ik"]  # the look-at posture the replay was computed from
         idx = self.robot.joint_indices(
             [*self.robot.spec.torso, *(j for a in c.arms for j in self.robot.spec.arms[a].joints)]
         )
@@ -507,12 +597,24 @@ class TrajectoryPlanner:
         j0 = state.joints.copy()
         goal_j = q_goal[BASE_NQ:]
         approach_ignore = frozenset(c.carried_in)
+        near_ignore = frozenset({c.object, *c.carried_in})
+        q_goal_full = self._q(state.base, goal_j)
+        ee_goal = {a: ee_pose(self.robot, self.data, q_goal_full, a)[:3, 3] for a in c.arms}
+
+        def approach_near(q: FloatArray) -> bool:
+            # within the replayed window's reach of its first posture the hand may touch the target, as
+            # it does in the demo there; farther away the target is an obstacle like any other
+            return all(
+                np.linalg.norm(ee_pose(self.robot, self.data, q, a)[:3, 3] - ee_goal[a]) <= APPROACH_WINDOW_M
+                for a in c.arms
+            )
 
         def valid(x: FloatArray) -> bool:
             jj = j0.copy()
             jj[idx] = x
             jj[head_idx] = goal_j[head_idx]
-            return not query.in_collision(self._q(state.base, jj), ignore=approach_ignore)
+            q = self._q(state.base, jj)
+            return not query.in_collision(q, ignore=near_ignore if approach_near(q) else approach_ignore)
 
         lo, hi = self.robot.lower_limits[idx], self.robot.upper_limits[idx]
         j0[head_idx] = goal_j[head_idx]
@@ -524,7 +626,10 @@ class TrajectoryPlanner:
         seq[:, idx] = samples
         seq[:, head_idx] = goal_j[head_idx]
         start = roll.n
-        self._emit_many(roll, state, np.repeat(state.base[None], len(seq), axis=0), seq)
+        touching = [
+            {c.object} if approach_near(self._q(state.base, jj)) else set() for jj in seq
+        ]  # the last centimetres before the replayed window, where the demo's hand may touch the target
+        self._emit_many(roll, state, np.repeat(state.base[None], len(seq), axis=0), seq, touching)
         state.joints = seq[-1].copy()
         roll.segments.append(
             TrajectorySegment(
@@ -541,13 +646,11 @@ class TrajectoryPlanner:
 
         # replay
         t = time.perf_counter()
-        replay_query = self.world.collision.query(
-            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
-            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
-            margins=(0.0, 0.0),
-        )
-        record = self._replay(k, c, cand["delta"], state, roll, replay_query)
+        record = self._replay(k, c, cand["delta"], state, roll, cand["replayed"])
         timings[f"contact{k}_replay"] = time.perf_counter() - t
+        t = time.perf_counter()
+        record["retreat_waypoints"] = self._retreat(k, c, state, roll)
+        timings[f"contact{k}_retreat"] = time.perf_counter() - t
         vis = cand["vis"]
         record.update(
             base_goal=np.round(cand["base_goal"], 4).tolist(),
@@ -565,39 +668,78 @@ class TrajectoryPlanner:
         )
         return record
 
+    def _retreat(self, k: int, c: SourceContact, state: _State, roll: _Rollout) -> int:
+        """After the replayed window, the acting arms go back to their carried posture (what the demo's
+        arms did through free space) by joint-space RRT-Connect, carried objects attached, every state
+        collision-checked for penetration. Returns the path's waypoint count (0: already there)."""
+        robot = self.robot
+        idx = robot.joint_indices([j for a in c.arms for j in robot.spec.arms[a].joints])
+        goal = robot.carried_joints(state.joints)
+        if np.allclose(goal[idx], state.joints[idx], atol=1e-6):
+            return 0
+        query = self.world.collision.query(
+            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
+            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
+            margins=(0.0, 0.0),
+        )
+        j0 = state.joints.copy()
+
+        def valid(x: FloatArray) -> bool:
+            jj = j0.copy()
+            jj[idx] = x
+            return not query.in_collision(self._q(state.base, jj))
+
+        res = plan_joint_path(
+            j0[idx], goal[idx], robot.lower_limits[idx], robot.upper_limits[idx], valid, self.cfg.joint_path
+        )
+        if res.path is None:
+            raise _Fail("arm_plan", f"contact {k}: arm retreat to the carried posture failed ({res.reason})")
+        samples = time_parameterize(res.path, self.v_max[idx], self.a_max[idx], self.source.fps)
+        seq = np.repeat(j0[None], len(samples), axis=0)
+        seq[:, idx] = samples
+        start = roll.n
+        self._emit_many(roll, state, np.repeat(state.base[None], len(seq) - 1, axis=0), seq[1:])
+        state.joints = seq[-1].copy()
+        roll.segments.append(
+            TrajectorySegment(
+                "retreat", start, roll.n, f"retreat: {c.label}", arms=list(c.arms), object=c.object, contact=k
+            )
+        )
+        return len(res.path)
+
     def _respin(
         self, base: FloatArray, waypoints: FloatArray, joints: FloatArray, p_obj: FloatArray, end_yaw: float
     ) -> tuple[FloatArray, int]:
-        """Insert a yaw-only spin where line of sight is first lost; the rest is retimed from the new
-        heading."""
-        cfg = self.cfg
-        if not cfg.respin:
+        """Insert a yaw-only spin where line of sight is first lost: at the last waypoint reached before that
+        step (where turn-drive-turn is at rest, so every limit still holds) the robot turns to face the
+        object, and the rest of the route is retimed from the new heading. Kept only when it raises the
+        visible ratio."""
+        if not self.cfg.respin:
             return base, 0
         p_head, d_head = self._head_model(base, joints, p_obj)
         vis, _ = step_visibility(p_head, d_head, p_obj, self.vis_cfg, self.world.raycaster)
         i = first_lost_step(vis)
         if i is None or i >= len(base) - 2:
             return base, 0
-        b = base[i]
-        face = math.atan2(p_obj[1] - b[1], p_obj[0] - b[0])
-        spin = retime_base_path(
-            np.array([b[:2], b[:2]]),
-            float(b[2]),
-            face,
-            self.source.fps,
-            cfg.base_v_max,
-            cfg.base_w_max,
-            cfg.base_a_max,
-            cfg.base_alpha_max,
-        )
-        # remaining waypoints: those not yet reached at step i
-        d_done = np.linalg.norm(np.diff(base[: i + 1, :2], axis=0), axis=1).sum()
-        seg = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
-        reached = int(np.searchsorted(np.cumsum(seg), d_done - 1e-9, side="right")) + 1
-        rest = np.vstack([b[:2], waypoints[reached:]])
-        tail = retime_base_path(
-            rest,
-            float(spin[-1, 2]),
+        d_done = float(np.linalg.norm(np.diff(base[: i + 1, :2], axis=0), axis=1).sum())
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))])
+        r = int(np.searchsorted(cum, d_done + 1e-9, side="right")) - 1  # last waypoint reached at step i
+        w = waypoints[r]
+        face = math.atan2(p_obj[1] - w[1], p_obj[0] - w[0])
+        head = self._retime(waypoints[: r + 1] if r > 0 else np.array([w, w]), float(base[0, 2]), face)
+        tail = self._retime(waypoints[r:], float(head[-1, 2]), end_yaw)
+        new = np.vstack([head, tail[1:]])
+        p2, d2 = self._head_model(new, joints, p_obj)
+        vis2, _ = step_visibility(p2, d2, p_obj, self.vis_cfg, self.world.raycaster)
+        if vis2.mean() <= vis.mean():
+            return base, 0
+        return new, 1
+
+    def _retime(self, waypoints: FloatArray, start_yaw: float, end_yaw: float) -> FloatArray:
+        cfg = self.cfg
+        return retime_base_path(
+            waypoints,
+            start_yaw,
             end_yaw,
             self.source.fps,
             cfg.base_v_max,
@@ -605,12 +747,86 @@ class TrajectoryPlanner:
             cfg.base_a_max,
             cfg.base_alpha_max,
         )
-        new = np.vstack([base[:i], spin, tail[1:]])
-        p2, d2 = self._head_model(new, joints, p_obj)
-        vis2, _ = step_visibility(p2, d2, p_obj, self.vis_cfg, self.world.raycaster)
-        if vis2.mean() <= vis.mean():
-            return base, 0
-        return new, 1
+
+    def _replay_ik_config(self, c: SourceContact) -> IKConfig:
+        cfg = self.cfg
+        return IKConfig(
+            max_iters=30,
+            pos_tol_m=cfg.ik_pos_tol_m * 0.5,
+            rot_tol_rad=math.radians(cfg.ik_rot_tol_deg) * 0.5,
+            use_torso=False,  # the torso lift is slow (~0.07 m/s): it holds the height the start IK chose
+            use_base=False,
+            n_random_seeds=0,
+            stall_iters=6,
+            # keep the elbows up in the targets' null space (off the table the hand works on), at a rate
+            # well inside the joints' speed limits, as an operator does
+            lift_frames=tuple(e for a in c.arms if (e := self.robot.spec.arms[a].elbow_link)),
+            lift_gain=0.02 * 30.0 / self.source.fps,
+            lift_max_step=0.1 / self.source.fps,  # rad per frame: ~0.1 rad/s, so it starts within 1 rad/s^2
+            min_iters=1,
+        )
+
+    def _meets(self, q: FloatArray, targets: dict[str, FloatArray], cfg: IKConfig) -> bool:
+        for a, T in targets.items():
+            dp, dr = pose_error(ee_pose(self.robot, self.data, q, a), T)
+            if float(dp) > cfg.pos_tol_m * 2 or float(dr) > cfg.rot_tol_rad * 2:
+                return False
+        return True
+
+    def _replay_joints(
+        self,
+        k: int,
+        c: SourceContact,
+        delta: FloatArray,
+        base: FloatArray,
+        q_start: FloatArray,
+        query: CollisionQuery,
+    ) -> tuple[FloatArray, float, float]:
+        """Per-frame IK tracking of ``Delta T_W^E,src(i)`` from ``q_start`` (base fixed), the head on the
+        object, every frame collision-checked (the segment's objects excepted). Returns the joints (N, J)
+        and the worst position (m) and rotation (rad) errors; raises :class:`_Fail` on an IK miss or a
+        collision."""
+        robot = self.robot
+        ik_cfg = self._replay_ik_config(c)
+        obj_track = delta @ c.T_world_obj
+        ignore = frozenset({c.object, *c.carried_in})
+        q = self._q(base, q_start[BASE_NQ:])
+        worst_p = worst_r = 0.0
+        head = robot.spec.head_camera
+        s0, s1 = contact_window(c)
+        out = np.empty((s1 - s0, robot.n_joints))
+        for i in range(s0, s1):
+            targets = {a: delta @ c.T_world_ee[a][i] for a in c.arms}
+            if i == s0 and self._meets(q, targets, ik_cfg):
+                # the approach ends at this posture: the first replayed frame is exactly it (no jump)
+                out[0] = q[BASE_NQ:]
+                continue
+            res = solve_ik(robot, self.data, targets, q, ik_cfg)
+            if not res.success:
+                res = solve_ik_multiseed(
+                    robot,
+                    self.data,
+                    targets,
+                    [q],
+                    replace(self.cfg.ik, use_torso=False),
+                    np.random.default_rng(i),
+                )
+            if not res.success:
+                raise _Fail(
+                    "replay_ik", f"contact {k} frame {i}: replay IK error {res.worst_pos_err_m * 1000:.1f} mm"
+                )
+            q = look_at(robot, self.data, res.q, head, obj_track[i, :3, 3])
+            if query.in_collision(q, ignore=ignore):
+                raise _Fail(
+                    "collision",
+                    f"contact {k} frame {i}: the replayed posture collides: "
+                    f"{query.colliding_pairs(q, ignore=ignore)[:2]}",
+                )
+            for a in c.arms:
+                dp, dr = pose_error(ee_pose(robot, self.data, q, a), targets[a])
+                worst_p, worst_r = max(worst_p, float(dp)), max(worst_r, float(dr))
+            out[i - s0] = q[BASE_NQ:]
+        return out, worst_p, worst_r
 
     def _replay(
         self,
@@ -619,46 +835,22 @@ class TrajectoryPlanner:
         delta: FloatArray,
         state: _State,
         roll: _Rollout,
-        query: CollisionQuery,
+        replayed: tuple[FloatArray, float, float],
     ) -> dict[str, Any]:
-        robot, cfg = self.robot, self.cfg
-        ik_cfg = IKConfig(
-            max_iters=30,
-            pos_tol_m=cfg.ik_pos_tol_m * 0.25,
-            rot_tol_rad=math.radians(cfg.ik_rot_tol_deg) * 0.25,
-            use_torso=True,
-            use_base=False,
-            n_random_seeds=0,
-            stall_iters=6,
-        )
+        """Emit the contact segment: the per-frame joints from :meth:`_replay_joints`, the gripper
+        closures, the replayed object motion, carried, released and falling objects."""
+        robot = self.robot
+        joint_seq, worst_p, worst_r = replayed
         obj_track = delta @ c.T_world_obj
-        ignore = frozenset({c.object, *c.carried_in})
-        q = self._q(state.base, state.joints)
         start = roll.n
-        worst_p = worst_r = 0.0
         released_at = {o: r for o, r in c.released.items()}
         carried = dict(state.carried)
         falling: dict[str, tuple[FloatArray, float, float]] = {}  # obj -> (T at release, rest drop, t0)
-        head = robot.spec.head_camera
-        for i in range(c.n_frames):
-            targets = {a: delta @ c.T_world_ee[a][i] for a in c.arms}
-            res = solve_ik(robot, self.data, targets, q, ik_cfg)
-            if not res.success:
-                res = solve_ik_multiseed(
-                    robot, self.data, targets, [q], self.cfg.ik, np.random.default_rng(i)
-                )
-            if not res.success:
-                raise _Fail(
-                    "replay_ik", f"contact {k} frame {i}: replay IK error {res.worst_pos_err_m * 1000:.1f} mm"
-                )
-            q = look_at(robot, self.data, res.q, head, obj_track[i, :3, 3])
-            if query.in_collision(q, ignore=ignore):
-                raise _Fail("collision", f"contact {k} frame {i}: the replayed posture collides")
-            for a in c.arms:
-                T = ee_pose(robot, self.data, q, a)
-                dp, dr = pose_error(T, targets[a])
-                worst_p, worst_r = max(worst_p, float(dp)), max(worst_r, float(dr))
-            joints = q[BASE_NQ:].copy()
+        q = self._q(state.base, state.joints)
+        s0, s1 = contact_window(c)
+        for i in range(s0, s1):
+            q = self._q(state.base, joint_seq[i - s0])
+            joints = joint_seq[i - s0].copy()
             grippers = dict(state.grippers)
             for a in c.gripper:
                 if a in c.arms and a in grippers:
@@ -698,13 +890,15 @@ class TrajectoryPlanner:
                 object=c.object,
                 contact=k,
                 T_delta=np.round(delta, 9).tolist(),
+                source_start=s0,
             )
         )
         return {
             "label": c.label,
             "replay_max_pos_err_mm": round(worst_p * 1000, 3),
             "replay_max_rot_err_deg": round(math.degrees(worst_r), 3),
-            "frames": c.n_frames,
+            "frames": s1 - s0,
+            "source_window": [s0, s1],
         }
 
     def _drop_height(self, name: str, T_world_obj: FloatArray, objects: dict[str, FloatArray]) -> float:
@@ -725,15 +919,25 @@ class TrajectoryPlanner:
         return max(best, 0.0)
 
     # ---- frames -------------------------------------------------------------------------------------
-    def _emit_many(self, roll: _Rollout, state: _State, base: FloatArray, joints: FloatArray) -> None:
-        for b, j in zip(base, joints, strict=True):
+    def _emit_many(
+        self,
+        roll: _Rollout,
+        state: _State,
+        base: FloatArray,
+        joints: FloatArray,
+        touching: list[set[str]] | None = None,
+    ) -> None:
+        """Emit frames with the carried objects following their hands; ``touching[i]`` are objects the
+        hand may touch on frame ``i`` (no collision check of them there, like carried ones)."""
+        for n, (b, j) in enumerate(zip(base, joints, strict=True)):
             objects = dict(state.objects)
             q = None
             for o, (arm, T_ee_obj) in state.carried.items():
                 if q is None:
                     q = self._q(b, j)
                 objects[o] = ee_pose(self.robot, self.data, q, arm) @ T_ee_obj
-            self._emit(roll, b, j, state.grippers, objects, set(state.carried))
+            extra = touching[n] if touching is not None else set()
+            self._emit(roll, b, j, state.grippers, objects, set(state.carried) | extra)
         if len(base):
             for o in state.carried:
                 state.objects[o] = roll.objects[o][-1]
@@ -754,6 +958,36 @@ class TrajectoryPlanner:
         for n in roll.objects:
             roll.objects[n].append(np.asarray(objects[n]).copy())
             roll.contact[n].append(n in contact)
+
+    def _smooth_head(self, joints: FloatArray) -> FloatArray:
+        """The head joints (looking at each frame's target, which jumps between segments) tracked within
+        their velocity and acceleration limits: at every step the fastest speed from which the head can
+        still stop at the target, changed by at most the acceleration limit."""
+        idx = self.robot.joint_indices(self.robot.spec.head)
+        if not idx or len(joints) < 2:
+            return joints
+        dt = 1.0 / self.source.fps
+        v_max = 0.9 * self.robot.velocity_limits[idx]
+        a_max = 0.9 * self.a_max[idx]
+        out = joints.copy()
+        v = np.zeros(len(idx))
+        lo, hi = self.robot.lower_limits[idx], self.robot.upper_limits[idx]
+        for i in range(1, len(joints)):
+            # targets kept off the limits, so braking toward them never runs into a limit at speed
+            err = (
+                np.clip(joints[i, idx], lo + HEAD_LIMIT_MARGIN_RAD, hi - HEAD_LIMIT_MARGIN_RAD)
+                - out[i - 1, idx]
+            )
+            reach = np.minimum(np.sqrt(2.0 * a_max * np.abs(err)), np.abs(err) / dt)  # no overshoot
+            v_stop = np.sign(err) * np.minimum(v_max, reach)
+            v = np.clip(v_stop, v - a_max * dt, v + a_max * dt)
+            # braking envelope: never faster toward a joint limit than the head can still stop before it
+            room_hi = np.maximum(hi - out[i - 1, idx], 0.0)
+            room_lo = np.maximum(out[i - 1, idx] - lo, 0.0)
+            v = np.clip(v, -np.sqrt(2.0 * 0.8 * a_max * room_lo), np.sqrt(2.0 * 0.8 * a_max * room_hi))
+            out[i, idx] = np.clip(out[i - 1, idx] + v * dt, lo, hi)
+            v = (out[i, idx] - out[i - 1, idx]) / dt  # what was actually moved (zero against a limit)
+        return out
 
     def _cameras(self, base: FloatArray, joints: FloatArray) -> dict[str, FloatArray]:
         out = {name: np.empty((len(base), 4, 4)) for name in self.robot.spec.cameras}

@@ -77,6 +77,7 @@ class SourceContact:
     carried_out: dict[str, str] = field(default_factory=dict)  # object -> arm holding it at the end
     T_ee_obj_out: dict[str, FloatArray] = field(default_factory=dict)  # carried-out object's grasp
     released: dict[str, int] = field(default_factory=dict)  # carried-in object -> release frame offset
+    fps: float = 0.0  # the demo's frame rate (0: unknown)
 
     @property
     def n_frames(self) -> int:
@@ -109,6 +110,10 @@ class SourceTask:
     contacts: list[SourceContact]
     objects: dict[str, SourceObject]
     driven_base: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) the demo's base path
+
+    def __post_init__(self) -> None:
+        for c in self.contacts:
+            c.fps = self.fps
 
     def contact_of_segment(self, segment_index: int) -> SourceContact:
         for c in self.contacts:
@@ -222,6 +227,56 @@ class SourceTask:
             objects=objects,
             driven_base=arrays.get("driven_base", np.zeros((0, 3))),
         )
+
+
+APPROACH_WINDOW_M = 0.15
+REST_SPEED_M_S = 0.02  # hand speed below which the demo's hands count as at rest
+
+
+def contact_window(c: SourceContact, reach_m: float = APPROACH_WINDOW_M) -> tuple[int, int]:
+    """The frames ``[s0, s1)`` of a contact segment that are replayed verbatim: from the first frame after
+    which the end effectors stay within ``reach_m`` of where they are when a gripper first changes, to the
+    last frame within ``reach_m`` of where they are when a gripper last changes. Before and after, the
+    demo's arms move through free space (from and back to the carried posture); the planner replaces those
+    parts by collision-checked arm motions for the new configuration (its robot, its base pose). A segment
+    whose grippers never change is replayed whole."""
+    n = c.n_frames
+    arms = [a for a in c.arms if a in c.gripper and a in c.T_world_ee]
+    if not arms:
+        return 0, n
+    g = np.stack([c.gripper[a] for a in arms])  # (A, N)
+    changed_from_start = np.flatnonzero(np.any(np.abs(g - g[:, :1]) > 0.1, axis=0))
+    changed_from_end = np.flatnonzero(np.any(np.abs(g - g[:, -1:]) > 0.1, axis=0))
+    if len(changed_from_start) == 0:
+        return 0, n
+    first, last = int(changed_from_start[0]), int(changed_from_end[-1]) + 1
+    p = np.stack([c.T_world_ee[a][:, :3, 3] for a in arms])  # (A, N, 3)
+    near_first = np.all(np.linalg.norm(p - p[:, first : first + 1], axis=2) <= reach_m, axis=0)
+    near_last = np.all(
+        np.linalg.norm(p - p[:, min(last, n - 1) : min(last, n - 1) + 1], axis=2) <= reach_m, axis=0
+    )
+    s0 = first
+    while s0 > 0 and near_first[s0 - 1]:
+        s0 -= 1
+    s1 = min(last, n)
+    while s1 < n and near_last[s1]:
+        s1 += 1
+    # start and end where the hands are slowest (the operator's pause at the pre-grasp, after the lift):
+    # the planned motions before and after come to rest there, so the joints' accelerations stay bounded
+    speed = np.zeros(n)
+    speed[1:] = np.max(np.linalg.norm(np.diff(p, axis=1), axis=2), axis=0) * c_fps(c)
+    slow = speed <= REST_SPEED_M_S
+    head = np.flatnonzero(slow[s0 : first + 1])
+    s0 = s0 + int(head[0]) if len(head) else s0 + int(np.argmin(speed[s0 : first + 1]))
+    if s1 > last:
+        tail = np.flatnonzero(slow[last:s1])
+        s1 = last + int(tail[-1]) + 1 if len(tail) else last + int(np.argmin(speed[last:s1])) + 1
+    return s0, s1
+
+
+def c_fps(c: SourceContact) -> float:
+    """Frame rate of a contact's arrays, from its bundle frame numbers' spacing (1 per frame: the task's)."""
+    return float(c.fps) if c.fps else 1.0
 
 
 def object_mesh_file(name: str) -> str:

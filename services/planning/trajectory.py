@@ -28,7 +28,7 @@ BoolArray = NDArray[np.bool_]
 FORMAT_NAME = "wanda-trajectory"
 FORMAT_VERSION = 1
 
-SegmentKind = Literal["navigation", "approach", "contact"]
+SegmentKind = Literal["navigation", "approach", "contact", "retreat"]
 FailureCause = Literal[
     "no_placement", "no_base_pose", "ik", "nav_plan", "arm_plan", "replay_ik", "collision", "visibility"
 ]
@@ -60,6 +60,7 @@ class TrajectorySegment:
     object: str | None = None
     contact: int | None = None  # index into the source task's contacts (approach and contact segments)
     T_delta: list[list[float]] | None = None  # contact: the relocation Delta (4x4) of eq. contact_transform
+    source_start: int = 0  # contact: the source contact's frame replayed at ``start`` (frames map 1:1)
 
 
 @dataclass

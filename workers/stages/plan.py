@@ -128,7 +128,7 @@ class ConfigureStage:
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
         from services.planning.configure import configure_world
-        from services.planning.planner import PlannerConfig, swept_radius
+        from services.planning.planner import PlannerConfig, base_radius, swept_radius
         from services.robots.model import load_robot
         from services.scenes.placement import placements_plot
 
@@ -146,6 +146,8 @@ class ConfigureStage:
                 swept_radius(robot, robot.new_data(), robot.carried_joints()),
                 spec.scenes.placements_per_scene,
                 rng,
+                robot_radius_floor_m=base_radius(robot),
+                start_near=source.driven_base if world.world_id == "source" else None,
             )
             doc = {
                 "world": params["world"],
