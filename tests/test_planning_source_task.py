@@ -90,3 +90,25 @@ def test_round_trip(tmp_path) -> None:  # type: ignore[no-untyped-def]
     np.testing.assert_allclose(back.contacts[0].T_world_ee["right"], ee)
     np.testing.assert_allclose(back.driven_base, np.ones((4, 3)))
     assert back.contacts[0].label == "c0" and back.fps == 30.0
+
+
+def test_plan_report_summary_counts_yield_and_causes() -> None:
+    from services.planning.report import summarize_reports
+
+    def rep(world: str, attempts: list[list[dict]], data_s: float, cpu_s: float) -> dict:
+        acc = sum(any(a["ok"] for a in t) for t in attempts)
+        return {
+            "world": world,
+            "robot": "tiago",
+            "summary": {"requested": len(attempts), "accepted": acc, "data_s": data_s, "cpu_s": cpu_s},
+            "trajectories": [{"attempts": t} for t in attempts],
+        }
+
+    ok = {"ok": True}
+    ik = {"ok": False, "cause": "ik"}
+    col = {"ok": False, "cause": "collision"}
+    s = summarize_reports([rep("a", [[ik, ok], [col, col]], 30.0, 10.0), rep("b", [[ik, ik]], 0.0, 5.0)])
+    assert (s["requested"], s["accepted"], s["yield"]) == (3, 1, 0.3333)
+    assert s["failed_attempts_by_cause"] == {"ik": 3, "collision": 2}
+    assert s["failed_trajectories_by_cause"] == {"collision": 1, "ik": 1}
+    assert s["data_s_per_core_s"] == 2.0 and s["by_world_robot"]["a tiago"]["yield"] == 0.5

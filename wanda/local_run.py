@@ -120,5 +120,21 @@ def run_job(
         for a in artifacts
     ]
     (out / "job.json").write_text(json.dumps(view, indent=2))
+    reports = [
+        json.loads((out / a["path"]).read_text())
+        for a in view["artifacts"]
+        if a["name"] == "plan_report.json"
+    ]
+    if reports:
+        from services.planning.report import summarize_reports
+
+        summary = summarize_reports(reports)
+        (out / "plan_summary.json").write_text(json.dumps(summary, indent=2))
+        console.print(
+            f"planned {summary['accepted']}/{summary['requested']} trajectories "
+            f"({summary['data_s']:.0f} s of data, {summary['data_s_per_core_s']} data-s per core-s); "
+            f"failures by cause {summary['failed_trajectories_by_cause']}; see {out / 'plan_summary.json'} "
+            "and artifacts/plan/*/base_paths.png"
+        )
     ctx.engine.dispose()
     return view

@@ -38,7 +38,6 @@ from typing import Any
 
 import numpy as np
 import trimesh
-from numpy.typing import NDArray
 
 from services.planning.arm_path import JointPathConfig, plan_joint_path, time_parameterize
 from services.planning.base_candidates import BaseCandidateConfig, base_candidates, object_relative_base
@@ -903,7 +902,6 @@ class TrajectoryPlanner:
 
     def _drop_height(self, name: str, T_world_obj: FloatArray, objects: dict[str, FloatArray]) -> float:
         """How far a released object falls: from its lowest point straight down to the scene or an object."""
-        mesh = self.source.objects[name].mesh
         bottom = T_world_obj[2, 3] + self.bottom[name]
         origin = np.array([[T_world_obj[0, 3], T_world_obj[1, 3], bottom - 1e-3]])
         down = np.array([[0.0, 0.0, -1.0]])
@@ -915,7 +913,6 @@ class TrajectoryPlanner:
             loc, _, _ = m.ray.intersects_location(origin, down, multiple_hits=False)
             if len(loc):
                 best = min(best, bottom - float(loc[0][2]))
-        del mesh
         return max(best, 0.0)
 
     # ---- frames -------------------------------------------------------------------------------------
@@ -1016,5 +1013,3 @@ def _truncate(roll: _Rollout, n: int) -> None:
 def _rounded(d: dict[str, float]) -> dict[str, float]:
     return {k: round(v, 4) for k, v in d.items()}
 
-
-BoolArray = NDArray[np.bool_]

@@ -28,7 +28,7 @@ from workers.stages.base import PlanContext, ShardContext, artifact_key
 if TYPE_CHECKING:
     from services.planning.planner import PlannerConfig
 
-SOURCE_TASK_FILES = ("source_task.json", "source_task.npz")
+COLLISION_KINDS = ("robot_scene", "self", "robot_object", "object_scene")
 
 
 def world_ids(spec: TaskSpec) -> list[tuple[int, str]]:
@@ -181,11 +181,8 @@ class ConfigureStage:
                 footprints={f"contact{k}": f for k, f in res.footprints.items()},
             )
             ctx.put_file("placements.png", png, "image/png")
-        if not res.configurations:
-            raise ValueError(
-                f"world {params['world']}: no configuration could place every object "
-                f"({res.failures}); the world has no support surface fitting the task's objects"
-            )
+        # a world where nothing fits is not an error of the job: its trajectories are recorded as
+        # "no_placement" failures by plan, and the report says why (the failure counts above)
         return {"world": params["world"], "configurations": len(res.configurations), "failures": res.failures}
 
 
@@ -246,7 +243,16 @@ class PlanStage:
                     seed = trajectory_seed(spec.seed, params["world"], robot.id, t)
                     rng = np.random.default_rng(seed)
                     attempts: list[dict[str, Any]] = []
-                    for a in range(spec.planning.attempts_per_trajectory):
+                    if not pool:
+                        attempts.append(
+                            {
+                                "ok": False,
+                                "cause": "no_placement",
+                                "cpu_s": 0.0,
+                                "detail": f"configure placed nothing in {params['world']}",
+                            }
+                        )
+                    for a in range(spec.planning.attempts_per_trajectory if pool else 0):
                         conf = pool[int(rng.integers(len(pool)))]
                         placement = {int(k): np.asarray(T) for k, T in conf["placement"].items()}
                         t0 = time.process_time()
@@ -264,7 +270,9 @@ class PlanStage:
                             attempts.append(
                                 {
                                     "ok": False,
-                                    "cause": "collision" if check.counts.get("robot_scene") else "check",
+                                    "cause": "collision"
+                                    if any(check.counts.get(k) for k in COLLISION_KINDS)
+                                    else "check",
                                     "detail": "; ".join(check.violations[:3]),
                                     "cpu_s": plan_s + check_s,
                                     "check": check.to_json(),
