@@ -237,7 +237,7 @@ class BaseCandidatesSpec(_Spec):
     """Base candidates on SE(2) around the target object: concentric rings crossed by rays."""
 
     rings: int = Field(
-        default=4,
+        default=6,
         ge=1,
         le=64,
         description="Number of concentric rings around the target object, radii evenly spaced over radius_m.",
@@ -250,7 +250,7 @@ class BaseCandidatesSpec(_Spec):
         ),
     )
     rays: int = Field(
-        default=12,
+        default=16,
         ge=1,
         le=360,
         description=(

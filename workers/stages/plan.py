@@ -46,7 +46,7 @@ def trajectory_seed(seed: int, world: str, robot: str, index: int) -> int:
     return int.from_bytes(h[:4], "little")
 
 
-def planner_config(p: PlanningSpec, fps: float) -> PlannerConfig:
+def planner_config(p: PlanningSpec) -> PlannerConfig:
     import math
 
     from services.planning.arm_path import JointPathConfig
@@ -136,6 +136,8 @@ class ConfigureStage:
         with tempfile.TemporaryDirectory(dir=ctx.scratch) as tmp:
             work = Path(tmp)
             source = load_source_task(ctx, work / "source")
+            # one pool of configurations for every robot of the job, sampled for the first one (reachability
+            # and start poses); a robot that cannot use a configuration records that attempt's failure
             robot = load_robot(spec.robots[0])
             world = load_world(ctx, int(params["index"]), work / "world", robot, source, PlannerConfig())
             rng = np.random.default_rng(trajectory_seed(spec.seed, params["world"], "configure", 0))
@@ -219,7 +221,7 @@ class PlanStage:
             work = Path(tmp)
             source = load_source_task(ctx, work / "source")
             robot = load_robot(params["robot"])
-            cfg = planner_config(spec.planning, source.fps)
+            cfg = planner_config(spec.planning)
             world = load_world(ctx, wi, work / "world", robot, source, cfg)
             _fetch(ctx, "configure", int(params["configure_position"]), ["placements.json"], work)
             pool = json.loads((work / "placements.json").read_text())["configurations"]
