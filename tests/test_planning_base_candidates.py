@@ -62,7 +62,7 @@ def test_candidate_count_bearing_radii_and_order() -> None:
     p_obj = np.array([2.0, 1.0])
     base_ref = np.array([2.0 - 0.7, 1.0, 0.4])  # 0.7 m west of the object, yaw 0.4 (object 0.4 rad right)
     beta = -0.4
-    cfg = BaseCandidateConfig()
+    cfg = BaseCandidateConfig(rings=4, rays=12)
     cands = base_candidates(p_obj, base_ref, cfg)
     assert cands.shape == (4 * 12 + 1, 3)
     assert cands[0] == pytest.approx(base_ref, abs=1e-15)
