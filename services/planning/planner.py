@@ -297,14 +297,14 @@ class TrajectoryPlanner:
     def _q(self, base: FloatArray | tuple[float, float, float], joints: FloatArray) -> FloatArray:
         return self.robot.q(base, joints)
 
-    def _query(self, state: _State, exclude: set[str]) -> CollisionQuery:
-        placed = {
-            n: (self.bodies[n], T)
-            for n, T in state.objects.items()
-            if n not in state.carried and n not in exclude
-        }
-        carried = {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items() if n not in exclude}
-        return self.world.collision.query(placed, carried)
+    def _query(self, state: _State, margin_m: float | None = None) -> CollisionQuery:
+        """Collision query for the world as ``state`` has it: objects not in a hand placed, carried ones on
+        their hands; clearances ``margin_m`` from the scene and objects (default: the config's)."""
+        return self.world.collision.query(
+            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
+            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
+            margins=None if margin_m is None else (margin_m, margin_m),
+        )
 
     # ---- one contact segment ------------------------------------------------------------------------
     def _plan_contact(
@@ -344,11 +344,7 @@ class TrajectoryPlanner:
         }
         sweep = self._sweep_query(state)
         # the replayed contact is the demo's own: checked for penetration, without clearance margins
-        replay_query = self.world.collision.query(
-            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
-            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
-            margins=(0.0, 0.0),
-        )
+        replay_query = self._query(state, 0.0)
         n_cand = 0
         for vi, dv in enumerate(variants):
             T_obj0 = dv @ c.T_world_obj[0]
@@ -456,11 +452,7 @@ class TrajectoryPlanner:
         """Collision query for the driving robot: the base path keeps the footprint clear, so this guards
         against penetration only (a reconstructed table edge is a centimetre noisy; a full margin would
         forbid parking at it)."""
-        return self.world.collision.query(
-            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
-            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
-            margins=(SWEEP_MARGIN_M, SWEEP_MARGIN_M),
-        )
+        return self._query(state, SWEEP_MARGIN_M)
 
     def _base_paths(self, state: _State, cand: FloatArray) -> Iterator[FloatArray]:
         """Base paths (waypoints, K x 2) to ``cand``, most conservative first: RRT-Connect for discs from
@@ -560,11 +552,7 @@ class TrajectoryPlanner:
         base = cand["base_path"]
         base, spins = self._respin(base, cand["waypoints"], state.joints, p_obj, float(cand["base_goal"][2]))
         # the approach ends at the replayed window's first posture, itself checked for penetration only
-        query = self.world.collision.query(
-            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
-            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
-            margins=(0.0, 0.0),
-        )
+        query = self._query(state, 0.0)
         sweep = self._sweep_query(state)
         nav_joints = []
         joints = state.joints.copy()
@@ -676,11 +664,7 @@ class TrajectoryPlanner:
         goal = robot.carried_joints(state.joints)
         if np.allclose(goal[idx], state.joints[idx], atol=1e-6):
             return 0
-        query = self.world.collision.query(
-            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
-            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
-            margins=(0.0, 0.0),
-        )
+        query = self._query(state, 0.0)
         j0 = state.joints.copy()
 
         def valid(x: FloatArray) -> bool:
@@ -1012,4 +996,3 @@ def _truncate(roll: _Rollout, n: int) -> None:
 
 def _rounded(d: dict[str, float]) -> dict[str, float]:
     return {k: round(v, 4) for k, v in d.items()}
-
