@@ -15,15 +15,9 @@ import pytest
 import trimesh
 
 from services.demo.sim.motion import trapezoid_duration, wrap_angle
-from services.planning.base_path import (
-    BasePathConfig,
-    base_velocities,
-    cumulative_yaw,
-    path_length_xy,
-    plan_base_path,
-    retime_base_path,
-)
+from services.planning.base_path import BasePathConfig, plan_base_path, retime_base_path
 from services.planning.occupancy import OccupancyGrid2D, PlanningInputError, occupancy_from_mesh
+from services.planning.transforms import base_velocities, cumulative_yaw, path_length_xy
 
 RES = 0.05
 ORIGIN = -3.5

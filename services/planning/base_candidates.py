@@ -52,7 +52,7 @@ class BaseCandidateConfig:
 
 def _wrap_pi(a: ArrayLike) -> FloatArray:
     """Angles wrapped to (-pi, pi]."""
-    return -wrap_angle(-np.asarray(a, dtype=np.float64))
+    return -np.asarray(wrap_angle(-np.asarray(a, dtype=np.float64)))
 
 
 def object_relative_base(

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from services.demo.sim.motion import turn_drive_turn, wrap_angle
+from services.demo.sim.motion import turn_drive_turn
 from services.planning.occupancy import OccupancyGrid2D, PlanningInputError
 
 FloatArray = NDArray[np.float64]
@@ -266,34 +266,3 @@ def retime_base_path(
     traj[-1, :2] = wp[-1]
     traj[:, 2] = np.unwrap(traj[:, 2])
     return traj
-
-
-def base_velocities(base: NDArray[np.floating], fps: float) -> FloatArray:
-    """(N, 3) base-frame twist ``(vx, vy, wz)`` taking world pose row i of ``base`` (N, 3) to row i + 1.
-
-    ``(vx, vy)`` is the world displacement rotated into the base frame at row i, times fps; ``wz`` is
-    the wrapped yaw change times fps. One Euler step ``p_{i+1} = p_i + R(yaw_i) (vx, vy) / fps``,
-    ``yaw_{i+1} = yaw_i + wz / fps`` reproduces the next row. The last row is zeros.
-    """
-    b = np.asarray(base, dtype=np.float64)
-    out = np.zeros_like(b)
-    if len(b) < 2:
-        return out
-    d = np.diff(b, axis=0)
-    c, s = np.cos(b[:-1, 2]), np.sin(b[:-1, 2])
-    out[:-1, 0] = (c * d[:, 0] + s * d[:, 1]) * fps
-    out[:-1, 1] = (-s * d[:, 0] + c * d[:, 1]) * fps
-    out[:-1, 2] = np.asarray(wrap_angle(d[:, 2])) * fps
-    return out
-
-
-def path_length_xy(base: NDArray[np.floating]) -> float:
-    """Travelled xy distance (m) of a world base trajectory (N, 3)."""
-    b = np.asarray(base, dtype=np.float64)
-    return float(np.sum(np.linalg.norm(np.diff(b[:, :2], axis=0), axis=1)))
-
-
-def cumulative_yaw(base: NDArray[np.floating]) -> float:
-    """Total rotation (rad): the sum of |wrapped yaw change| between rows of a base trajectory (N, 3)."""
-    b = np.asarray(base, dtype=np.float64)
-    return float(np.sum(np.abs(np.asarray(wrap_angle(np.diff(b[:, 2]))))))

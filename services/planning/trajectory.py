@@ -22,6 +22,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from services.planning.transforms import base_velocities
+
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
@@ -96,14 +98,7 @@ class Trajectory:
 
     def action_base(self) -> FloatArray:
         """Base-frame twist ``(vx, vy, wz)`` per step (m/s, rad/s) from ``base[i]`` to ``base[i + 1]``."""
-        b = self.base
-        d = np.zeros_like(b)
-        step = b[1:] - b[:-1]
-        c, s = np.cos(b[:-1, 2]), np.sin(b[:-1, 2])
-        d[:-1, 0] = c * step[:, 0] + s * step[:, 1]
-        d[:-1, 1] = -s * step[:, 0] + c * step[:, 1]
-        d[:-1, 2] = (step[:, 2] + np.pi) % (2 * np.pi) - np.pi
-        return d * self.fps
+        return base_velocities(self.base, self.fps)
 
     def segment_labels(self) -> NDArray[np.int64]:
         """(N,) index of the segment each frame belongs to."""

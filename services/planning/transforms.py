@@ -18,12 +18,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from services.demo.sim.motion import wrap_angle
+
 FloatArray = NDArray[np.float64]
-
-
-def wrap_angle(a: ArrayLike) -> FloatArray:
-    """Angles wrapped to [-pi, pi)."""
-    return np.asarray((np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi)
 
 
 def rot_z(yaw: float) -> FloatArray:
@@ -114,6 +111,37 @@ def pose_error(T_a: ArrayLike, T_b: ArrayLike) -> tuple[FloatArray, FloatArray]:
     R = np.einsum("...ji,...jk->...ik", A[..., :3, :3], B[..., :3, :3])
     cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
     return np.asarray(dp), np.asarray(np.arccos(cos))
+
+
+def base_velocities(base: ArrayLike, fps: float) -> FloatArray:
+    """(N, 3) base-frame twist ``(vx, vy, wz)`` taking world pose row i of ``base`` (N, 3) to row i + 1.
+
+    ``(vx, vy)`` is the world displacement rotated into the base frame at row i, times fps; ``wz`` is
+    the wrapped yaw change times fps. One Euler step ``p_{i+1} = p_i + R(yaw_i) (vx, vy) / fps``,
+    ``yaw_{i+1} = yaw_i + wz / fps`` reproduces the next row. The last row is zeros.
+    """
+    b = np.asarray(base, dtype=np.float64)
+    out = np.zeros_like(b)
+    if len(b) < 2:
+        return out
+    d = np.diff(b, axis=0)
+    c, s = np.cos(b[:-1, 2]), np.sin(b[:-1, 2])
+    out[:-1, 0] = (c * d[:, 0] + s * d[:, 1]) * fps
+    out[:-1, 1] = (-s * d[:, 0] + c * d[:, 1]) * fps
+    out[:-1, 2] = np.asarray(wrap_angle(d[:, 2])) * fps
+    return out
+
+
+def path_length_xy(base: ArrayLike) -> float:
+    """Travelled xy distance (m) of a world base trajectory (N, 3)."""
+    b = np.asarray(base, dtype=np.float64)
+    return float(np.sum(np.linalg.norm(np.diff(b[:, :2], axis=0), axis=1)))
+
+
+def cumulative_yaw(base: ArrayLike) -> float:
+    """Total rotation (rad): the sum of |wrapped yaw change| between rows of a base trajectory (N, 3)."""
+    b = np.asarray(base, dtype=np.float64)
+    return float(np.sum(np.abs(np.asarray(wrap_angle(np.diff(b[:, 2]))))))
 
 
 def interpolate_base(a: ArrayLike, b: ArrayLike, s: ArrayLike) -> FloatArray:

@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 from numpy.typing import ArrayLike, NDArray
 
-from services.planning.transforms import wrap_angle
+from services.planning.transforms import cumulative_yaw, path_length_xy, wrap_angle
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -273,9 +273,9 @@ def visibility_cost(
     rho = float(np.mean(vis))
     c_bar = float(np.mean(c))
     xb, yb, yawb = b[-1]
-    theta_err = float(abs(wrap_angle(math.atan2(o[1] - yb, o[0] - xb) - yawb)))
-    L_xy = float(np.sum(np.linalg.norm(np.diff(b[:, :2], axis=0), axis=1)))
-    Psi_yaw = float(np.sum(np.abs(wrap_angle(np.diff(b[:, 2])))))
+    theta_err = abs(float(wrap_angle(math.atan2(o[1] - yb, o[0] - xb) - yawb)))
+    L_xy = path_length_xy(b)
+    Psi_yaw = cumulative_yaw(b)
     w = cfg.weights
     cost = (
         w.w_rho * (1.0 - rho)
