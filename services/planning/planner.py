@@ -94,7 +94,6 @@ class PlannerConfig:
     collision: CollisionConfig = CollisionConfig()
     commit_tries: int = 8  # feasible candidates tried in cost order before the segment fails
     grid_resolution_m: float = 0.05
-    pause_s: float = 0.3  # still frames between phases (the robot settles, like an operator)
 
     @property
     def ik(self) -> IKConfig:
@@ -226,6 +225,7 @@ class TrajectoryPlanner:
         pan = robot.spec.head[0] if robot.spec.head else None
         self.pan_index = robot.joint_index(pan) if pan else None
         self.bottom = {n: float(o.mesh.vertices[:, 2].min()) for n, o in source.objects.items()}
+        self.windows = [contact_window(c) for c in source.contacts]  # replayed frames per contact
 
     # ---- public -----------------------------------------------------------------------------------
     def plan(
@@ -319,7 +319,7 @@ class TrajectoryPlanner:
     ) -> dict[str, Any]:
         cfg = self.cfg
         t = time.perf_counter()
-        s0, _ = contact_window(c)
+        s0, _ = self.windows[k]
         p_obj = (delta @ c.T_world_obj[s0])[:3, 3]
         variants = [delta]
         if self.source.objects[c.object].symmetric and cfg.symmetric_yaw_variants > 1 and not c.carried_in:
@@ -362,16 +362,7 @@ class TrajectoryPlanner:
                 waypoints, base, n_paths = None, None, 0
                 for wp in self._base_paths(state, cand):
                     n_paths += 1
-                    retimed = retime_base_path(
-                        wp,
-                        float(state.base[2]),
-                        float(cand[2]),
-                        self.source.fps,
-                        cfg.base_v_max,
-                        cfg.base_w_max,
-                        cfg.base_a_max,
-                        cfg.base_alpha_max,
-                    )
+                    retimed = self._retime(wp, float(state.base[2]), float(cand[2]))
                     if not any(
                         sweep.in_collision(self._q(b, state.joints)) for b in retimed[:: max(1, SWEEP_STRIDE)]
                     ):
@@ -385,7 +376,7 @@ class TrajectoryPlanner:
                 if ik is None or replay_query.in_collision(ik, ignore=contact_ignore):
                     tried["ik"] += 1
                     continue
-                if not self._segment_reachable(ik, dv, c):
+                if not self._segment_reachable(ik, dv, c, self.windows[k]):
                     tried["reach"] += 1
                     continue
                 # the IK gate covers the whole contact segment: replayed frame by frame, collision-checked
@@ -474,12 +465,14 @@ class TrajectoryPlanner:
                 if path.waypoints is not None:
                     yield path.waypoints
 
-    def _segment_reachable(self, q_start: FloatArray, delta: FloatArray, c: SourceContact) -> bool:
+    def _segment_reachable(
+        self, q_start: FloatArray, delta: FloatArray, c: SourceContact, window: tuple[int, int]
+    ) -> bool:
         """Whether IK (seeded along the way) reaches the relocated targets at a few keyframes of the
         segment from this base: the first-frame IK alone admits bases from which the lift or the drop
         is out of reach."""
         q = q_start
-        s0, s1 = contact_window(c)
+        s0, s1 = window
         n = s1 - s0
         for i in sorted({s0 + n // 3, s0 + (2 * n) // 3, s1 - 1} - {s0}):
             res = solve_ik(
@@ -548,7 +541,7 @@ class TrajectoryPlanner:
     ) -> dict[str, Any]:
         cfg = self.cfg
         t = time.perf_counter()
-        p_obj = (cand["delta"] @ c.T_world_obj[contact_window(c)[0]])[:3, 3]
+        p_obj = (cand["delta"] @ c.T_world_obj[self.windows[k][0]])[:3, 3]
         base = cand["base_path"]
         base, spins = self._respin(base, cand["waypoints"], state.joints, p_obj, float(cand["base_goal"][2]))
         # the approach ends at the replayed window's first posture, itself checked for penetration only
@@ -776,7 +769,7 @@ class TrajectoryPlanner:
         q = self._q(base, q_start[BASE_NQ:])
         worst_p = worst_r = 0.0
         head = robot.spec.head_camera
-        s0, s1 = contact_window(c)
+        s0, s1 = self.windows[k]
         out = np.empty((s1 - s0, robot.n_joints))
         for i in range(s0, s1):
             targets = {a: delta @ c.T_world_ee[a][i] for a in c.arms}
@@ -826,11 +819,11 @@ class TrajectoryPlanner:
         joint_seq, worst_p, worst_r = replayed
         obj_track = delta @ c.T_world_obj
         start = roll.n
-        released_at = {o: r for o, r in c.released.items()}
+        released_at = c.released
         carried = dict(state.carried)
         falling: dict[str, tuple[FloatArray, float, float]] = {}  # obj -> (T at release, rest drop, t0)
         q = self._q(state.base, state.joints)
-        s0, s1 = contact_window(c)
+        s0, s1 = self.windows[k]
         for i in range(s0, s1):
             q = self._q(state.base, joint_seq[i - s0])
             joints = joint_seq[i - s0].copy()

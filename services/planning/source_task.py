@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import trimesh
@@ -77,7 +76,7 @@ class SourceContact:
     carried_out: dict[str, str] = field(default_factory=dict)  # object -> arm holding it at the end
     T_ee_obj_out: dict[str, FloatArray] = field(default_factory=dict)  # carried-out object's grasp
     released: dict[str, int] = field(default_factory=dict)  # carried-in object -> release frame offset
-    fps: float = 0.0  # the demo's frame rate (0: unknown)
+    fps: float = 0.0  # the demo's frame rate, set by the SourceTask holding the contact
 
     @property
     def n_frames(self) -> int:
@@ -264,7 +263,7 @@ def contact_window(c: SourceContact, reach_m: float = APPROACH_WINDOW_M) -> tupl
     # start and end where the hands are slowest (the operator's pause at the pre-grasp, after the lift):
     # the planned motions before and after come to rest there, so the joints' accelerations stay bounded
     speed = np.zeros(n)
-    speed[1:] = np.max(np.linalg.norm(np.diff(p, axis=1), axis=2), axis=0) * c_fps(c)
+    speed[1:] = np.max(np.linalg.norm(np.diff(p, axis=1), axis=2), axis=0) * c.fps
     slow = speed <= REST_SPEED_M_S
     head = np.flatnonzero(slow[s0 : first + 1])
     s0 = s0 + int(head[0]) if len(head) else s0 + int(np.argmin(speed[s0 : first + 1]))
@@ -272,11 +271,6 @@ def contact_window(c: SourceContact, reach_m: float = APPROACH_WINDOW_M) -> tupl
         tail = np.flatnonzero(slow[last:s1])
         s1 = last + int(tail[-1]) + 1 if len(tail) else last + int(np.argmin(speed[last:s1])) + 1
     return s0, s1
-
-
-def c_fps(c: SourceContact) -> float:
-    """Frame rate of a contact's arrays, from its bundle frame numbers' spacing (1 per frame: the task's)."""
-    return float(c.fps) if c.fps else 1.0
 
 
 def object_mesh_file(name: str) -> str:
@@ -395,30 +389,3 @@ def assemble_source_task(
         )
     driven = np.zeros((0, 3)) if driven_base is None else np.asarray(driven_base, dtype=float)
     return SourceTask(robot_id, fps, instruction, joint_names, segments, contacts, objects, driven)
-
-
-def summary(task: SourceTask) -> dict[str, Any]:
-    """A small JSON-able description (for reports)."""
-    return {
-        "robot_id": task.robot_id,
-        "fps": task.fps,
-        "duration_s": round(task.duration_s, 2),
-        "segments": [f"{s.kind}:{s.label}" for s in task.segments],
-        "contacts": [
-            {
-                "label": c.label,
-                "object": c.object,
-                "arms": c.arms,
-                "frames": c.n_frames,
-                "reference": "last frame (placed)" if c.ref else "first frame",
-                "carried_in": c.carried_in,
-                "carried_out": c.carried_out,
-                "released": c.released,
-            }
-            for c in task.contacts
-        ],
-        "objects": {
-            n: {"symmetric": o.symmetric, "extent_m": [round(float(e), 3) for e in o.mesh.extents]}
-            for n, o in task.objects.items()
-        },
-    }
