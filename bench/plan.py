@@ -103,9 +103,7 @@ def main() -> None:
     if args.layout is None:
         mesh = trimesh.load(root / "recon/scene/scene_mesh.ply", force="mesh", process=False)
         assert isinstance(mesh, trimesh.Trimesh)
-        world = build_planning_world(
-            "source", mesh, robot, cfg, source.driven_base, base_radius(robot) + 0.12
-        )
+        world = build_planning_world("source", mesh, robot, cfg, source.driven_base)
         start_near = source.driven_base
     else:
         import tempfile

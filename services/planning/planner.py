@@ -65,6 +65,7 @@ GRAVITY = 9.81
 FINAL_APPROACH_M = 0.6
 SWEEP_STRIDE = 3  # candidate paths are swept every 3rd frame; the committed one on every frame
 SWEEP_MARGIN_M = 0.005
+DRIVEN_FLOOR_MARGIN_M = 0.12  # the floor a little beyond the demo robot's footprint was driven over too
 HEAD_LIMIT_MARGIN_RAD = 0.05
 
 
@@ -118,22 +119,31 @@ class PlanningWorld:
     raycaster: OcclusionRaycaster
 
 
+def planning_grid(
+    mesh: trimesh.Trimesh,
+    robot: Robot,
+    cfg: PlannerConfig = PlannerConfig(),
+    driven_base: FloatArray | None = None,
+) -> OccupancyGrid2D:
+    """The occupancy grid of a world's scene mesh (world frame, z up). ``driven_base`` (N, 3): base poses
+    the demo's robot drove through (source world): the floor within the footprint radius plus
+    ``DRIVEN_FLOOR_MARGIN_M`` of each is known to be floor, though no camera saw it (the robot hid it)."""
+    grid = occupancy_from_mesh(mesh.vertices, mesh.faces, resolution_m=cfg.grid_resolution_m)
+    if driven_base is not None and len(driven_base):
+        radius = base_radius(robot) + DRIVEN_FLOOR_MARGIN_M
+        grid = with_known_floor(grid, np.asarray(driven_base)[:, :2], radius)
+    return grid
+
+
 def build_planning_world(
     world_id: str,
     mesh: trimesh.Trimesh,
     robot: Robot,
     cfg: PlannerConfig = PlannerConfig(),
     driven_base: FloatArray | None = None,
-    driven_radius_m: float = 0.0,
 ) -> PlanningWorld:
-    """Occupancy grid, collision tiles and ray caster of a world's scene mesh (world frame, z up).
-
-    ``driven_base`` (N, 3): base poses the demo's robot drove through (source world): the floor under a
-    disc of ``driven_radius_m`` around each is known to be floor, though no camera saw it (the robot
-    hid it)."""
-    grid = occupancy_from_mesh(mesh.vertices, mesh.faces, resolution_m=cfg.grid_resolution_m)
-    if driven_base is not None and len(driven_base):
-        grid = with_known_floor(grid, np.asarray(driven_base)[:, :2], driven_radius_m)
+    """Occupancy grid (:func:`planning_grid`), collision tiles and ray caster of a world's scene mesh."""
+    grid = planning_grid(mesh, robot, cfg, driven_base)
     return PlanningWorld(
         world_id, mesh, grid, CollisionWorld(robot, mesh, cfg.collision), OcclusionRaycaster(mesh)
     )

@@ -106,17 +106,20 @@ def load_source_task(ctx: ShardContext, dest: Path) -> Any:
     return SourceTask.load(dest)
 
 
-def load_world(ctx: ShardContext, world_index: int, dest: Path, robot: Any, source: Any, cfg: Any) -> Any:
+def load_mesh(ctx: ShardContext, world_index: int, dest: Path) -> Any:
+    """The scene mesh (collider) of reconstruct shard ``world_index``."""
     import trimesh
-
-    from services.planning.planner import base_radius, build_planning_world
 
     _fetch(ctx, "reconstruct", world_index, ["scene_mesh.ply"], dest)
     mesh = trimesh.load(dest / "scene_mesh.ply", force="mesh", process=False)
     assert isinstance(mesh, trimesh.Trimesh)
+    return mesh
+
+
+def driven_base(ctx: ShardContext, world_index: int, source: Any) -> Any:
+    """The demo robot's base path in the source world (its floor counts as known), else ``None``."""
     world_id = dict(world_ids(TaskSpec.model_validate(ctx.spec)))[world_index]
-    driven = source.driven_base if world_id == "source" else None
-    return build_planning_world(world_id, mesh, robot, cfg, driven, base_radius(robot) + 0.12)
+    return source.driven_base if world_id == "source" else None
 
 
 class ConfigureStage:
@@ -128,7 +131,7 @@ class ConfigureStage:
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
         from services.planning.configure import configure_world
-        from services.planning.planner import PlannerConfig, base_radius, swept_radius
+        from services.planning.planner import PlannerConfig, base_radius, planning_grid, swept_radius
         from services.robots.model import load_robot
         from services.scenes.placement import placements_plot
 
@@ -139,17 +142,20 @@ class ConfigureStage:
             # one pool of configurations for every robot of the job, sampled for the first one (reachability
             # and start poses); a robot that cannot use a configuration records that attempt's failure
             robot = load_robot(spec.robots[0])
-            world = load_world(ctx, int(params["index"]), work / "world", robot, source, PlannerConfig())
+            wi = int(params["index"])
+            mesh = load_mesh(ctx, wi, work / "world")
+            driven = driven_base(ctx, wi, source)
+            grid = planning_grid(mesh, robot, PlannerConfig(), driven)
             rng = np.random.default_rng(trajectory_seed(spec.seed, params["world"], "configure", 0))
             res = configure_world(
                 source,
-                world.mesh,
-                world.grid,
+                mesh,
+                grid,
                 swept_radius(robot, robot.new_data(), robot.carried_joints()),
                 spec.scenes.placements_per_scene,
                 rng,
                 robot_radius_floor_m=base_radius(robot),
-                start_near=source.driven_base if world.world_id == "source" else None,
+                start_near=driven,
             )
             doc = {
                 "world": params["world"],
@@ -179,7 +185,7 @@ class ConfigureStage:
                 [r for regs in res.regions.values() for r in regs],
                 confs,
                 work / "placements.png",
-                np.asarray(world.mesh.vertices)[:: max(1, len(world.mesh.vertices) // 20000)],
+                np.asarray(mesh.vertices)[:: max(1, len(mesh.vertices) // 20000)],
                 footprints={f"contact{k}": f for k, f in res.footprints.items()},
             )
             ctx.put_file("placements.png", png, "image/png")
@@ -211,6 +217,7 @@ class PlanStage:
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
         from services.planning.checker import CheckConfig, TrajectoryChecker
+        from services.planning.planner import TrajectoryPlanner, build_planning_world
         from services.planning.plot import base_paths_plot
         from services.planning.trajectory import PlanFailure
         from services.robots.model import load_robot
@@ -222,10 +229,11 @@ class PlanStage:
             source = load_source_task(ctx, work / "source")
             robot = load_robot(params["robot"])
             cfg = planner_config(spec.planning)
-            world = load_world(ctx, wi, work / "world", robot, source, cfg)
+            world_id = dict(world_ids(spec))[wi]
+            mesh = load_mesh(ctx, wi, work / "world")
+            world = build_planning_world(world_id, mesh, robot, cfg, driven_base(ctx, wi, source))
             _fetch(ctx, "configure", int(params["configure_position"]), ["placements.json"], work)
             pool = json.loads((work / "placements.json").read_text())["configurations"]
-            from services.planning.planner import TrajectoryPlanner
 
             planner = TrajectoryPlanner(robot, world, source, cfg)
             checker = TrajectoryChecker(
