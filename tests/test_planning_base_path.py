@@ -323,3 +323,18 @@ def test_base_velocities_integrate_back_to_the_path() -> None:
         pose += np.array([c * vx - s * vy, s * vx + c * vy, wz]) / FPS
         rebuilt.append(pose.copy())
     np.testing.assert_allclose(np.array(rebuilt), traj, atol=1e-9)
+
+
+def test_cell_centres_and_containment() -> None:
+    grid = OccupancyGrid2D(
+        origin_xy=(-1.0, 2.0),
+        resolution_m=0.1,
+        occupied=np.zeros((20, 30), dtype=bool),
+        known_floor=np.ones((20, 30), dtype=bool),
+        clearance_m=np.ones((20, 30)),
+    )
+    xy = np.array([[-0.96, 2.04], [1.94, 3.97], [-1.01, 2.5]])
+    rc = grid.cell_of(xy)
+    assert rc.tolist() == [[0, 0], [19, 29], [5, -1]]
+    assert grid.contains(rc).tolist() == [True, True, False]
+    np.testing.assert_allclose(grid.centre_of(rc[:2]), [[-0.95, 2.05], [1.95, 3.95]], atol=1e-12)

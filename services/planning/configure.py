@@ -84,12 +84,7 @@ def sample_start_base(
     free = np.argwhere(clear & region if region is not None else clear)
     if len(free) == 0:
         return None
-    centres = np.column_stack(
-        [
-            grid.origin_xy[0] + (free[:, 1] + 0.5) * grid.resolution_m,
-            grid.origin_xy[1] + (free[:, 0] + 0.5) * grid.resolution_m,
-        ]
-    )
+    centres = grid.centre_of(free)
     if near is not None and len(near):
         close = (
             np.min(np.linalg.norm(centres[:, None] - np.asarray(near)[None, :, :2], axis=2), axis=1) <= 0.5
@@ -122,8 +117,7 @@ def drivable_region(grid: OccupancyGrid2D, radius_m: float, near: FloatArray | N
     counts[0] = 0
     if near is not None and len(near):
         rc = grid.cell_of(np.asarray(near)[:, :2])
-        h, w = grid.shape
-        inside = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
+        inside = grid.contains(rc)
         hit = np.bincount(labels[rc[inside, 0], rc[inside, 1]], minlength=n + 1)
         hit[0] = 0
         if hit.any():
@@ -143,16 +137,9 @@ def reachable_from(
     def f(xy: FloatArray, reach: float) -> bool:
         p = np.asarray(xy, dtype=float)[:2]
         rc = grid.cell_of(p[None])[0]
-        h, w = grid.shape
-        if not (0 <= rc[0] < h and 0 <= rc[1] < w):
+        if not grid.contains(rc)[0]:
             return False
-        r, c = rows[rc[0], rc[1]], cols[rc[0], rc[1]]
-        start = np.array(
-            [
-                grid.origin_xy[0] + (c + 0.5) * grid.resolution_m,
-                grid.origin_xy[1] + (r + 0.5) * grid.resolution_m,
-            ]
-        )
+        start = grid.centre_of(np.array([rows[rc[0], rc[1]], cols[rc[0], rc[1]]]))[0]
         d = float(np.linalg.norm(p - start))
         if d <= reach:
             return True

@@ -68,11 +68,26 @@ class OccupancyGrid2D:
         row = np.floor((p[:, 1] - self.origin_xy[1]) / self.resolution_m)
         return np.column_stack([row, col]).astype(np.int64)
 
+    def contains(self, rc: IntArray) -> BoolArray:
+        """(N,) whether the cells ``rc`` (N, 2) ``(row, col)`` lie inside the grid."""
+        rc = np.asarray(rc).reshape(-1, 2)
+        h, w = self.shape
+        return np.asarray((rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w))
+
+    def centre_of(self, rc: IntArray) -> FloatArray:
+        """(N, 2) world xy of the centres of cells ``rc`` (N, 2) ``(row, col)``."""
+        rc = np.asarray(rc).reshape(-1, 2)
+        return np.column_stack(
+            [
+                self.origin_xy[0] + (rc[:, 1] + 0.5) * self.resolution_m,
+                self.origin_xy[1] + (rc[:, 0] + 0.5) * self.resolution_m,
+            ]
+        )
+
     def clearance_at(self, xy: NDArray[np.floating]) -> FloatArray:
         """(N,) clearance (m) of the cells holding world points ``xy`` (N, 2); 0.0 outside the grid."""
         rc = self.cell_of(xy)
-        h, w = self.shape
-        inside = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
+        inside = self.contains(rc)
         out = np.zeros(len(rc))
         out[inside] = self.clearance_m[rc[inside, 0], rc[inside, 1]]
         return out
@@ -247,10 +262,9 @@ def _clearance(blocked: BoolArray, resolution_m: float) -> FloatArray:
 def with_known_floor(grid: OccupancyGrid2D, xy: NDArray[np.floating], radius_m: float) -> OccupancyGrid2D:
     """``grid`` with the floor within ``radius_m`` of the world points ``xy`` (N, 2) known (e.g. where the
     demo's robot drove: its own body hid that floor from its cameras); occupied cells stay occupied."""
-    h, w = grid.shape
-    mark = np.zeros((h, w), dtype=bool)
+    mark = np.zeros(grid.shape, dtype=bool)
     rc = grid.cell_of(xy)
-    inside = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
+    inside = grid.contains(rc)
     mark[rc[inside, 0], rc[inside, 1]] = True
     near = ndimage.distance_transform_edt(~mark) * grid.resolution_m <= radius_m
     known = grid.known_floor | near
