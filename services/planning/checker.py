@@ -546,6 +546,28 @@ class TrajectoryChecker:
             best = min(best, found)
         return best
 
+    def _check_robot_state(
+        self, where: str, msgs: _Messages, frame: int | None = None, between: int | None = None
+    ) -> None:
+        """Robot-vs-scene and self collision of the state last set (after collision detection ran)."""
+        tol = self.cfg.penetration_tol_m
+        d, link = self._robot_scene()
+        if d < -tol:
+            msgs.add(
+                "robot_scene",
+                f"{where}: robot link {self.link_name[link]} penetrates the scene by {_cm(d)}",
+                frame=frame,
+                between=between,
+            )
+        ds, la, lb = self._self(self.cfg.self_penetration_tol_m)
+        if ds < -tol:
+            msgs.add(
+                "self",
+                f"{where}: robot links {self.link_name[la]} and {self.link_name[lb]} overlap by {_cm(ds)}",
+                frame=frame,
+                between=between,
+            )
+
     def _self(self, tol: float) -> tuple[float, int, int]:
         """Deepest self-contact deeper than ``tol`` (inf if none) and its links. The broadphase's contact
         manifolds find candidate pairs; each is confirmed by a fresh closest-point query."""
@@ -614,21 +636,7 @@ class TrajectoryChecker:
                 )
             p.performCollisionDetection(physicsClientId=c)
             checked += 1
-            d, link = self._robot_scene()
-            if d < -tol:
-                msgs.add(
-                    "robot_scene",
-                    f"frame {i}: robot link {self.link_name[link]} penetrates the scene by {_cm(d)}",
-                    frame=i,
-                )
-            ds, la, lb = self._self(cfg.self_penetration_tol_m)
-            if ds < -tol:
-                msgs.add(
-                    "self",
-                    f"frame {i}: robot links {self.link_name[la]} and {self.link_name[lb]} "
-                    f"overlap by {_cm(ds)}",
-                    frame=i,
-                )
+            self._check_robot_state(f"frame {i}", msgs, frame=i)
             for name in objects:
                 if traj.object_contact[name][i]:
                     continue
@@ -658,22 +666,7 @@ class TrajectoryChecker:
                     self._set_robot(bm, qm, idx)
                     p.performCollisionDetection(physicsClientId=c)
                     checked += 1
-                    d, link = self._robot_scene()
-                    if d < -tol:
-                        msgs.add(
-                            "robot_scene",
-                            f"between frames {i} and {i + 1} (at {s:.2f}): robot link {self.link_name[link]} "
-                            f"penetrates the scene by {_cm(d)}",
-                            between=i,
-                        )
-                    ds, la, lb = self._self(cfg.self_penetration_tol_m)
-                    if ds < -tol:
-                        msgs.add(
-                            "self",
-                            f"between frames {i} and {i + 1} (at {s:.2f}): robot links "
-                            f"{self.link_name[la]} and {self.link_name[lb]} overlap by {_cm(ds)}",
-                            between=i,
-                        )
+                    self._check_robot_state(f"between frames {i} and {i + 1} (at {s:.2f})", msgs, between=i)
 
         T_ee = {arm: T_links[:, fk_pos[link]] for arm, link in ee_links.items()}
         max_pos, max_rot = self._check_replay(traj, source, T_ee, msgs)
