@@ -27,21 +27,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _reconstruct(root: Path) -> None:
+    """The reconstruct stage's source-world files for ``root/bundle`` into ``root/recon``."""
     from services.demo.reader import open_bundle
-    from services.reconstruction.object_files import write_objects
-    from services.reconstruction.objects import reconstruct_objects
-    from services.reconstruction.scene import reconstruct_scene, write_scene
     from services.robots.model import load_robot
     from shared.spec import ReconstructionSpec
-    from workers.stages.reconstruct import object_config, scene_config
+    from workers.stages.reconstruct import reconstruct_source_world
 
     with open_bundle(root / "bundle") as b:
-        robot = load_robot(b.manifest.robot_id)
-        spec = ReconstructionSpec()
-        scene = reconstruct_scene(b, robot, scene_config(spec, 0))
-        write_scene(scene, root / "recon" / "scene")
-        tracks = reconstruct_objects(b, robot, object_config(spec, 0), odom_correction=scene.drift)
-        write_objects(tracks, root / "recon" / "objects", b, robot, scene.drift)
+        reconstruct_source_world(b, load_robot(b.manifest.robot_id), ReconstructionSpec(), 0, root / "recon")
 
 
 def nav_visible_fraction(traj: Any, planner: Any) -> float:
@@ -76,7 +69,6 @@ def main() -> None:
     )
     args = ap.parse_args()
 
-    from services.demo.reader import open_bundle
     from services.planning.checker import TrajectoryChecker
     from services.planning.configure import configure_world
     from services.planning.planner import (
@@ -86,18 +78,15 @@ def main() -> None:
         build_planning_world,
         swept_radius,
     )
-    from services.planning.source_from_demo import source_task_from_demo
+    from services.planning.source_task import SourceTask
     from services.planning.trajectory import PlanFailure
     from services.planning.visibility import VisibilityWeights
     from services.robots.model import load_robot
 
     root = args.demo
-    if not (root / "recon" / "objects" / "object_tracks.npz").exists():
+    if not (root / "recon" / "source_task" / "source_task.json").exists():
         _reconstruct(root)
-    with open_bundle(root / "bundle") as b:
-        source = source_task_from_demo(
-            b, load_robot(b.manifest.robot_id), root / "recon/scene", root / "recon/objects"
-        )
+    source = SourceTask.load(root / "recon" / "source_task")
     robot = load_robot(args.robot)
     cfg = PlannerConfig()
     if args.layout is None:

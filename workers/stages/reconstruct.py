@@ -18,6 +18,7 @@ splat + collider worlds, registered to metric z-up), each writing ``scene_mesh.p
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,8 +27,10 @@ from workers.stages.base import PlanContext, ShardContext
 from workers.stages.demo_cache import local_bundle
 
 if TYPE_CHECKING:  # the engine (torch, pybullet) loads when a shard runs, not when the API imports stages
-    from services.reconstruction.objects import ObjectReconstructionConfig
-    from services.reconstruction.scene import SceneConfig
+    from services.demo.reader import Bundle
+    from services.reconstruction.objects import ObjectReconstructionConfig, ObjectTrack
+    from services.reconstruction.scene import SceneConfig, SceneResult
+    from services.robots.model import Robot
 
 CONTENT_TYPES = {
     ".ply": "application/ply",
@@ -76,10 +79,6 @@ class ReconstructStage:
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
         from services.demo.reader import open_bundle
-        from services.planning.source_from_demo import source_task_from_demo
-        from services.reconstruction.object_files import write_objects
-        from services.reconstruction.objects import reconstruct_objects
-        from services.reconstruction.scene import reconstruct_scene, write_scene
         from services.robots.model import load_robot
 
         spec = TaskSpec.model_validate(ctx.spec)
@@ -89,20 +88,9 @@ class ReconstructStage:
         root = local_bundle(ctx.storage, ctx.demo, ctx.scratch)
         with open_bundle(root) as bundle, tempfile.TemporaryDirectory(dir=ctx.scratch) as tmp:
             robot = load_robot(bundle.manifest.robot_id)
-            out = Path(tmp)
-            scene = reconstruct_scene(
-                bundle, robot, scene_config(spec.reconstruction, spec.seed), lambda _m: ctx.check_cancelled()
+            files, scene, tracks = reconstruct_source_world(
+                bundle, robot, spec.reconstruction, spec.seed, Path(tmp), ctx.check_cancelled
             )
-            files = write_scene(scene, out / "scene")
-            tracks = reconstruct_objects(
-                bundle, robot, object_config(spec.reconstruction, spec.seed), odom_correction=scene.drift
-            )
-            ctx.check_cancelled()
-            files.update(write_objects(tracks, out / "objects", bundle, robot, scene.drift))
-            # the source task for planning: contact segments, end-effector and object tracks in the scene's
-            # (drift-corrected) frame
-            source = source_task_from_demo(bundle, robot, out / "scene", out / "objects")
-            files.update(source.save(out / "source_task"))
             for name, path in files.items():
                 ctx.put_file(name, path, CONTENT_TYPES.get(path.suffix, "application/octet-stream"))
         return {
@@ -149,6 +137,33 @@ class ReconstructStage:
             "splats": len(world.splats["x"]),
             "mesh_faces": len(world.mesh.faces),
         }
+
+
+def reconstruct_source_world(
+    bundle: Bundle,
+    robot: Robot,
+    spec: ReconstructionSpec,
+    seed: int,
+    out: Path,
+    check_cancelled: Callable[[], None] = lambda: None,
+) -> tuple[dict[str, Path], SceneResult, list[ObjectTrack]]:
+    """The source world's files under ``out``: the background (``scene/``), the objects with the
+    background's drift correction (``objects/``) and the source task for planning (``source_task/``:
+    contact segments, end-effector and object tracks in the scene's drift-corrected frame). Returns the
+    files by name, the scene and the object tracks."""
+    from services.planning.source_from_demo import source_task_from_demo
+    from services.reconstruction.object_files import write_objects
+    from services.reconstruction.objects import reconstruct_objects
+    from services.reconstruction.scene import reconstruct_scene, write_scene
+
+    scene = reconstruct_scene(bundle, robot, scene_config(spec, seed), lambda _m: check_cancelled())
+    files = write_scene(scene, out / "scene")
+    tracks = reconstruct_objects(bundle, robot, object_config(spec, seed), odom_correction=scene.drift)
+    check_cancelled()
+    files.update(write_objects(tracks, out / "objects", bundle, robot, scene.drift))
+    source = source_task_from_demo(bundle, robot, out / "scene", out / "objects")
+    files.update(source.save(out / "source_task"))
+    return files, scene, tracks
 
 
 class WorldKindUnsupported(ValueError):
