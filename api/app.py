@@ -16,7 +16,7 @@ from typing import Any
 from fastapi import FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from api import errors, inspect_pool
+from api import dashboard, errors, inspect_pool
 from api.routes import demos, jobs, system
 from shared.context import AppContext, build_context
 from shared.settings import get_settings
@@ -84,7 +84,7 @@ def create_app(ctx: AppContext | None = None, *, on_shutdown: Callable[[], None]
     stats: dict[str, Any] = {"by_class": Counter()}
     app.state.metrics = system.make_metrics_registry(app.state.ctx, stats)
     errors.install(app)
-    for r in (demos.router, jobs.router, system.router):
+    for r in (demos.router, jobs.router, system.router, dashboard.router):
         app.include_router(r)
 
     app.add_middleware(_CountResponses, stats=stats)

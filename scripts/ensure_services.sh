@@ -22,6 +22,18 @@ if ! up 6379; then
     echo "Redis is not installed (apt-get install redis-server)" >&2
   fi
 fi
+# The dashboard's browser test drives Debian's Chromium and its matching driver (never a downloaded one).
+if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then
+  if command -v apt-get >/dev/null; then
+    echo "installing chromium and chromium-driver"
+    sudo_=""
+    [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null && sudo_="sudo"
+    $sudo_ apt-get update -qq || true
+    DEBIAN_FRONTEND=noninteractive $sudo_ apt-get install -y -qq chromium chromium-driver || true
+  else
+    echo "Chromium is not installed (Debian: apt-get install chromium chromium-driver)" >&2
+  fi
+fi
 for port in 5432 6379; do
   for _ in $(seq 1 30); do up $port && break; sleep 0.5; done
   up $port || echo "warning: nothing answers on 127.0.0.1:$port" >&2

@@ -216,22 +216,33 @@ def stage_progress(stage: Any) -> float:
     return stage.shards_done / stage.shards_total
 
 
+# the stage whose shards' data seconds are the job's generated data: rendered video, else planned trajectories
+DATA_STAGES = ("render", "plan")
+
+
 def stage_cost(stages: list[Any]) -> dict[str, Any]:
-    """Cost so far from the stage roll-ups (rows or ``Stage`` objects with ``wall_s``/``cpu_s``/``gpu_s``)."""
+    """Cost so far from the stage roll-ups (rows or ``Stage`` objects with ``wall_s``/``cpu_s``/``gpu_s``/
+    ``data_s``), with the data generated so far (:data:`DATA_STAGES`) and the hours per data-hour."""
     wall = sum(st.wall_s or 0.0 for st in stages)
     cpu = sum(st.cpu_s or 0.0 for st in stages)
     gpu = sum(st.gpu_s or 0.0 for st in stages)
+    data_by_stage = {st.name: st.data_s or 0.0 for st in stages}
+    data = next((data_by_stage[n] for n in DATA_STAGES if n in data_by_stage), 0.0)
     return {
         "wall_s": round(wall, 3),
         "cpu_s": round(cpu, 3),
         "core_hours": round(cpu / 3600, 6),
         "gpu_hours": round(gpu / 3600, 6),
+        "data_s": round(data, 3),
+        "core_hours_per_data_hour": round(cpu / data, 3) if data > 0 else None,
+        "gpu_hours_per_data_hour": round(gpu / data, 3) if data > 0 else None,
         "by_stage": {
             st.name: {
                 "shards": st.shards_done + st.shards_failed,
                 "wall_s": round(st.wall_s or 0.0, 3),
                 "cpu_s": round(st.cpu_s or 0.0, 3),
                 "gpu_s": round(st.gpu_s or 0.0, 3),
+                "data_s": round(st.data_s or 0.0, 3),
             }
             for st in stages
         },
@@ -303,6 +314,7 @@ _STATUS = (
         Stage.wall_s.label("st_wall"),
         Stage.cpu_s.label("st_cpu"),
         Stage.gpu_s.label("st_gpu"),
+        Stage.data_s.label("st_data"),
     )
     .outerjoin(Stage, Stage.job_id == Job.id)
     .where(Job.id == bindparam("job_id"))
@@ -325,6 +337,7 @@ class _StageRow:
     wall_s: float
     cpu_s: float
     gpu_s: float
+    data_s: float
 
 
 def job_status(
@@ -350,6 +363,7 @@ def job_status(
             r.st_wall,
             r.st_cpu,
             r.st_gpu,
+            r.st_data,
         )
         for r in rows
         if r.st_name is not None

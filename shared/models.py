@@ -139,6 +139,8 @@ class Stage(Base):
     wall_s: Mapped[float] = mapped_column(Float, default=0.0)
     cpu_s: Mapped[float] = mapped_column(Float, default=0.0)
     gpu_s: Mapped[float] = mapped_column(Float, default=0.0)
+    # seconds of generated data: the sum of the shards' result["data_s"] (render: video seconds)
+    data_s: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     error: Mapped[str | None] = mapped_column(Text, default=None)
     started_at: Mapped[datetime | None] = mapped_column(default=None)
     finished_at: Mapped[datetime | None] = mapped_column(default=None)

@@ -25,6 +25,7 @@ PIPELINES: dict[str, tuple[StageDef, ...]] = {
         StageDef("plan", "cpu"),
         StageDef("render", "gpu"),
         StageDef("package", "cpu"),
+        StageDef("report", "cpu"),
     ),
     # Labelled synthetic work for scheduler benchmarks and reliability tests: shards sleep a fixed
     # time and write one artifact; `gather` checks each work output exists exactly once.

@@ -71,8 +71,8 @@ MAX_TRAJECTORIES_PER_JOB = 1_000_000
 EXAMPLE_TASKS = ("drop_trash", "bimanual_box")
 
 # The stages of the full pipeline in order (shared/pipeline.py lists those that have landed).
-STAGE_ORDER = ("ingest", "reconstruct", "configure", "plan", "render", "package")
-StageName = Literal["ingest", "reconstruct", "configure", "plan", "render", "package"]
+STAGE_ORDER = ("ingest", "reconstruct", "configure", "plan", "render", "package", "report")
+StageName = Literal["ingest", "reconstruct", "configure", "plan", "render", "package", "report"]
 
 IDENTIFIER_PATTERN = r"^[a-z][a-z0-9_]*$"
 Identifier = Annotated[str, StringConstraints(pattern=IDENTIFIER_PATTERN, min_length=1, max_length=64)]

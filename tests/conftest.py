@@ -17,6 +17,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from shared.settings import Settings
+from tests.live import distributed_env  # noqa: F401  (fixture: wanda serve / workers over PG+Redis+S3)
 from tests.s3server import SeaweedServer, external_seaweedfs_from_env, start_seaweedfs
 
 PG_SERVER = os.environ.get("WANDA_TEST_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
@@ -184,7 +185,7 @@ def planned_job(recorded_demo: tuple[Path, Path], tmp_path_factory: pytest.TempP
     bundle_dir, _ = recorded_demo
     out = tmp_path_factory.mktemp("plan_run")
     spec = TaskSpec(
-        stop_after="package",
+        stop_after="report",
         robots=["tiago_dual", "tiago"],  # the demo's robot and a cross-embodiment target
         scenes=ScenesSpec(source=True, sim_layouts=[1], placements_per_scene=8),  # + cross-environment
         trajectories_per_scene=1,

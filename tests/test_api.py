@@ -446,12 +446,13 @@ def test_idempotency_key(api: ApiHarness, demo_id: str) -> None:
 def test_stop_after_cuts_the_pipeline(api: ApiHarness, demo_id: str) -> None:
     api.executor.stop()  # keep the jobs queued: only their stage rows matter here
     stages = {}
-    for stop in (None, "ingest", "reconstruct", "plan", "render", "package"):
+    for stop in (None, "ingest", "reconstruct", "plan", "render", "package", "report"):
         spec = {} if stop is None else {"stop_after": stop}
         r = api.client.post("/v1/jobs", json={"demo_id": demo_id, "spec": spec}, headers=api.headers)
         assert r.status_code == 202, r.text
         stages[stop] = [st["name"] for st in r.json()["stages"]]
-    assert stages[None] == stages["package"]
+    assert stages[None] == stages["report"]
+    assert stages["report"] == ["ingest", "reconstruct", "configure", "plan", "render", "package", "report"]
     assert stages["package"] == ["ingest", "reconstruct", "configure", "plan", "render", "package"]
     assert stages["render"] == ["ingest", "reconstruct", "configure", "plan", "render"]
     assert stages["plan"] == ["ingest", "reconstruct", "configure", "plan"]

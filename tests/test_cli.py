@@ -96,3 +96,16 @@ def test_record_never_clobbers_an_existing_folder(tmp_path: Path) -> None:
 def test_record_rejects_nonpositive_numbers(argv: list[str], tmp_path: Path) -> None:
     res = wanda("demo", "record", "--out", str(tmp_path / "b"), *argv)
     assert res.returncode == 2 and "must be" in res.stderr
+
+
+def test_spec_example_scales_with_flags() -> None:
+    from shared.spec import TaskSpec, example_spec
+
+    res = wanda(
+        "spec", "example", "--trajectories-per-scene", "3", "--resolution", "full", "--render-fps", "10"
+    )
+    assert res.returncode == 0, res.stderr
+    spec = TaskSpec.model_validate_json(res.stdout)
+    assert spec.trajectories_per_scene == 3 and spec.render.resolution == "full" and spec.render.fps == 10
+    assert spec.scenes == example_spec("drop_trash").scenes  # the rest is the example's
+    assert wanda("spec", "example", "--render-fps", "0").returncode == 2

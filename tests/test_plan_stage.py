@@ -40,6 +40,7 @@ def test_job_runs_through_every_stage(planned: dict) -> None:
         "plan",
         "render",
         "package",
+        "report",
     ]
     assert len(_artifacts(planned, "configure", "placements.json")) == 2  # source + layout 1
     assert len(_artifacts(planned, "plan", "plan_report.json")) == 4  # 2 worlds x 2 robots x 1 shard

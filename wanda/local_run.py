@@ -142,6 +142,8 @@ def run_job(
         if a["name"].endswith("_render.json")
     ]
     if renders:
+        from services.rendering.summary import render_summary
+
         summary = render_summary(renders)
         (out / "render_summary.json").write_text(json.dumps(summary, indent=2))
         console.print(
@@ -159,27 +161,14 @@ def run_job(
     )
     if datasets:
         console.print("datasets (LeRobot): " + ", ".join(str(out / d) for d in datasets))
+    for a in view["artifacts"]:
+        if a["stage"] == "report" and a["name"] in ("report.json", "report.html"):
+            (out / a["name"]).write_bytes((out / a["path"]).read_bytes())
+    if (out / "report.json").exists():
+        cost = json.loads((out / "report.json").read_text())["cost"]
+        console.print(
+            f"report: {out / 'report.html'} ({cost['data_s']:.0f} s of data for {cost['total_h']:.3f} "
+            f"core/GPU-hours, {cost['h_per_data_h']} h per data-hour)"
+        )
     ctx.engine.dispose()
     return view
-
-
-def render_summary(renders: list[dict[str, Any]]) -> dict[str, Any]:
-    """Totals of the render shards' ``*_render.json``: trajectories, steps, data seconds, wall-clock ms per
-    step (all cameras) by part, devices."""
-    steps = sum(r["steps"][1] - r["steps"][0] for r in renders)
-    parts: dict[str, float] = {}
-    for r in renders:
-        n = r["steps"][1] - r["steps"][0]
-        for k, v in r["ms_per_step"].items():
-            parts[k] = parts.get(k, 0.0) + v * n
-    return {
-        "trajectories": len({(r["world"], r["robot"], r["trajectory"]) for r in renders}),
-        "shards": len(renders),
-        "steps": steps,
-        "cameras": max(len(r["cameras"]) for r in renders),
-        "data_s": round(sum(r["data_s"] for r in renders), 3),
-        "ms_per_step": round(1e3 * sum(r["wall_s"] for r in renders) / max(steps, 1), 1),
-        "ms_per_step_by_part": {k: round(v / max(steps, 1), 1) for k, v in parts.items()},
-        "devices": sorted({r["device"] for r in renders}),
-        "resolution": sorted({r["resolution"] for r in renders}),
-    }

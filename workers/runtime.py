@@ -84,6 +84,7 @@ COUNT_STAGE = (
         wall_s=Stage.wall_s + bindparam("add_wall_s", type_=Float),
         cpu_s=Stage.cpu_s + bindparam("add_cpu_s", type_=Float),
         gpu_s=Stage.gpu_s + bindparam("add_gpu_s", type_=Float),
+        data_s=Stage.data_s + bindparam("add_data_s", type_=Float),
     )
     .returning(Stage.name, Stage.status, Stage.shards_total, Stage.shards_done, Stage.shards_failed)
 )
@@ -101,10 +102,65 @@ def worker_identity() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def _cpu_seconds() -> float:
-    """CPU time of this thread plus finished child processes (stages may fan out to subprocesses)."""
+def _children_cpu_s() -> float:
     children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return time.thread_time() + children.ru_utime + children.ru_stime
+    return children.ru_utime + children.ru_stime
+
+
+@dataclass
+class _CpuStart:
+    thread_s: float
+    process_s: float
+    starts: int  # shards started in this process before this one
+    solo: bool  # no other shard was running in this process when this one started
+    elapsed: float | None = None
+
+
+class _ShardCpuClock:
+    """CPU seconds of one shard. A shard that had its process to itself (a Celery prefork pool process,
+    or ``wanda run`` one shard at a time) is charged the process's CPU time: that counts the rasterizer's
+    numba and torch threads, which the calling thread's own clock misses. Shards that overlapped in one
+    process (the embedded executor's threads) are charged their own thread's time, which undercounts
+    worker threads but never double-counts. Finished child processes are counted either way."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._running = 0
+        self._starts = 0
+
+    def start(self) -> _CpuStart:
+        with self._lock:
+            token = _CpuStart(
+                time.thread_time(), time.process_time(), self._starts, solo=self._running == 0
+            )
+            self._running += 1
+            self._starts += 1
+        token.process_s += _children_cpu_s()
+        token.thread_s += _children_cpu_s()
+        return token
+
+    def stop(self, token: _CpuStart) -> float:
+        """CPU seconds since ``start`` (idempotent: a second call returns the first answer)."""
+        with self._lock:
+            if token.elapsed is not None:
+                return token.elapsed
+            self._running -= 1
+            alone = token.solo and self._starts == token.starts + 1
+        children = _children_cpu_s()
+        if alone:
+            token.elapsed = time.process_time() + children - token.process_s
+        else:
+            token.elapsed = time.thread_time() + children - token.thread_s
+        return token.elapsed
+
+
+_CPU_CLOCK = _ShardCpuClock()
+
+
+def _data_seconds(result: dict[str, Any] | None) -> float:
+    """A shard result's ``data_s`` (seconds of data it generated); 0 when missing or not a number."""
+    value = (result or {}).get("data_s")
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else 0.0
 
 
 class Runtime:
@@ -209,13 +265,39 @@ class Runtime:
 
     def _plan_context(self, s: Session, job: Job) -> PlanContext:
         results: dict[str, list[dict[str, Any]]] = {}
+        shards: dict[str, list[dict[str, Any]]] = {}
         for stage in job.stages:
             if stage.status == "succeeded":
-                rows = s.scalars(
-                    select(Shard.result).where(Shard.stage_id == stage.id).order_by(Shard.position)
-                )
-                results[stage.name] = [r or {} for r in rows]
-        return PlanContext(job.id, job.spec, self._demo_ref(s, job.demo_id), self.storage, results)
+                rows = s.execute(
+                    select(
+                        Shard.result,
+                        Shard.position,
+                        Shard.status,
+                        Shard.attempts,
+                        Shard.wall_s,
+                        Shard.cpu_s,
+                        Shard.device,
+                        Shard.worker_host,
+                        Shard.error,
+                    )
+                    .where(Shard.stage_id == stage.id)
+                    .order_by(Shard.position)
+                ).all()
+                results[stage.name] = [r.result or {} for r in rows]
+                shards[stage.name] = [
+                    {
+                        "position": r.position,
+                        "status": r.status,
+                        "attempts": r.attempts,
+                        "wall_s": r.wall_s or 0.0,
+                        "cpu_s": r.cpu_s or 0.0,
+                        "device": r.device or "cpu",
+                        "worker": r.worker_host,
+                        "error": r.error,
+                    }
+                    for r in rows
+                ]
+        return PlanContext(job.id, job.spec, self._demo_ref(s, job.demo_id), self.storage, results, shards)
 
     @staticmethod
     def _demo_ref(s: Session, demo_id: str | None) -> DemoRef | None:
@@ -246,7 +328,7 @@ class Runtime:
         stop_heartbeat = threading.Event()
         beat = threading.Thread(target=self._heartbeat, args=(shard_id, ctx, stop_heartbeat), daemon=True)
         beat.start()
-        wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+        wall0, cpu0 = time.perf_counter(), _CPU_CLOCK.start()
         result: dict[str, Any] | None = None
         error: str | None = None
         try:
@@ -267,6 +349,7 @@ class Runtime:
                     delay,
                     message,
                 )
+                _CPU_CLOCK.stop(cpu0)
                 self._requeue(shard_id, message)
                 return Outcome("retry", retry_in=delay, error=message)
             status, error = "failed", f"gave up after {attempts} attempts: {message}"
@@ -348,7 +431,7 @@ class Runtime:
         ctx: ShardContext,
         status: str,
         wall0: float,
-        cpu0: float,
+        cpu0: _CpuStart,
         result: dict[str, Any] | None = None,
         error: str | None = None,
     ) -> Outcome:
@@ -357,7 +440,7 @@ class Runtime:
         Core statements on the hot path: lock the job row (lock order job -> stage -> shard), flip the shard
         from running (a duplicate that finished first wins; we then do nothing), bump the stage counters."""
         states.check("shard", "running", status)
-        wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+        wall, cpu = time.perf_counter() - wall0, _CPU_CLOCK.stop(cpu0)
         now = utcnow()
         advance = False
         box_id = None
@@ -406,6 +489,7 @@ class Runtime:
                     "add_wall_s": wall,
                     "add_cpu_s": cpu,
                     "add_gpu_s": wall if ctx.device.startswith("cuda") else 0.0,
+                    "add_data_s": _data_seconds(result) if status == "succeeded" else 0.0,
                 },
             ).one()
             s.execute(

@@ -8,6 +8,7 @@ from workers.stages.package import PackageStage
 from workers.stages.plan import ConfigureStage, PlanStage
 from workers.stages.reconstruct import ReconstructStage
 from workers.stages.render import RenderStage
+from workers.stages.report import ReportStage
 from workers.stages.synthetic import SyntheticGather, SyntheticWork
 
 _IMPLS: tuple[StageImpl, ...] = (
@@ -17,6 +18,7 @@ _IMPLS: tuple[StageImpl, ...] = (
     PlanStage(),
     RenderStage(),
     PackageStage(),
+    ReportStage(),
     SyntheticWork(),
     SyntheticGather(),
 )

@@ -36,6 +36,9 @@ class PlanContext:
     demo: DemoRef | None
     storage: Storage
     results: dict[str, list[dict[str, Any]]]  # finished stages' shard results, in shard order
+    # finished stages' shard rows (position, status, attempts, wall_s, cpu_s, device, worker, error):
+    # what the report's cost table is measured from
+    shards: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
 
     def artifact_key(self, stage: str, position: int, name: str) -> str:
         return artifact_key(self.job_id, stage, position, name)

@@ -1,0 +1,1 @@
+"""The job report: measured cost table, yield and failure causes, CSE coverage, datasets, previews."""
