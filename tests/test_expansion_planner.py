@@ -346,7 +346,7 @@ def test_cycloid_approach_ends_exactly_at_the_contact_start_pose(
     # the last frames are the cone-cycloid: inside the cone behind the target, no farther than its radius
     [event] = on.feasibility["cse"]["events"]
     tail = ee[-event["frames"] :, :3, 3] - ee[-1, :3, 3]
-    axis = -(ee[-1, :3, :3] @ np.asarray(cfg.approach_axis_ee))
+    axis = -(ee[-1, :3, :3] @ np.asarray(robot.spec.arms["right"].approach_axis))
     dist = np.linalg.norm(tail, axis=1)
     assert dist[0] == pytest.approx(event["start_distance_m"]["right"], abs=1e-4)
     assert cfg.start_distance_m[0] - 1e-9 <= dist[0] <= cfg.start_distance_m[1] + 1e-9

@@ -117,9 +117,7 @@ class ApproachCycloidConfig:
     eps_p_m: float = 0.005
     eps_R_rad: float = math.radians(2.0)
     attempts: int = 10
-    # the gripper's approach direction in its EE frame: the registry's grasping frames have the palm's
-    # outward normal along +x (the wrist lies 13 cm along -x); the paper and the registry leave it open
-    approach_axis_ee: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    # the approach direction in the EE frame is the registry's (arms.<arm>.approach_axis)
     density_power: float = 2.0  # FieldGen's frame packing toward the target
     ee_speed_m_s: float = 0.08  # mean EE speed along the curve (ours): sets the segment's duration
     min_duration_s: float = 1.0

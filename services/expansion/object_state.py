@@ -37,8 +37,10 @@ from services.robots.ik import IKConfig, solve_ik, solve_ik_multiseed
 from services.robots.kinematics import ee_pose
 from services.robots.model import FloatArray, Robot
 from services.scenes.mesh_collision import MeshBody
-from services.scenes.placement import PlacementConfig
-from services.scenes.placement import _SceneCheck as SceneCheck  # configure's own placement tests
+from services.scenes.placement import (
+    PlacementConfig,
+    SceneCheck,  # configure's own placement tests
+)
 from services.scenes.regions import ObjectFootprint, footprint_of
 
 

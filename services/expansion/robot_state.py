@@ -289,10 +289,10 @@ class CycloidApproach:
         }
 
 
-def _curve_length(T_start: FloatArray, T_target: FloatArray, cfg: ApproachCycloidConfig) -> float:
-    p = cone_cycloid_at(
-        T_start, T_target, np.linspace(0.0, 1.0, 200), cfg.approach_axis_ee, cfg.density_power
-    )
+def _curve_length(
+    T_start: FloatArray, T_target: FloatArray, axis_ee: tuple[float, float, float], cfg: ApproachCycloidConfig
+) -> float:
+    p = cone_cycloid_at(T_start, T_target, np.linspace(0.0, 1.0, 200), axis_ee, cfg.density_power)
     return float(np.linalg.norm(np.diff(p[:, :3, 3], axis=0), axis=1).sum())
 
 
@@ -326,22 +326,23 @@ def cycloid_approach(
     b = np.asarray(b_world, dtype=np.float64)
     q_goal = robot.q(b, np.asarray(joints_goal, dtype=np.float64))
     T_target = {a: ee_pose(robot, data, q_goal, a) for a in arms}
+    axis = {a: robot.spec.arms[a].approach_axis for a in arms}  # in each arm's EE frame (registry)
     rejected: Counter[str] = Counter()
     for _ in range(cfg.attempts):
         T_start = {
             a: sample_cone_cycloid_start(
-                rng, T_target[a], *cfg.start_distance_m, cfg.half_angle_rad, cfg.approach_axis_ee
+                rng, T_target[a], *cfg.start_distance_m, cfg.half_angle_rad, axis[a]
             )
             for a in arms
         }
-        length = max(_curve_length(T_start[a], T_target[a], cfg) for a in arms)
+        length = max(_curve_length(T_start[a], T_target[a], axis[a], cfg) for a in arms)
         duration = max(cfg.min_duration_s, length / cfg.ee_speed_m_s)
         for _stretch in range(3):
             n = max(2, math.ceil(duration * fps) + 1)
             u = min_jerk(np.arange(n) / (n - 1))
             u[0], u[-1] = 0.0, 1.0
             poses = {
-                a: cone_cycloid_at(T_start[a], T_target[a], u, cfg.approach_axis_ee, cfg.density_power)
+                a: cone_cycloid_at(T_start[a], T_target[a], u, axis[a], cfg.density_power)
                 for a in arms
             }
             result = _track_backward(robot, data, cfg, q_goal, poses, ik, frame_free)

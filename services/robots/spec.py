@@ -68,11 +68,17 @@ class Arm(_Strict):
     elbow_link: str | None = Field(default=None, description="kept high by IK's secondary task when set")
     gripper: Gripper
     carried_posture: list[float]
+    approach_axis: tuple[float, float, float] = Field(
+        default=(1.0, 0.0, 0.0),
+        description="the gripper's approach direction in the ee_frame (out of the palm, toward the object)",
+    )
 
     @model_validator(mode="after")
     def _posture(self) -> Arm:
         if len(self.carried_posture) != len(self.joints):
             raise ValueError("carried_posture must give one value per arm joint")
+        if sum(v * v for v in self.approach_axis) < 1e-12:
+            raise ValueError("approach_axis must be a non-zero vector")
         return self
 
 

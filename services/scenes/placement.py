@@ -164,8 +164,9 @@ def _collides(a: coal.CollisionObject, b: coal.CollisionObject, margin_m: float)
     return bool(coal.collide(a, b, req, coal.CollisionResult()) > 0)
 
 
-class _SceneCheck:
-    """The scene tests of the module docstring for one object, with the coal objects built once."""
+class SceneCheck:
+    """The scene tests of the module docstring for one object, with the coal objects built once (also what
+    object state expansion checks a perturbed object with)."""
 
     def __init__(self, scene: MeshBody, object_mesh: MeshBody | None, cfg: PlacementConfig) -> None:
         self.scene = scene
@@ -249,7 +250,7 @@ def sample_placement(
         return None
     weights /= weights.sum()
     other_polys = [Polygon(footprint_world(fp, T)) for fp, T in others]
-    check = _SceneCheck(scene, object_mesh, cfg) if scene is not None else None
+    check = SceneCheck(scene, object_mesh, cfg) if scene is not None else None
     tries = 0
     while tries < cfg.max_tries:
         n = min(_BATCH, cfg.max_tries - tries)
