@@ -283,6 +283,28 @@ def test_other_tile_sizes_and_both_compositors_match_the_reference(
         render_splats_torch(scene, small_camera, tile=12)
 
 
+def test_compiled_path_matches_the_torch_functions(small_camera: SplatCamera) -> None:
+    """Projection, colour and binning compiled in one pass give the torch functions' Gaussians, pairs and
+    image (float64 there vs the scene's float32 here: equal to rounding)."""
+    from services.rendering.splat_raster import _bin_tiles, project_gaussians
+
+    scene = _random_scene(400, small_camera, seed=11)
+    bg = (0.1, 0.2, 0.3)
+    fast = render_splats_torch(scene, small_camera, background=bg, tile=8, fast=True)
+    slow = render_splats_torch(scene, small_camera, background=bg, tile=8, fast=False)
+    assert "prepare" in fast.timings_ms  # the compiled pass ran
+    proj = project_gaussians(scene, small_camera, 8)
+    log_op = torch.nn.functional.logsigmoid(scene.opacity_logits.index_select(0, proj.index))
+    n_tx = (small_camera.width + 7) // 8
+    pairs, _ = _bin_tiles(proj.tiles, proj.depth, proj.means2d, proj.conic, log_op, n_tx, 8)
+    assert fast.n_visible == len(proj.index) > 100
+    assert abs(fast.n_pairs - len(pairs)) <= 2  # a borderline ellipse-tile test may round either way
+    for a, b in ((fast.rgb, slow.rgb), (fast.alpha, slow.alpha)):
+        assert np.abs(a.numpy() - b.numpy()).max() < 2e-4
+    covered = slow.alpha.numpy() > 0.5
+    assert np.allclose(fast.depth.numpy()[covered], slow.depth.numpy()[covered], rtol=1e-4)
+
+
 def test_chunking_and_layer_steps_do_not_change_the_image(small_camera: SplatCamera) -> None:
     scene = _random_scene(120, small_camera, seed=5)
     ref = render_splats_torch(scene, small_camera, fast=False)

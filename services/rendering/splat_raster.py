@@ -62,6 +62,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -164,6 +165,21 @@ def _conservative_cull(
     return torch.nonzero(in_depth & reach).squeeze(1)
 
 
+def guard_band_limits(camera: SplatCamera) -> tuple[float, float, float, float]:
+    """``x/z`` and ``y/z`` limits (+x, -x, +y, -y) of the Jacobian clamp: the image, which spans
+    ``u in [-0.5, W - 0.5]`` (integer pixel centres), plus ``GUARD_BAND`` of the half field of view."""
+    fx, fy = float(camera.K[0, 0]), float(camera.K[1, 1])
+    cx, cy = float(camera.K[0, 2]), float(camera.K[1, 2])
+    W, H = camera.width, camera.height
+    tan_x, tan_y = 0.5 * W / fx, 0.5 * H / fy
+    return (
+        (W - 0.5 - cx) / fx + GUARD_BAND * tan_x,
+        (cx + 0.5) / fx + GUARD_BAND * tan_x,
+        (H - 0.5 - cy) / fy + GUARD_BAND * tan_y,
+        (cy + 0.5) / fy + GUARD_BAND * tan_y,
+    )
+
+
 def project_gaussians(scene: GaussianScene, camera: SplatCamera, tile: int = TILE) -> ProjectedGaussians:
     """Steps 1-3 and 5 of the module docstring for ``scene`` (world frame) seen by ``camera``; only
     Gaussians that reach at least one tile are returned. Differentiable in ``means2d``, ``cov2d``,
@@ -175,12 +191,7 @@ def project_gaussians(scene: GaussianScene, camera: SplatCamera, tile: int = TIL
     fx, fy = float(camera.K[0, 0]), float(camera.K[1, 1])
     cx, cy = float(camera.K[0, 2]), float(camera.K[1, 2])
     W, H = camera.width, camera.height
-    # Guard band: the image spans u in [-0.5, W - 0.5] (integer pixel centres).
-    tan_x, tan_y = 0.5 * W / fx, 0.5 * H / fy
-    lim_x_pos = (W - 0.5 - cx) / fx + GUARD_BAND * tan_x
-    lim_x_neg = (cx + 0.5) / fx + GUARD_BAND * tan_x
-    lim_y_pos = (H - 0.5 - cy) / fy + GUARD_BAND * tan_y
-    lim_y_neg = (cy + 0.5) / fy + GUARD_BAND * tan_y
+    lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg = guard_band_limits(camera)
     with torch.no_grad():
         index = _conservative_cull(
             scene, camera, R_cw, t_cw, max(lim_x_pos, lim_x_neg), max(lim_y_pos, lim_y_neg)
@@ -446,6 +457,8 @@ def render_splats_torch(
     degree = _active_degree(scene, sh_degree)
     bg = _background(background, scene.means)
     grad = torch.is_grad_enabled() and (any(t.requires_grad for t in scene.tensors()) or bg.requires_grad)
+    if not grad and scene.means.device.type == "cpu" and fast and numba_enabled():
+        return _render_compiled(scene, camera, bg, degree, tile)
     timings: dict[str, float] = {}
     with torch.set_grad_enabled(grad):
         t0 = time.perf_counter()
@@ -537,6 +550,68 @@ def render_splats_torch(
         n_visible=len(idx),
         n_pairs=len(pair_tile),
         timings_ms=timings,
+    )
+
+
+def _render_compiled(
+    scene: GaussianScene, camera: SplatCamera, bg: Tensor, degree: int, tile: int
+) -> SplatRender:
+    """Forward-only CPU path: projection, colour and binning in one compiled pass
+    (:mod:`services.rendering.splat_prep_numba`), then the compiled compositor; same math as the torch
+    functions above."""
+    from services.rendering.splat_prep_numba import prepare_splats
+
+    t0 = time.perf_counter()
+    table, starts, counts, pair_gauss, index = prepare_splats(
+        scene.means.detach().numpy(),
+        scene.quats_wxyz.detach().numpy(),
+        scene.log_scales.detach().numpy(),
+        scene.sh.detach().numpy(),
+        scene.opacity_logits.detach().numpy(),
+        degree,
+        camera.T_cam_world,
+        camera.K,
+        camera.width,
+        camera.height,
+        camera.near,
+        camera.far,
+        guard_band_limits(camera),
+        tile,
+        DILATION,
+        SIGMA_EXTENT,
+        ALPHA_MIN,
+    )
+    t1 = time.perf_counter()
+    dtype = scene.means.dtype
+    n_tx = (camera.width + tile - 1) // tile
+    img = torch.from_numpy(
+        composite_tiles(
+            table.astype(np.float32) if dtype == torch.float32 else table,
+            starts,
+            counts,
+            pair_gauss,
+            n_tx,
+            tile,
+            camera.width,
+            camera.height,
+            ALPHA_MIN,
+            math.log(ALPHA_MAX),
+            T_MIN,
+        )
+    ).to(dtype)
+    t2 = time.perf_counter()
+    alpha = img[..., 4]
+    rgb = torch.clamp(img[..., :3] + (1.0 - alpha)[..., None] * bg.to(dtype), 0.0, 1.0)
+    depth = img[..., 3] / alpha.clamp_min(1e-10)
+    t3 = time.perf_counter()
+    return SplatRender(
+        rgb=rgb,
+        alpha=alpha,
+        depth=depth,
+        backend="torch",
+        n_visible=len(index),
+        n_pairs=len(pair_gauss),
+        timings_ms={"prepare": 1e3 * (t1 - t0), "raster": 1e3 * (t2 - t1), "compose": 1e3 * (t3 - t2)},
     )
 
 
