@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import cv2
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -144,11 +145,6 @@ def sample_domain_randomization(
     )
 
 
-def _luma(x: NDArray[np.float32]) -> NDArray[np.float32]:
-    """BT.601 luma of ``(..., 3)`` RGB, keeping a trailing axis of 1 for broadcasting."""
-    return np.asarray(x @ LUMA_601, dtype=np.float32)[..., None]
-
-
 def rotate_hue(x: NDArray[np.float32], shift_deg: float) -> NDArray[np.float32]:
     """Rotate the HSV hue of float32 RGB ``(..., H, W, 3)`` in [0, 255] by ``shift_deg``, keeping HSV value
     and saturation (torchvision's ``adjust_hue``).
@@ -175,15 +171,41 @@ def color_jitter(rgb: NDArray[np.uint8], dr: DomainRandomization) -> NDArray[np.
         )
     if dr.is_color_identity:
         return rgb.copy()
-    x: NDArray[Any] = rgb.astype(np.float32)
-    if dr.brightness != 1.0:
-        x = np.clip(x * np.float32(dr.brightness), 0.0, 255.0)
-    if dr.contrast != 1.0:
-        mean = _luma(x).mean(axis=(-3, -2), keepdims=True)  # (..., 1, 1, 1): one grey per image
-        x = np.clip(np.float32(dr.contrast) * (x - mean) + mean, 0.0, 255.0)
-    if dr.saturation != 1.0:
-        grey = _luma(x)
-        x = np.clip(np.float32(dr.saturation) * (x - grey) + grey, 0.0, 255.0)
+    flat = np.ascontiguousarray(rgb).reshape(-1 if rgb.ndim == 4 else 1, rgb.shape[-3] * rgb.shape[-2], 3)
+    x: NDArray[Any] = _brightness_contrast_saturation(
+        flat, np.float32(dr.brightness), np.float32(dr.contrast), np.float32(dr.saturation), LUMA_601
+    ).reshape(rgb.shape)
     if dr.hue_shift_deg % 360.0 != 0.0:
         x = rotate_hue(x, dr.hue_shift_deg)
     return np.rint(x).astype(np.uint8)
+
+
+@numba.njit(cache=True, nogil=True)
+def _brightness_contrast_saturation(
+    rgb: np.ndarray, brightness: np.float32, contrast: np.float32, saturation: np.float32, luma: np.ndarray
+) -> np.ndarray:
+    """float32 (N, P, 3) in [0, 255] of uint8 images (N, P, 3): ``clip(brightness x)``, then contrast about
+    each image's mean luma, then saturation about each pixel's luma, each clipped to [0, 255] (a factor of
+    1 is skipped, as is its clip)."""
+    n_img, n_px, _ = rgb.shape
+    out = np.empty((n_img, n_px, 3), dtype=np.float32)
+    lo, hi = np.float32(0.0), np.float32(255.0)
+    for k in range(n_img):
+        total = 0.0
+        for i in range(n_px):
+            for ch in range(3):
+                v = np.float32(rgb[k, i, ch])
+                if brightness != 1.0:
+                    v = min(max(v * brightness, lo), hi)
+                out[k, i, ch] = v
+            total += out[k, i, 0] * luma[0] + out[k, i, 1] * luma[1] + out[k, i, 2] * luma[2]
+        mean = np.float32(total / n_px)
+        for i in range(n_px):
+            if contrast != 1.0:
+                for ch in range(3):
+                    out[k, i, ch] = min(max(contrast * (out[k, i, ch] - mean) + mean, lo), hi)
+            if saturation != 1.0:
+                grey = out[k, i, 0] * luma[0] + out[k, i, 1] * luma[1] + out[k, i, 2] * luma[2]
+                for ch in range(3):
+                    out[k, i, ch] = min(max(saturation * (out[k, i, ch] - grey) + grey, lo), hi)
+    return out
