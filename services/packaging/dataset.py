@@ -1,4 +1,5 @@
-"""Pick the writer of a LeRobot layout version: v3.0 (LeRobot's own, the default) or v2.1 (openpi)."""
+"""Pick the writer of a dataset layout: LeRobot v3.0 (LeRobot's own, the default), LeRobot v2.1 (openpi) or
+robomimic-style HDF5."""
 
 from __future__ import annotations
 
@@ -6,18 +7,26 @@ from pathlib import Path
 from typing import Any, Literal
 
 from services.packaging.features import DatasetFeatures, PackagingError
+from services.packaging.hdf5 import Hdf5Writer
 from services.packaging.lerobot_v2 import LeRobotV2Writer
 from services.packaging.lerobot_v3 import LeRobotV3Writer
 from services.packaging.writer import DatasetWriter
 
 LeRobotVersion = Literal["v3.0", "v2.1"]
-WRITERS: dict[str, type[DatasetWriter]] = {"v3.0": LeRobotV3Writer, "v2.1": LeRobotV2Writer}
+DatasetLayout = Literal["v3.0", "v2.1", "hdf5"]
+# every writer has create / add_episode / finalize / abort and is a context manager
+Writer = DatasetWriter | Hdf5Writer
+WRITERS: dict[str, type[DatasetWriter] | type[Hdf5Writer]] = {
+    "v3.0": LeRobotV3Writer,
+    "v2.1": LeRobotV2Writer,
+    "hdf5": Hdf5Writer,
+}
 
 
 def create_writer(
-    root: Path, features: DatasetFeatures, robot_type: str, version: LeRobotVersion = "v3.0", **options: Any
-) -> DatasetWriter:
+    root: Path, features: DatasetFeatures, robot_type: str, version: DatasetLayout = "v3.0", **options: Any
+) -> Writer:
     """A writer for a new dataset at ``root`` in layout ``version``; ``options`` go to its ``create``."""
     if version not in WRITERS:
-        raise PackagingError(f"unknown LeRobot version {version!r}; use one of {sorted(WRITERS)}")
+        raise PackagingError(f"unknown dataset layout {version!r}; use one of {sorted(WRITERS)}")
     return WRITERS[version].create(Path(root), features, robot_type, **options)

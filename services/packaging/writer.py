@@ -102,6 +102,59 @@ def _vector_array(values: np.ndarray) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
 
 
+def move_into_place(staging: Path, root: Path) -> None:
+    """Rename the finished folder ``staging`` to ``root``, replacing an existing ``root`` whole (the old one
+    is moved aside first and put back if the rename fails)."""
+    old = None
+    if root.exists():
+        old = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:12]}"
+        os.replace(root, old)
+    try:
+        os.replace(staging, root)
+    except BaseException:
+        if old is not None:
+            os.replace(old, root)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def check_episode(features: DatasetFeatures, episode: Episode) -> dict[str, VideoFile]:
+    """``episode`` against the declaration (shapes, names, timestamps, the video keys and each video's
+    codec, size, rate and frame count): its probed videos by key, :class:`PackagingError` otherwise."""
+    episode.check(features.fps)
+    for key, names, given in [
+        (STATE_KEY, features.state_names, episode.state_names),
+        (ACTION_KEY, features.action_names, episode.action_names),
+    ]:
+        values = episode.state if key == STATE_KEY else episode.action
+        if values.shape[1] != len(names):
+            raise PackagingError(f"{key}: {values.shape[1]} columns, the dataset declares {len(names)}")
+        if given is not None and list(given) != names:
+            raise PackagingError(f"{key}: episode names {list(given)} differ from the dataset's {names}")
+    given_videos = {**episode.videos, **episode.depth_videos}
+    if set(episode.videos) & set(episode.depth_videos):
+        raise PackagingError("a key is both a camera and a depth video")
+    missing = [k for k in features.video_keys if k not in given_videos]
+    extra = [k for k in given_videos if k not in features.video_keys]
+    if missing or extra:
+        raise PackagingError(
+            f"episode videos {sorted(given_videos)} do not match the declared video features "
+            f"{features.video_keys} (missing {missing}, undeclared {extra})"
+        )
+    wrong_kind = [k for k in episode.videos if k in features.depth_keys] + [
+        k for k in episode.depth_videos if k in features.camera_keys
+    ]
+    if wrong_kind:
+        raise PackagingError(f"{wrong_kind}: pass camera videos in 'videos', depth in 'depth_videos'")
+    out = {}
+    for key in features.video_keys:
+        video = probe(given_videos[key])
+        check_video(video, features[key], episode.n_frames, features.fps)
+        out[key] = video
+    return out
+
+
 class DatasetWriter(ABC):
     """Base of the LeRobot writers; use a subclass's :meth:`create`."""
 
@@ -186,37 +239,7 @@ class DatasetWriter(ABC):
         return index
 
     def _check_episode(self, episode: Episode) -> dict[str, VideoFile]:
-        episode.check(self.fps)
-        for key, names, given in [
-            (STATE_KEY, self.features.state_names, episode.state_names),
-            (ACTION_KEY, self.features.action_names, episode.action_names),
-        ]:
-            values = episode.state if key == STATE_KEY else episode.action
-            if values.shape[1] != len(names):
-                raise PackagingError(f"{key}: {values.shape[1]} columns, the dataset declares {len(names)}")
-            if given is not None and list(given) != names:
-                raise PackagingError(f"{key}: episode names {list(given)} differ from the dataset's {names}")
-        given_videos = {**episode.videos, **episode.depth_videos}
-        if set(episode.videos) & set(episode.depth_videos):
-            raise PackagingError("a key is both a camera and a depth video")
-        missing = [k for k in self.features.video_keys if k not in given_videos]
-        extra = [k for k in given_videos if k not in self.features.video_keys]
-        if missing or extra:
-            raise PackagingError(
-                f"episode videos {sorted(given_videos)} do not match the declared video features "
-                f"{self.features.video_keys} (missing {missing}, undeclared {extra})"
-            )
-        wrong_kind = [k for k in episode.videos if k in self.features.depth_keys] + [
-            k for k in episode.depth_videos if k in self.features.camera_keys
-        ]
-        if wrong_kind:
-            raise PackagingError(f"{wrong_kind}: pass camera videos in 'videos', depth in 'depth_videos'")
-        out = {}
-        for key in self.features.video_keys:
-            video = probe(given_videos[key])
-            check_video(video, self.features[key], episode.n_frames, self.fps)
-            out[key] = video
-        return out
+        return check_episode(self.features, episode)
 
     def _frames_table(self, episode: Episode, index: int, task_index: int) -> pa.Table:
         n = episode.n_frames
@@ -283,18 +306,7 @@ class DatasetWriter(ABC):
         return self.root
 
     def _move_into_place(self) -> None:
-        old = None
-        if self.root.exists():
-            old = self.root.parent / f".{self.root.name}.old-{uuid.uuid4().hex[:12]}"
-            os.replace(self.root, old)
-        try:
-            os.replace(self.staging, self.root)
-        except BaseException:
-            if old is not None:
-                os.replace(old, self.root)
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        move_into_place(self.staging, self.root)
 
     def abort(self) -> None:
         """Delete everything written so far; the dataset root is left as it was."""

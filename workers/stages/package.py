@@ -1,13 +1,14 @@
-"""package: the rendered trajectories as LeRobot datasets, one per target robot.
+"""package: the rendered trajectories as datasets (LeRobot, HDF5), one per target robot.
 
 One shard per robot that has rendered trajectories (a dataset's state and action vectors are the robot's).
 For each of its trajectories the shard joins the render shards' per-camera chunks without re-encoding
 (:func:`services.rendering.video.concat_videos`), resamples the planned trajectory to the render rate
 (the videos' frames), builds the episode (state, action, task, per-episode metadata: source demo, world,
 placement, expansion type, seeds; :func:`services.packaging.episodes.episode_from_trajectory`) and writes
-every format of ``outputs.formats``: ``lerobot_v3`` (LeRobot v3.0) and ``lerobot_v2.1`` (what openpi reads),
-each uploaded file by file under ``<robot>/<format>/`` so that downloading the artifacts gives a dataset
-folder LeRobot loads. ``hdf5`` is not written yet (recorded as skipped in the shard result).
+every format of ``outputs.formats``: ``lerobot_v3`` (LeRobot v3.0), ``lerobot_v2.1`` (what openpi reads) and
+``hdf5`` (robomimic-style, :mod:`services.packaging.hdf5`), each uploaded file by file under
+``<robot>/<format>/`` so that downloading the artifacts gives a dataset folder LeRobot loads (or, for
+``hdf5``, the one file ``<robot>/hdf5/dataset.hdf5``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from shared.spec import TaskSpec
 from workers.stages.base import PlanContext, ShardContext
 from workers.stages.plan import _fetch, load_source_task
 
-FORMAT_VERSIONS = {"lerobot_v3": "v3.0", "lerobot_v2.1": "v2.1"}
+FORMAT_VERSIONS = {"lerobot_v3": "v3.0", "lerobot_v2.1": "v2.1", "hdf5": "hdf5"}  # spec format -> writer
 
 
 class PackageStage:
@@ -91,9 +92,6 @@ class PackageStage:
             )
             formats: dict[str, Any] = {}
             for fmt in spec.outputs.formats:
-                if fmt not in FORMAT_VERSIONS:
-                    formats[fmt] = {"skipped": "not implemented yet"}
-                    continue
                 root = work / "datasets" / robot / fmt
                 with create_writer(root, features, robot, FORMAT_VERSIONS[fmt]) as writer:  # type: ignore[arg-type]
                     for ep in episodes:
@@ -135,4 +133,5 @@ def _content_type(path: Path) -> str:
         ".jsonl": "application/x-ndjson",
         ".parquet": "application/vnd.apache.parquet",
         ".mp4": "video/mp4",
+        ".hdf5": "application/x-hdf5",
     }.get(path.suffix, "application/octet-stream")
