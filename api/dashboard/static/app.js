@@ -308,11 +308,10 @@
     return (((now - started) / 1000) / st.shards_done) * remaining;
   }
 
+  // Seconds of data generated so far: the API's roll-up of the render (else plan) shards' data_s.
   function dataSeconds(job) {
-    const candidates = [job.data_s, job.cost && job.cost.data_s, job.result && job.result.data_s];
-    for (const c of candidates) if (typeof c === "number" && Number.isFinite(c) && c > 0) return c;
-    const hours = job.cost && job.cost.data_hours;
-    return typeof hours === "number" && Number.isFinite(hours) && hours > 0 ? hours * 3600 : null;
+    const s = job.cost && job.cost.data_s;
+    return typeof s === "number" && Number.isFinite(s) && s > 0 ? s : null;
   }
 
   function fact(dl, term, value, id) {
