@@ -1,6 +1,7 @@
 """Rendering benchmark: milliseconds per 3-camera time step by part, and core-hours per data-hour.
 
-Usage: ``python bench/render.py [--run out/run] [--steps 12] [--device cpu|cuda] [--world sim_layout/1]``
+Usage: ``python bench/render.py [--run out/run] [--steps 12] [--device cpu|cuda] [--world sim_layout/1]
+[--fg-backend pybullet|numba]``
 with ``--run`` the output folder of ``wanda run`` (``make demo`` writes ``out/run``): its first accepted
 trajectory in ``--world`` (default: the first world with one), the world's splats and the task objects.
 Renders ``--steps`` evenly spaced time steps of that trajectory with every render camera the robot has,
@@ -18,17 +19,21 @@ line: one JSON object.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+if TYPE_CHECKING:
+    from services.rendering.trajectory_render import ForegroundBackend
 
 
 def _first_trajectory(run: Path, world: str | None) -> tuple[Path, dict[str, Any]]:
@@ -45,7 +50,14 @@ def _first_trajectory(run: Path, world: str | None) -> tuple[Path, dict[str, Any
 
 
 def _mode(
-    mode: str, traj: Any, robot: Any, splats: Any, objects: dict[str, Any], steps: list[int], device: str
+    mode: str,
+    traj: Any,
+    robot: Any,
+    splats: Any,
+    objects: dict[str, Any],
+    steps: list[int],
+    device: str,
+    fg_backend: ForegroundBackend = "numba",
 ) -> dict[str, Any]:
     from services.rendering.color import color_jitter, sample_domain_randomization
     from services.rendering.foreground import Light
@@ -57,7 +69,7 @@ def _mode(
     rs = RenderSpec(resolution=mode)
     cams = [c for c in rs.cameras if c in robot.spec.cameras]
     sizes = {c: rs.image_size(c, robot.spec.head_camera) for c in cams}
-    cfg = render_config(mode, sizes, device == "cuda")
+    cfg = dataclasses.replace(render_config(mode, sizes, device == "cuda"), fg_backend=fg_backend)
     dr = sample_domain_randomization(rs.domain_randomization, np.random.default_rng(0))
     light = Light(direction=dr.light_direction, ambient=dr.ambient)
     t_setup = time.perf_counter()
@@ -108,6 +120,12 @@ def main() -> None:
         help="a trajectory .npz of --run's --world instead of its first",
     )
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 = the per-core figure)")
+    ap.add_argument(
+        "--fg-backend",
+        default="numba",
+        choices=["pybullet", "numba"],
+        help="foreground renderer: pybullet's EGL one or the numba CPU rasterizer",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -139,9 +157,10 @@ def main() -> None:
         "trajectory": traj_path.name,
         "steps": len(steps),
         "splats": splats.n,
+        "fg_backend": args.fg_backend,
     }
-    res["policy"] = _mode("policy", traj, robot, splats, objects, steps, args.device)
-    res["full"] = _mode("full", traj, robot, splats, objects, steps, args.device)
+    res["policy"] = _mode("policy", traj, robot, splats, objects, steps, args.device, args.fg_backend)
+    res["full"] = _mode("full", traj, robot, splats, objects, steps, args.device, args.fg_backend)
     p = res["policy"]
     res.update(
         policy_ms_per_step=p["ms_per_step"],

@@ -96,10 +96,13 @@ class CollisionWorld:
         placed: dict[str, tuple[MeshBody, FloatArray]] | None = None,
         carried: dict[str, tuple[str, MeshBody, FloatArray]] | None = None,
         margins: tuple[float, float] | None = None,
+        self_collision: bool = True,
     ) -> CollisionQuery:
         """A query object for one configuration of the world: ``placed`` objects (static, ``T_world_obj``)
-        and ``carried`` ones (``arm``, body, ``T_ee_obj``) attached to that arm's end-effector frame."""
-        return CollisionQuery(self, placed or {}, carried or {}, margins)
+        and ``carried`` ones (``arm``, body, ``T_ee_obj``) attached to that arm's end-effector frame.
+        ``self_collision=False`` leaves out the robot's self pairs (thousands): for a robot that only moves
+        its base (held joints: self-collision does not change with the base pose)."""
+        return CollisionQuery(self, placed or {}, carried or {}, margins, self_collision)
 
 
 class CollisionQuery:
@@ -111,8 +114,10 @@ class CollisionQuery:
         placed: dict[str, tuple[MeshBody, FloatArray]],
         carried: dict[str, tuple[str, MeshBody, FloatArray]],
         margins: tuple[float, float] | None = None,
+        self_collision: bool = True,
     ):
-        """``margins`` (scene, objects) override the config's clearances (e.g. 0 for the replayed contact)."""
+        """``margins`` (scene, objects) override the config's clearances (e.g. 0 for the replayed contact);
+        ``self_collision`` False drops the self pairs (see :meth:`CollisionWorld.query`)."""
         robot = world.robot
         cfg = world.cfg
         if margins is not None:
@@ -122,9 +127,8 @@ class CollisionQuery:
         n_rob = world.n_robot_geoms
         self._object_pairs: dict[str, list[int]] = {}
         # self pairs keep SELF_MARGIN_M: the checker (and a real controller) sees convex hulls of the links
-        pairs: list[tuple[int, int, float]] = [
-            (a, b, m) for (a, b), m in zip(world._self_pairs, world._self_margins, strict=True)
-        ]
+        self_pairs = zip(world._self_pairs, world._self_margins, strict=True) if self_collision else []
+        pairs: list[tuple[int, int, float]] = [(a, b, m) for (a, b), m in self_pairs]
         pairs += [(i, t, cfg.scene_margin_m) for i in range(n_rob) for t in world._tiles]
         obj_ids: dict[str, int] = {}
         for name, (body, T) in placed.items():

@@ -69,6 +69,7 @@ from services.expansion.robot_state import (
 from services.planning.arm_path import JointPathConfig, plan_joint_path, time_parameterize
 from services.planning.base_candidates import BaseCandidateConfig, base_candidates, object_relative_base
 from services.planning.base_path import BasePathConfig, plan_base_path, retime_base_path
+from services.planning.checker import CONTACT_ACCEL_FACTOR, CheckConfig
 from services.planning.collision_world import CollisionConfig, CollisionQuery, CollisionWorld
 from services.planning.occupancy import OccupancyGrid2D, occupancy_from_mesh, with_known_floor
 from services.planning.source_task import APPROACH_WINDOW_M, SourceContact, SourceTask, contact_window
@@ -79,7 +80,6 @@ from services.planning.visibility import (
     VisibilityConfig,
     VisibilityWeights,
     first_lost_step,
-    select_candidate,
     step_visibility,
     visibility_cost,
 )
@@ -348,13 +348,17 @@ class TrajectoryPlanner:
     def _q(self, base: FloatArray | tuple[float, float, float], joints: FloatArray) -> FloatArray:
         return self.robot.q(base, joints)
 
-    def _query(self, state: _State, margin_m: float | None = None) -> CollisionQuery:
+    def _query(
+        self, state: _State, margin_m: float | None = None, self_collision: bool = True
+    ) -> CollisionQuery:
         """Collision query for the world as ``state`` has it: objects not in a hand placed, carried ones on
-        their hands; clearances ``margin_m`` from the scene and objects (default: the config's)."""
+        their hands; clearances ``margin_m`` from the scene and objects (default: the config's); without
+        the robot's self pairs when ``self_collision`` is False."""
         return self.world.collision.query(
             {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
             {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
             margins=None if margin_m is None else (margin_m, margin_m),
+            self_collision=self_collision,
         )
 
     # ---- one contact segment ------------------------------------------------------------------------
@@ -381,7 +385,6 @@ class TrajectoryPlanner:
                 about[:3, 3] = p_obj
                 variants.append(about @ R @ invert(about) @ delta)
         contact_ignore = frozenset({c.object, *c.carried_in})
-        feasible: list[tuple[float, dict[str, Any]]] = []
         tried: dict[str, int] = {
             "footprint": 0,
             "goal_collision": 0,
@@ -390,13 +393,73 @@ class TrajectoryPlanner:
             "ik": 0,
             "reach": 0,
             "replay_ik": 0,
+            "replay_limits": 0,
             "replay_collision": 0,
             "visibility": 0,
         }
         sweep = self._sweep_query(state)
+        # along a candidate's path only the base moves: the goal test above covers self-collision
+        drive = self._query(state, SWEEP_MARGIN_M, self_collision=False)
         # the replayed contact is the demo's own: checked for penetration, without clearance margins
         replay_query = self._query(state, 0.0)
+        # a base pose whose 2-D clearance exceeds the radius the driving robot sweeps (arms held) cannot
+        # touch anything in the grid's obstacle band: its exact whole-body test is skipped while ranking
+        # candidate paths (the committed path is still checked on every frame)
+        grid = self.world.grid
+        r_clear = self._sweep_clear_radius(state)
+
+        def drivable(cand: FloatArray) -> dict[str, Any] | None:
+            """The cheap gates: the robot as it drives (arms held) fits at the goal and along a retimed path,
+            and the path's visibility cost (and gate)."""
+            if sweep.in_collision(self._q(cand, state.joints)):
+                tried["goal_collision"] += 1
+                return None
+            waypoints, base, n_paths = None, None, 0
+            for wp in self._base_paths(state, cand):
+                n_paths += 1
+                retimed = self._retime(wp, float(state.base[2]), float(cand[2]))
+                swept = retimed[:: max(1, SWEEP_STRIDE)]
+                near = grid.clearance_at(swept[:, :2]) < r_clear
+                if not any(drive.in_collision(self._q(b, state.joints)) for b in swept[near]):
+                    waypoints, base = wp, retimed
+                    break
+            if base is None or waypoints is None:
+                tried["nav_plan" if n_paths == 0 else "path_collision"] += 1
+                return None
+            p_head, d_head = self._head_model(base, state.joints, p_obj)
+            vc = visibility_cost(base, p_head, d_head, p_obj, self.vis_cfg, self.world.raycaster)
+            if cfg.visibility_gate and vc.rho_vis < 1.0:
+                tried["visibility"] += 1
+                return None
+            return {"base_goal": cand, "base_path": base, "waypoints": waypoints, "vis": vc}
+
+        def reaches(vi: int, dv: FloatArray, info: dict[str, Any]) -> dict[str, Any] | None:
+            """The expensive gates: whole-body IK to the segment's first targets, then the whole contact
+            segment replayed frame by frame, collision-checked."""
+            cand = info["base_goal"]
+            targets = {a: dv @ c.T_world_ee[a][s0] for a in c.arms}
+            ik = self._solve_start(cand, targets, c, state, rng)
+            if ik is None or replay_query.in_collision(ik, ignore=contact_ignore):
+                tried["ik"] += 1
+                return None
+            if not self._segment_reachable(ik, dv, c, self.windows[k]):
+                tried["reach"] += 1
+                return None
+            q_goal = look_at(self.robot, self.data, ik, self.robot.spec.head_camera, p_obj)
+            try:
+                replayed = self._replay_joints(k, c, dv, cand, q_goal, replay_query)
+            except _Fail as f:
+                tried[f.cause if f.cause in ("replay_ik", "replay_limits") else "replay_collision"] += 1
+                return None
+            return {**info, "variant": vi, "delta": dv, "q_ik": q_goal, "replayed": replayed}
+
+        # Candidates passing the cheap gates, then the expensive ones lazily in commit order: by cost for
+        # min_cost (the first to pass them all is the argmin over the feasible set, eq. b*), in generation
+        # order for first_feasible. Same choice as evaluating every candidate fully (select_candidate), at a
+        # fraction of the IK.
         n_cand = 0
+        drives: list[tuple[float, int, FloatArray, dict[str, Any]]] = []
+        first_full: dict[str, Any] | None = None
         for vi, dv in enumerate(variants):
             T_obj0 = dv @ c.T_world_obj[0]
             ref = object_relative_base(c.T_world_obj[0], c.base[0], T_obj0)
@@ -405,79 +468,34 @@ class TrajectoryPlanner:
             tried["footprint"] += int((~ok).sum())
             for cand in cands[ok]:
                 n_cand += 1
-                # cheap tests first: the robot as it drives (arms held) must fit at the goal and along the
-                # retimed path; only then the whole-body IK to the segment's first targets
-                if sweep.in_collision(self._q(cand, state.joints)):
-                    tried["goal_collision"] += 1
+                info = drivable(cand)
+                if info is None:
                     continue
-                waypoints, base, n_paths = None, None, 0
-                for wp in self._base_paths(state, cand):
-                    n_paths += 1
-                    retimed = self._retime(wp, float(state.base[2]), float(cand[2]))
-                    if not any(
-                        sweep.in_collision(self._q(b, state.joints)) for b in retimed[:: max(1, SWEEP_STRIDE)]
-                    ):
-                        waypoints, base = wp, retimed
-                        break
-                if base is None or waypoints is None:
-                    tried["nav_plan" if n_paths == 0 else "path_collision"] += 1
-                    continue
-                targets = {a: dv @ c.T_world_ee[a][s0] for a in c.arms}
-                ik = self._solve_start(cand, targets, c, state, rng)
-                if ik is None or replay_query.in_collision(ik, ignore=contact_ignore):
-                    tried["ik"] += 1
-                    continue
-                if not self._segment_reachable(ik, dv, c, self.windows[k]):
-                    tried["reach"] += 1
-                    continue
-                # the IK gate covers the whole contact segment: replayed frame by frame, collision-checked
-                q_goal = look_at(self.robot, self.data, ik, self.robot.spec.head_camera, p_obj)
-                try:
-                    replayed = self._replay_joints(k, c, dv, cand, q_goal, replay_query)
-                except _Fail as f:
-                    tried["replay_ik" if f.cause == "replay_ik" else "replay_collision"] += 1
-                    continue
-                p_head, d_head = self._head_model(base, state.joints, p_obj)
-                vc = visibility_cost(base, p_head, d_head, p_obj, self.vis_cfg, self.world.raycaster)
-                if cfg.visibility_gate and vc.rho_vis < 1.0:
-                    tried["visibility"] += 1
-                    continue
-                feasible.append(
-                    (
-                        vc.cost,
-                        {
-                            "variant": vi,
-                            "delta": dv,
-                            "base_goal": cand,
-                            "q_ik": q_goal,
-                            "replayed": replayed,
-                            "base_path": base,
-                            "waypoints": waypoints,
-                            "vis": vc,
-                        },
-                    )
-                )
                 if cfg.policy == "first_feasible":
-                    break
-            if feasible and cfg.policy == "first_feasible":
+                    first_full = reaches(vi, dv, info)
+                    if first_full is not None:
+                        break
+                else:
+                    drives.append((float(info["vis"].cost), vi, dv, info))
+            if first_full is not None:
                 break
+        drives.sort(key=lambda d: d[0])  # stable: ties keep generation order (select_candidate's rule)
+
+        def feasible_in_order() -> Iterator[dict[str, Any]]:
+            if first_full is not None:
+                yield first_full
+            for _, vi, dv, info in drives:
+                full = reaches(vi, dv, info)
+                if full is not None:
+                    yield full
+
         timings[f"contact{k}_candidates"] = time.perf_counter() - t
-        if not feasible:
-            cause = "no_base_pose" if n_cand == 0 else max(tried, key=lambda s: (s != "footprint", tried[s]))
-            cause = {
-                "reach": "ik",
-                "replay_collision": "collision",
-                "goal_collision": "no_base_pose",
-                "path_collision": "collision",
-                "footprint": "no_base_pose",
-            }.get(cause, cause)
-            raise _Fail(cause, f"contact {k} ({c.label}): no feasible base candidate of {n_cand} ({tried})")
-        first = select_candidate([f[0] for f in feasible], cfg.policy)  # type: ignore[arg-type]
-        order = [0 if first is None else first]
-        order += [int(i) for i in np.argsort([f[0] for f in feasible], kind="stable") if i not in order]
         last: _Fail | None = None
-        for i in order[: cfg.commit_tries]:
-            nominal = feasible[int(i)][1]
+        n_feasible = 0
+        for nominal in feasible_in_order():
+            n_feasible += 1
+            if n_feasible > cfg.commit_tries:
+                break
             expanded = None
             if self._cse is not None:
                 t = time.perf_counter()
@@ -503,6 +521,17 @@ class TrajectoryPlanner:
                     if cand is expanded and self._cse is not None:
                         for e in expanded["cse_events"]:
                             self._cse.reject(e["kind"], f"commit_{f.cause}")
+        if n_feasible == 0:
+            cause = "no_base_pose" if n_cand == 0 else max(tried, key=lambda s: (s != "footprint", tried[s]))
+            cause = {
+                "reach": "ik",
+                "replay_limits": "replay_ik",  # tracked, but too fast or jumping for the joint limits
+                "replay_collision": "collision",
+                "goal_collision": "no_base_pose",
+                "path_collision": "collision",
+                "footprint": "no_base_pose",
+            }.get(cause, cause)
+            raise _Fail(cause, f"contact {k} ({c.label}): no feasible base candidate of {n_cand} ({tried})")
         assert last is not None
         raise last
 
@@ -512,13 +541,21 @@ class TrajectoryPlanner:
         forbid parking at it)."""
         return self._query(state, SWEEP_MARGIN_M)
 
+    def _sweep_clear_radius(self, state: _State) -> float:
+        """The 2-D clearance at which the driving robot (``state.joints`` held, any heading) provably misses
+        everything in the occupancy grid's obstacle band: its swept radius plus the sweep's margin plus one
+        cell (the grid measures clearance between cell centres, the base stands anywhere in its cell)."""
+        r = swept_radius(self.robot, self.data, state.joints)
+        return r + SWEEP_MARGIN_M + self.world.grid.resolution_m
+
     def _base_paths(self, state: _State, cand: FloatArray) -> Iterator[FloatArray]:
         """Base paths (waypoints, K x 2) to ``cand``, most conservative first: RRT-Connect for discs from
-        the robot's whole sweep (arms held) down to its footprint, each to a point ``FINAL_APPROACH_M``
-        before the goal on its heading then straight in (the way an operator parks at furniture), and
-        finally to the goal itself. The caller keeps the first whose retimed whole-body sweep is free."""
+        the robot's whole sweep (arms held, :meth:`_sweep_clear_radius`) down to its footprint, each to a
+        point ``FINAL_APPROACH_M`` before the goal on its heading then straight in (the way an operator
+        parks at furniture), and finally to the goal itself. The caller keeps the first whose retimed
+        whole-body sweep is free."""
         grid, cfg = self.world.grid, self.cfg
-        r_swept = swept_radius(self.robot, self.data, state.joints)
+        r_swept = self._sweep_clear_radius(state)
         pre = cand[:2] - FINAL_APPROACH_M * np.array([np.cos(cand[2]), np.sin(cand[2])])
         straight_in = grid.segment_free(pre, cand[:2], self.radius)
         for r in np.linspace(r_swept, self.radius, 3):
@@ -909,7 +946,42 @@ class TrajectoryPlanner:
                 dp, dr = pose_error(ee_pose(robot, self.data, q, a), targets[a])
                 worst_p, worst_r = max(worst_p, float(dp)), max(worst_r, float(dr))
             out[i - s0] = q[BASE_NQ:]
+        self._check_replay_limits(k, s0, out)
         return out, worst_p, worst_r
+
+    def _check_replay_limits(self, k: int, s0: int, joints: FloatArray) -> None:
+        """The replayed joints (N, J) must keep the limits the independent checker holds every trajectory to
+        (:class:`~services.planning.checker.CheckConfig`: the registry's velocity limits, and its acceleration
+        limit or ``CONTACT_ACCEL_FACTOR`` x the demo's own peak over this contact, whichever is higher, both
+        with the checker's tolerance), at the demo's rate and including the junctions with the approach
+        before and the retreat after (both at rest there). A tracking IK that switched branches, or a demo
+        too fast for this placement, fails here, not in the checker after the whole trajectory was built."""
+        fps = float(self.source.fps)
+        check = CheckConfig()
+        padded = np.vstack([joints[:1], joints, joints[-1:]])
+        vel = np.diff(padded, axis=0) * fps
+        acc = np.diff(padded, n=2, axis=0) * fps * fps
+        src = np.asarray(self.source.contacts[k].joints, dtype=float)[s0 : s0 + len(joints)]
+        peak = float(np.abs(np.diff(src, 2, axis=0)).max()) * fps * fps if len(src) >= 3 else 0.0
+        v_lim = self.robot.velocity_limits * check.velocity_tol
+        a_lim = check.acceleration_tol * max(
+            self.robot.spec.joint_acceleration_limit, CONTACT_ACCEL_FACTOR * peak
+        )
+        bad_v = np.abs(vel) > v_lim
+        bad_a = np.abs(acc) > a_lim
+        # at the junctions the approach arrives (the retreat leaves) at rest only nearly: no tolerance there
+        bad_a[[0, -1]] |= np.abs(acc[[0, -1]]) > a_lim / check.acceleration_tol
+        if bad_v.any() or bad_a.any():
+            kind, bad, value, lim = (
+                ("velocity", bad_v, vel, v_lim) if bad_v.any() else ("acceleration", bad_a, acc, a_lim)
+            )
+            i, j = np.argwhere(bad)[0]
+            limit = float(np.broadcast_to(lim, bad.shape[1:])[j])
+            raise _Fail(
+                "replay_limits",
+                f"contact {k} frame {s0 + max(int(i) - 1, 0)}: joint {self.robot.joint_names[j]} {kind} "
+                f"{abs(float(value[i, j])):.2f} > {limit:.2f}",
+            )
 
     def _replay(
         self,

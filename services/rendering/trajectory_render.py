@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -26,6 +27,7 @@ from services.planning.trajectory import Trajectory
 from services.rendering.cameras import RenderCamera, render_camera
 from services.rendering.composite import composite
 from services.rendering.foreground import DEFAULT_LIGHT, ForegroundRenderer, Light
+from services.rendering.foreground_numba import NumbaForegroundRenderer
 from services.rendering.splat_composite_numba import numba_enabled
 from services.rendering.splat_lod import LodLevels, build_lod_levels, select_lod
 from services.rendering.splat_raster import Backend, render_splats
@@ -47,6 +49,8 @@ class CameraFrame:
     T_world_cam: NDArray[np.float64]
 
 
+ForegroundBackend = Literal["pybullet", "numba"]
+
 SMALL_IMAGE_PX = 320  # the torch compositor uses 8-pixel tiles up to this size per side (see tile_of)
 
 
@@ -55,7 +59,9 @@ class RenderConfig:
     """``sizes``: camera name -> (width, height) rendered. ``lod_pixels``: camera name -> the screen size
     (pixels) up to which merged splats may stand in for the originals (absent or 0 = the full scene); the
     levels are built once, ``lod_levels`` of them from ``lod_base_voxel_m``. ``tile``: camera name ->
-    rasterizer tile edge (default 8 for small images, else 16)."""
+    rasterizer tile edge (default 8 for small images, else 16). ``fg_backend``: the foreground renderer,
+    pybullet's (EGL, :class:`ForegroundRenderer`) or the CPU rasterizer (:class:`NumbaForegroundRenderer`,
+    the same images at a fraction of the cost)."""
 
     sizes: dict[str, tuple[int, int]]
     fg_supersample: int = 2
@@ -66,6 +72,7 @@ class RenderConfig:
     labels: bool = True  # foreground labels (robot / object) in CameraFrame.labels; False skips a pass
     backend: Backend = "auto"
     background_rgb: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    fg_backend: ForegroundBackend = "numba"
 
     def tile_of(self, camera: str) -> int:
         """16 with the compiled compositor (it skips the pixels a Gaussian cannot reach, so bigger tiles
@@ -107,7 +114,11 @@ class TrajectoryRenderer:
         if any(config.lod_pixels.get(c, 0.0) > 0 for c in self.cameras):
             self.levels = build_lod_levels(splats, config.lod_base_voxel_m, config.lod_levels)
         self._last_n: dict[str, int] = dict.fromkeys(self.cameras, splats.n)
-        self.foreground = ForegroundRenderer(robot, objects)
+        self.foreground: ForegroundRenderer | NumbaForegroundRenderer = (
+            NumbaForegroundRenderer(robot, objects)
+            if config.fg_backend == "numba"
+            else ForegroundRenderer(robot, objects)
+        )
         self.labels = self.foreground.labels
         self.timings_ms: dict[str, float] = {"bg": 0.0, "fg": 0.0, "composite": 0.0}
         self.n_views = 0

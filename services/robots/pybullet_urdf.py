@@ -4,6 +4,12 @@ pybullet resolves ``package://`` URIs poorly and its shared-memory state
 caps the number of joints; this writes (once, cached by content hash) a copy
 with absolute mesh paths and the registry's ``pybullet_drop_links`` removed.
 Link frames of every kept link are unchanged, so FK agrees with pinocchio.
+
+Visual meshes with a non-unit ``scale`` are replaced by scaled copies (scale 1): pybullet's renderers
+cache one shape per mesh file and local frame whatever the scale, so a mirrored twin (TIAGo++'s right arm
+and hand reuse the left side's meshes with a negative scale) was drawn with its sibling's geometry, and a
+mirroring scale was applied without reversing the triangle winding, drawing the mesh inside out. The
+copies have the scale applied to their vertices and, for a mirroring scale, the winding reversed.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ def _is_visual(root: ET.Element, mesh: ET.Element) -> bool:
     return any(mesh in list(visual.iter("mesh")) for visual in root.iter("visual"))
 
 
-def _decimated(path: Path, max_faces: int) -> Path:
+def decimated_mesh(path: Path, max_faces: int) -> Path:
     """A copy of STL mesh ``path`` with at most ``max_faces`` triangles (quadric decimation), cached.
 
     Only rendering sees it: the software rasterisers here spend most of a robot render on
@@ -62,12 +68,38 @@ def _decimated(path: Path, max_faces: int) -> Path:
     return out
 
 
+def _scaled(path: Path, scale: tuple[float, float, float]) -> Path:
+    """A copy of STL mesh ``path`` with ``scale`` applied to its vertices (winding reversed when the
+    scale mirrors), cached; the mesh itself when the scale is 1 or the file is not an STL."""
+    if scale == (1.0, 1.0, 1.0) or path.suffix.lower() != ".stl" or not path.is_file():
+        return path
+    key = hashlib.sha256(f"{path}:{path.stat().st_size}:{scale}".encode()).hexdigest()[:12]
+    out = _cache_dir() / "meshes" / f"{path.stem}-scaled-{key}.stl"
+    if out.is_file():
+        return out
+    import numpy as np
+    import trimesh
+
+    mesh = trimesh.load(str(path), force="mesh", process=False)
+    if not isinstance(mesh, trimesh.Trimesh):
+        return path
+    vertices = np.asarray(mesh.vertices) * np.asarray(scale)
+    faces = np.asarray(mesh.faces)
+    if scale[0] * scale[1] * scale[2] < 0:
+        faces = faces[:, ::-1]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(f".tmp{os.getpid()}.stl")
+    trimesh.Trimesh(vertices, faces, process=False).export(str(tmp))
+    tmp.replace(out)
+    return out
+
+
 def pybullet_urdf(spec: RobotSpec) -> Path:
     """Path of a pybullet-loadable URDF for ``spec`` (absolute mesh paths, dropped links removed)."""
     share = str(example_robot_data_share())
     text = urdf_path(spec).read_text().replace("package://", share + "/")
     key = hashlib.sha256(
-        (text + repr(spec.pybullet_drop_links) + repr(spec.pybullet_visual_max_faces)).encode()
+        (text + repr(spec.pybullet_drop_links) + repr(spec.pybullet_visual_max_faces) + "scaled-v1").encode()
     ).hexdigest()[:16]
     out = _cache_dir() / f"{spec.id}-{key}.urdf"
     if out.is_file():
@@ -93,13 +125,19 @@ def pybullet_urdf(spec: RobotSpec) -> Path:
     for link in root.findall("link"):
         if link.get("name") in drop:
             root.remove(link)
-    if spec.pybullet_visual_max_faces:
-        for mesh in root.iter("mesh"):
-            if _is_visual(root, mesh):
-                mesh.set(
-                    "filename",
-                    str(_decimated(Path(mesh.get("filename", "")), spec.pybullet_visual_max_faces)),
-                )
+    for mesh in root.iter("mesh"):
+        if not _is_visual(root, mesh):
+            continue
+        path = Path(mesh.get("filename", ""))
+        if spec.pybullet_visual_max_faces:
+            path = decimated_mesh(path, spec.pybullet_visual_max_faces)
+        values = [float(v) for v in mesh.get("scale", "1 1 1").split()]
+        scale = (values[0], values[1], values[2]) if len(values) == 3 else (1.0, 1.0, 1.0)
+        scaled = _scaled(path, scale)
+        if scaled != path:
+            mesh.attrib.pop("scale", None)
+            path = scaled
+        mesh.set("filename", str(path))
     tmp = out.with_suffix(f".tmp{os.getpid()}")
     tmp.write_text(ET.tostring(root, encoding="unicode"))
     tmp.replace(out)
