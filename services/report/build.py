@@ -113,7 +113,7 @@ def build_report(
     return {
         "version": REPORT_VERSION,
         "job_id": job_id,
-        "task": spec.get("task"),
+        "task": spec.get("instruction"),  # the spec's instruction override (None: the demo's own)
         "robots": spec.get("robots"),
         "cost": cost_table(costs, data_s, renders),
         "yield": {

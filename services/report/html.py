@@ -78,7 +78,7 @@ def _yield_section(report: dict[str, Any]) -> str:
         ["configurations sampled", y["configure"]["configurations"]],
         ["trajectories requested", plan.get("requested")],
         ["trajectories accepted (checked)", plan.get("accepted")],
-        ["planning yield", plan.get("yield")],
+        ["planning yield", f"{100 * plan['yield']:.0f}%" if plan.get("yield") is not None else None],
         ["trajectories rendered", y["render"]["trajectories"]],
         ["episodes packaged", y["package"]["episodes"]],
     ]
@@ -187,7 +187,7 @@ def render_html(report: dict[str, Any], media: list[Media]) -> str:
         ("h per data-h", _fmt(cost["h_per_data_h"])),
     ]
     card_html = "".join(f"<div class=card>{escape(k)}<b>{escape(v)}</b></div>" for k, v in cards)
-    title = f"WANDA job {report['job_id']}: {report.get('task') or ''}"
+    title = f"WANDA job {report['job_id']}" + (f": {report['task']}" if report.get("task") else "")
     return (
         f"<!doctype html><html lang=en><head><meta charset=utf-8><title>{escape(title)}</title>"
         f"<style>{_CSS}</style></head><body><h1>{escape(title)}</h1>"
