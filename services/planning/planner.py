@@ -953,14 +953,14 @@ class TrajectoryPlanner:
         """The replayed joints (N, J) must keep the limits the independent checker holds every trajectory to
         (:class:`~services.planning.checker.CheckConfig`: the registry's velocity limits, and its acceleration
         limit or ``CONTACT_ACCEL_FACTOR`` x the demo's own peak over this contact, whichever is higher, both
-        with the checker's tolerance), at the demo's rate and including the junctions with the approach
-        before and the retreat after (both at rest there). A tracking IK that switched branches, or a demo
-        too fast for this placement, fails here, not in the checker after the whole trajectory was built."""
+        with the checker's tolerance), at the demo's rate, over the replay's own frames. A tracking IK that
+        switched branches fails here, not in the checker after the whole trajectory was built. The junctions
+        with the approach and the retreat are left to the checker: assuming rest there rejected trajectories
+        the checker accepts."""
         fps = float(self.source.fps)
         check = CheckConfig()
-        padded = np.vstack([joints[:1], joints, joints[-1:]])
-        vel = np.diff(padded, axis=0) * fps
-        acc = np.diff(padded, n=2, axis=0) * fps * fps
+        vel = np.diff(joints, axis=0) * fps
+        acc = np.diff(joints, n=2, axis=0) * fps * fps
         src = np.asarray(self.source.contacts[k].joints, dtype=float)[s0 : s0 + len(joints)]
         peak = float(np.abs(np.diff(src, 2, axis=0)).max()) * fps * fps if len(src) >= 3 else 0.0
         v_lim = self.robot.velocity_limits * check.velocity_tol
@@ -969,8 +969,6 @@ class TrajectoryPlanner:
         )
         bad_v = np.abs(vel) > v_lim
         bad_a = np.abs(acc) > a_lim
-        # at the junctions the approach arrives (the retreat leaves) at rest only nearly: no tolerance there
-        bad_a[[0, -1]] |= np.abs(acc[[0, -1]]) > a_lim / check.acceleration_tol
         if bad_v.any() or bad_a.any():
             kind, bad, value, lim = (
                 ("velocity", bad_v, vel, v_lim) if bad_v.any() else ("acceleration", bad_a, acc, a_lim)
@@ -979,7 +977,8 @@ class TrajectoryPlanner:
             limit = float(np.broadcast_to(lim, bad.shape[1:])[j])
             raise _Fail(
                 "replay_limits",
-                f"contact {k} frame {s0 + max(int(i) - 1, 0)}: joint {self.robot.joint_names[j]} {kind} "
+                f"contact {k} frame {s0 + int(i) + (1 if kind == 'acceleration' else 0)}: joint "
+                f"{self.robot.joint_names[j]} {kind} "
                 f"{abs(float(value[i, j])):.2f} > {limit:.2f}",
             )
 
