@@ -498,38 +498,21 @@ def render_splats_torch(
         empty = torch.zeros(1, table.shape[1], dtype=table.dtype, device=table.device)
         empty[0, 5] = -1e4  # log opacity of the padding row: alpha exactly 0
         table = torch.cat([table, empty])
-        if not grad and table.device.type == "cpu" and fast and numba_enabled():
-            counts = torch.bincount(pair_tile, minlength=n_tx * n_ty)
-            img = torch.from_numpy(
-                composite_tiles(
-                    table.detach().numpy(),
-                    (torch.cumsum(counts, 0) - counts).numpy(),
-                    counts.numpy(),
-                    pair_gauss.numpy(),
-                    n_tx,
-                    tile,
-                    camera.width,
-                    camera.height,
-                    ALPHA_MIN,
-                    math.log(ALPHA_MAX),
-                    T_MIN,
-                )
-            ).to(table.dtype)
-        else:
-            tiles = _rasterize_tiles(
-                table,
-                pair_tile,
-                pair_gauss,
-                n_tx,
-                n_ty,
-                camera.width,
-                camera.height,
-                layers_per_step,
-                chunk_elements,
-                tile=tile,
-            )
-            img = tiles.reshape(n_ty, n_tx, tile, tile, 5).permute(0, 2, 1, 3, 4)
-            img = img.reshape(n_ty * tile, n_tx * tile, 5)[: camera.height, : camera.width]
+        # (the forward-only CPU case returned above, through the compiled pass)
+        tiles = _rasterize_tiles(
+            table,
+            pair_tile,
+            pair_gauss,
+            n_tx,
+            n_ty,
+            camera.width,
+            camera.height,
+            layers_per_step,
+            chunk_elements,
+            tile=tile,
+        )
+        img = tiles.reshape(n_ty, n_tx, tile, tile, 5).permute(0, 2, 1, 3, 4)
+        img = img.reshape(n_ty * tile, n_tx * tile, 5)[: camera.height, : camera.width]
         t4 = time.perf_counter()
         alpha = img[..., 4]
         rgb = torch.clamp(img[..., :3] + (1.0 - alpha)[..., None] * bg, 0.0, 1.0)
