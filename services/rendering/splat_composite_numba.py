@@ -17,6 +17,8 @@ import os
 
 import numpy as np
 
+from services.rendering.splat_rows_numba import LANES, composite_rows
+
 try:  # optional: the torch path computes the same image
     import numba
 
@@ -132,9 +134,16 @@ def composite_tiles(
     log_alpha_max: float,
     t_min: float,
 ) -> np.ndarray:
-    """(H, W, 5) sums of weights times ``(r, g, b, z, 1)`` per pixel (see the module docstring)."""
+    """(H, W, 5) sums of weights times ``(r, g, b, z, 1)`` per pixel (see the module docstring). A float32
+    ``table`` with ``tile == splat_rows_numba.LANES`` goes to the lane-vectorised row compositor
+    (:mod:`services.rendering.splat_rows_numba`, same rule, ~3x faster); otherwise this module's kernel
+    (float64 accumulation)."""
     if _compiled is None:
         raise RuntimeError("numba is not installed")
+    if tile == LANES and table.dtype == np.float32:
+        return composite_rows(
+            table, starts, counts, pair_gauss, n_tiles_x, width, height, alpha_min, log_alpha_max, t_min
+        )
     return np.asarray(
         _compiled(
             np.ascontiguousarray(table),

@@ -112,6 +112,22 @@ class GaussianScene:
     def detach(self) -> GaussianScene:
         return GaussianScene(*(t.detach() for t in self.tensors()))
 
+    def trimmed_sh(self) -> GaussianScene:
+        """The same scene with trailing spherical-harmonic bands that are zero for every Gaussian dropped
+        (degree lowered to the highest band with a non-zero coefficient): it renders the same image, and
+        a renderer copies and evaluates less. The exported worlds store degree 3 with only the DC term set
+        (16 x 3 coefficients per Gaussian, 45 of them zero). Returns ``self`` when nothing can go."""
+        degree = self.sh_degree
+        with torch.no_grad():
+            while degree > 0 and not bool(self.sh[:, degree * degree :].any()):
+                degree -= 1
+        if degree == self.sh_degree:
+            return self
+        k = (degree + 1) ** 2
+        return GaussianScene(
+            self.means, self.log_scales, self.quats_wxyz, self.opacity_logits, self.sh[:, :k].contiguous()
+        )
+
     def tensors(self) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """``(means, log_scales, quats_wxyz, opacity_logits, sh)``."""
         return (self.means, self.log_scales, self.quats_wxyz, self.opacity_logits, self.sh)

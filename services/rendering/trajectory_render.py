@@ -31,6 +31,7 @@ from services.rendering.foreground_numba import NumbaForegroundRenderer
 from services.rendering.splat_composite_numba import numba_enabled
 from services.rendering.splat_lod import LodLevels, build_lod_levels, select_lod
 from services.rendering.splat_raster import Backend, render_splats
+from services.rendering.splat_rows_numba import LANES
 from services.rendering.splats import GaussianScene
 from services.robots.kinematics import camera_pose
 from services.robots.model import Robot
@@ -59,7 +60,7 @@ class RenderConfig:
     """``sizes``: camera name -> (width, height) rendered. ``lod_pixels``: camera name -> the screen size
     (pixels) up to which merged splats may stand in for the originals (absent or 0 = the full scene); the
     levels are built once, ``lod_levels`` of them from ``lod_base_voxel_m``. ``tile``: camera name ->
-    rasterizer tile edge (default 8 for small images, else 16). ``fg_backend``: the foreground renderer,
+    rasterizer tile edge (default: :meth:`tile_of`). ``fg_backend``: the foreground renderer,
     pybullet's (EGL, :class:`ForegroundRenderer`) or the CPU rasterizer (:class:`NumbaForegroundRenderer`,
     the same images at a fraction of the cost)."""
 
@@ -75,11 +76,14 @@ class RenderConfig:
     fg_backend: ForegroundBackend = "numba"
 
     def tile_of(self, camera: str) -> int:
-        """16 with the compiled compositor (it skips the pixels a Gaussian cannot reach, so bigger tiles
-        only save binning); for the torch one 8 for small images."""
+        """With the compiled compositor its lane width (8: the row-vectorised kernel, ~3x the 16-px scalar
+        one at every size); for the torch one 8 for small images, else 16."""
+        if camera in self.tile:
+            return self.tile[camera]
+        if numba_enabled():
+            return LANES
         w, h = self.sizes[camera]
-        small = max(w, h) <= SMALL_IMAGE_PX and not numba_enabled()
-        return self.tile.get(camera, 8 if small else 16)
+        return 8 if max(w, h) <= SMALL_IMAGE_PX else 16
 
 
 def depth_to_mm(depth_m: NDArray[np.floating]) -> NDArray[np.uint16]:
@@ -109,10 +113,10 @@ class TrajectoryRenderer:
         self.cameras: dict[str, RenderCamera] = {
             name: render_camera(name, robot.camera(name), w, h) for name, (w, h) in config.sizes.items()
         }
-        self.splats = splats
+        self.splats = splats.trimmed_sh()  # zero higher SH bands: same image, less to copy and evaluate
         self.levels: LodLevels | None = None
         if any(config.lod_pixels.get(c, 0.0) > 0 for c in self.cameras):
-            self.levels = build_lod_levels(splats, config.lod_base_voxel_m, config.lod_levels)
+            self.levels = build_lod_levels(self.splats, config.lod_base_voxel_m, config.lod_levels)
         self._last_n: dict[str, int] = dict.fromkeys(self.cameras, splats.n)
         self.foreground: ForegroundRenderer | NumbaForegroundRenderer = (
             NumbaForegroundRenderer(robot, objects)
