@@ -5,8 +5,8 @@ Steps 1-5 of :mod:`services.rendering.splat_raster`'s docstring, with the same m
 written as plain loops over Gaussians: on the policy-size views that the render stage draws (10k-40k
 splats after level-of-detail selection), the torch version spends its time in the fixed cost of ~100
 small tensor operations, not in arithmetic. This pass computes in float64 and writes the compositor's
-table in the scene's dtype; pairs are filled into each tile's slots in increasing depth, so every tile's
-list comes out depth-sorted without a global sort. The result feeds
+table in the scene's dtype; the Gaussians are sorted by depth once (a radix sort) and their tile pairs
+scattered stably by tile, so every tile's list comes out depth-sorted without sorting pairs. The result feeds
 :func:`services.rendering.splat_composite_numba.composite_tiles`. No gradients (refinement uses torch).
 """
 
@@ -88,6 +88,31 @@ def _reaches(
         dx = min(max(-b * dy / a, lo_x), hi_x)
         best = min(best, a * dx * dx + 2 * b * dx * dy + c * dy * dy)
     return best <= q_max
+
+
+@_njit
+def _argsort_positive(z: np.ndarray) -> np.ndarray:
+    """Stable argsort of positive float64 depths (m,): an LSD radix sort of their bit patterns (for
+    positive IEEE floats the bits order like the values), four 16-bit digit passes, O(m); the same
+    order as a stable comparison sort, at a fraction of numba's mergesort for 10k-100k depths."""
+    m = z.shape[0]
+    bits = np.ascontiguousarray(z).view(np.uint64)
+    order = np.arange(m)
+    tmp = np.empty(m, dtype=np.int64)
+    count = np.empty(65537, dtype=np.int64)
+    for shift in (0, 16, 32, 48):
+        count[:] = 0
+        for i in range(m):
+            count[np.int64((bits[i] >> np.uint64(shift)) & np.uint64(0xFFFF)) + 1] += 1
+        for b in range(65536):
+            count[b + 1] += count[b]
+        for i in range(m):
+            g = order[i]
+            b = np.int64((bits[g] >> np.uint64(shift)) & np.uint64(0xFFFF))
+            tmp[count[b]] = g
+            count[b] += 1
+        order, tmp = tmp, order
+    return order
 
 
 @_njit
@@ -203,32 +228,16 @@ def _prepare(
         index[m] = g
         m += 1
 
-    # bin: count the reached tiles per tile, then fill each tile's slots front to back
-    order = np.argsort(rows[:m, 9], kind="mergesort")
-    counts = np.zeros(n_tx * n_ty, dtype=np.int64)
+    # bin, front to back: each Gaussian's reached tiles in increasing depth (one ellipse-tile test per
+    # tile of its rectangle), then a stable scatter by tile, so every tile's list is depth-sorted
+    order = _argsort_positive(rows[:m, 9].copy())
+    n_rect = 0
     for k in range(m):
-        q_max = 2.0 * (rows[k, 5] - log_alpha_min)
-        for ty in range(rects[k, 2], rects[k, 3]):
-            for tx in range(rects[k, 0], rects[k, 1]):
-                if _reaches(
-                    rows[k, 0],
-                    rows[k, 1],
-                    rows[k, 2],
-                    rows[k, 3],
-                    rows[k, 4],
-                    q_max,
-                    tx * tile,
-                    ty * tile,
-                    tile,
-                ):
-                    counts[ty * n_tx + tx] += 1
-    starts = np.empty(n_tx * n_ty, dtype=np.int64)
+        n_rect += (rects[k, 1] - rects[k, 0]) * (rects[k, 3] - rects[k, 2])
+    pair_tile = np.empty(n_rect, dtype=np.int64)
+    pair_row = np.empty(n_rect, dtype=np.int64)
+    counts = np.zeros(n_tx * n_ty, dtype=np.int64)
     total = 0
-    for i in range(n_tx * n_ty):
-        starts[i] = total
-        total += counts[i]
-    fill = starts.copy()
-    pair_gauss = np.empty(total, dtype=np.int64)
     for o in range(m):
         k = order[o]
         q_max = 2.0 * (rows[k, 5] - log_alpha_min)
@@ -246,8 +255,21 @@ def _prepare(
                     tile,
                 ):
                     tid = ty * n_tx + tx
-                    pair_gauss[fill[tid]] = k
-                    fill[tid] += 1
+                    pair_tile[total] = tid
+                    pair_row[total] = k
+                    counts[tid] += 1
+                    total += 1
+    starts = np.empty(n_tx * n_ty, dtype=np.int64)
+    acc = 0
+    for i in range(n_tx * n_ty):
+        starts[i] = acc
+        acc += counts[i]
+    fill = starts.copy()
+    pair_gauss = np.empty(total, dtype=np.int64)
+    for i in range(total):
+        tid = pair_tile[i]
+        pair_gauss[fill[tid]] = pair_row[i]
+        fill[tid] += 1
     return rows[:m].copy(), starts, counts, pair_gauss, index[:m].copy()
 
 
