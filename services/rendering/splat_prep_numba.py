@@ -104,13 +104,13 @@ def _argsort_positive(z: np.ndarray) -> np.ndarray:
         count[:] = 0
         for i in range(m):
             count[np.int64((bits[i] >> np.uint64(shift)) & np.uint64(0xFFFF)) + 1] += 1
-        for b in range(65536):
-            count[b + 1] += count[b]
+        for d in range(65536):
+            count[d + 1] += count[d]
         for i in range(m):
             g = order[i]
-            b = np.int64((bits[g] >> np.uint64(shift)) & np.uint64(0xFFFF))
-            tmp[count[b]] = g
-            count[b] += 1
+            digit = np.int64((bits[g] >> np.uint64(shift)) & np.uint64(0xFFFF))
+            tmp[count[digit]] = g
+            count[digit] += 1
         order, tmp = tmp, order
     return order
 
