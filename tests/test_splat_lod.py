@@ -5,6 +5,7 @@ of one exported house view against the full scene (PSNR, alpha)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -355,6 +356,21 @@ def test_select_lod_is_exactly_culled_and_represents_each_gaussian_once(
         assert float((tiny.rgb - full.rgb).abs().mean()) < 1e-6
         out = render_splats_torch(select_lod(levels, cam, 2.0), cam)
         assert _psnr(out.rgb, full.rgb) >= 30.0 and float((out.alpha - full.alpha).abs().mean()) < 0.01
+
+
+def test_compiled_selection_equals_the_torch_selection(room: GaussianScene) -> None:
+    """``select_lod`` on the CPU runs the compiled cell loop (``levels.flat`` set); without ``flat`` the
+    torch functions: the same Gaussians in the same order, at several pixel budgets and near/far clips."""
+    levels = build_lod_levels(room, 0.02, 3)
+    assert levels.flat is not None and levels.flat.n == sum(levels.n)
+    torch_only = dataclasses.replace(levels, flat=None)
+    for eye, target in ROOM_VIEWS:
+        for pixels, near, far in ((3.0, 0.01, 1000.0), (1.0, 0.5, 3.0), (8.0, 0.01, 1000.0)):
+            cam = dataclasses.replace(_camera(eye, target), near=near, far=far)
+            a, b = select_lod(levels, cam, pixels), select_lod(torch_only, cam, pixels)
+            assert 0 < a.n < room.n
+            for x, y in zip(a.tensors(), b.tensors(), strict=True):
+                assert torch.equal(x, y)
 
 
 # ---------------------------------------------------------------------------------------------------

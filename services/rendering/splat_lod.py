@@ -90,6 +90,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from services.rendering.splat_composite_numba import numba_enabled
+from services.rendering.splat_lod_numba import select_rows
 from services.rendering.splat_raster import ALPHA_MIN, DILATION, GUARD_BAND, quat_to_rotmat
 from services.rendering.splats import GaussianScene, SplatCamera, SplatSceneError
 
@@ -115,6 +117,9 @@ class LodLevels:
     cell_lo: Tensor
     cell_m: float
     cell_sigma_m: Tensor
+    # every level's Gaussians in one scene, level after level (``scenes[k]`` are views into it): the
+    # compiled selection copies its rows in one gather
+    flat: GaussianScene | None = None
 
     @property
     def n(self) -> tuple[int, ...]:
@@ -270,7 +275,13 @@ def build_lod_levels(
         grouped.append(GaussianScene(*(t.index_select(0, order) for t in lvl.tensors())))
         counts = torch.bincount(cells, minlength=len(top_counts))
         cell_start.append(torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)]))
-    return LodLevels(tuple(voxel_m), tuple(grouped), tuple(cell_start), cell_lo, cell_m, sigma)
+    flat = GaussianScene(*(torch.cat(cols) for cols in zip(*(g.tensors() for g in grouped), strict=True)))
+    offsets = np.cumsum([0] + [g.n for g in grouped])
+    views = tuple(
+        GaussianScene(*(t.narrow(0, int(o), g.n) for t in flat.tensors()))
+        for o, g in zip(offsets, grouped, strict=False)
+    )
+    return LodLevels(tuple(voxel_m), views, tuple(cell_start), cell_lo, cell_m, sigma, flat)
 
 
 def lod_level_per_cell(levels: LodLevels, camera: SplatCamera, pixels: float = 3.0) -> Tensor:
@@ -286,6 +297,28 @@ def lod_level_per_cell(levels: LodLevels, camera: SplatCamera, pixels: float = 3
     edges = torch.tensor(levels.voxel_m, dtype=torch.float64, device=footprint_m.device)
     # voxel_m is increasing from 0: the count of edges <= footprint, minus one, is the coarsest allowed.
     return torch.searchsorted(edges, footprint_m, right=True) - 1
+
+
+def _view_planes(camera: SplatCamera) -> tuple[np.ndarray, float]:
+    """:func:`cells_in_view`'s image-edge half-spaces (4, 3) (rows n: ``n . p_cam + reach >= 0`` for a
+    Gaussian that can reach the image) and ``reach`` per metre of standard deviation."""
+    fx, fy = float(camera.K[0, 0]), float(camera.K[1, 1])
+    cx, cy = float(camera.K[0, 2]), float(camera.K[1, 2])
+    W, H = camera.width, camera.height
+    tan_x, tan_y = 0.5 * W / fx, 0.5 * H / fy  # the rasterizer's guard-band clamp limits
+    lim_x = max((W - 0.5 - cx) / fx, (cx + 0.5) / fx) + GUARD_BAND * tan_x
+    lim_y = max((H - 0.5 - cy) / fy, (cy + 0.5) / fy) + GUARD_BAND * tan_y
+    e = math.sqrt(-2.0 * math.log(ALPHA_MIN))
+    pad = e * math.sqrt(DILATION)
+    planes = np.array(
+        [
+            [fx, 0.0, cx + pad],
+            [-fx, 0.0, W - 1 - cx + pad],
+            [0.0, fy, cy + pad],
+            [0.0, -fy, H - 1 - cy + pad],
+        ]
+    )
+    return planes, e * max(fx, fy) * math.sqrt(1.0 + lim_x**2 + lim_y**2)
 
 
 def cells_in_view(levels: LodLevels, camera: SplatCamera) -> Tensor:
@@ -307,25 +340,9 @@ def cells_in_view(levels: LodLevels, camera: SplatCamera) -> Tensor:
     half = 0.5 * levels.cell_m
     c = (levels.cell_lo + half) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]  # (C, 3) camera frame
     rho = half * math.sqrt(3.0) + 1e-6  # + 1 um: float32 rounding of the Gaussians' means
-    fx, fy = float(camera.K[0, 0]), float(camera.K[1, 1])
-    cx, cy = float(camera.K[0, 2]), float(camera.K[1, 2])
-    W, H = camera.width, camera.height
-    tan_x, tan_y = 0.5 * W / fx, 0.5 * H / fy  # the rasterizer's guard-band clamp limits
-    lim_x = max((W - 0.5 - cx) / fx, (cx + 0.5) / fx) + GUARD_BAND * tan_x
-    lim_y = max((H - 0.5 - cy) / fy, (cy + 0.5) / fy) + GUARD_BAND * tan_y
-    e = math.sqrt(-2.0 * math.log(ALPHA_MIN))
-    reach = e * max(fx, fy) * math.sqrt(1.0 + lim_x**2 + lim_y**2) * levels.cell_sigma_m
-    pad = e * math.sqrt(DILATION)
-    planes = torch.tensor(  # rows n: n . p_cam + reach >= 0 for a Gaussian that can reach the image
-        [
-            [fx, 0.0, cx + pad],
-            [-fx, 0.0, W - 1 - cx + pad],
-            [0.0, fy, cy + pad],
-            [0.0, -fy, H - 1 - cy + pad],
-        ],
-        dtype=dt,
-        device=dev,
-    )
+    planes_np, reach_per_sigma = _view_planes(camera)
+    reach = reach_per_sigma * levels.cell_sigma_m
+    planes = torch.as_tensor(planes_np, dtype=dt, device=dev)
     best = c @ planes.T + rho * planes.norm(dim=1)  # (C, 4): max of n . p over the bounding sphere
     inside = (best + reach[:, None] >= 0).all(dim=1)
     return inside & (c[:, 2] + rho > camera.near) & (c[:, 2] - rho < camera.far)
@@ -336,7 +353,10 @@ def select_lod(levels: LodLevels, camera: SplatCamera, pixels: float = 3.0) -> G
     Gaussians of the level that :func:`lod_level_per_cell` picks (world frame, same dtype and device
     as the levels). Each original Gaussian that can reach the image is represented exactly once,
     by itself or by the merged Gaussian of its voxel. The default 3 px kept a mean PSNR >= 31 dB
-    against the full exported houses at 224x224 (module docstring)."""
+    against the full exported houses at 224x224 (module docstring). On the CPU with numba the cell
+    test and level choice run compiled (:mod:`services.rendering.splat_lod_numba`, same selection)."""
+    if levels.flat is not None and levels.cell_lo.device.type == "cpu" and numba_enabled():
+        return _select_compiled(levels, camera, pixels)
     level = lod_level_per_cell(levels, camera, pixels)
     level = torch.where(cells_in_view(levels, camera), level, -1).to(levels.cell_start[0].device)
     parts = []
@@ -351,3 +371,27 @@ def select_lod(levels: LodLevels, camera: SplatCamera, pixels: float = 3.0) -> G
         idx = torch.arange(int(counts.sum()), device=start.device) + torch.repeat_interleave(offset, counts)
         parts.append([t.index_select(0, idx) for t in scene.tensors()])
     return GaussianScene(*(torch.cat(cols) for cols in zip(*parts, strict=True)))
+
+
+def _select_compiled(levels: LodLevels, camera: SplatCamera, pixels: float) -> GaussianScene:
+    if not pixels > 0:
+        raise SplatSceneError(f"pixels must be positive, got {pixels}")
+    assert levels.flat is not None
+    planes, reach_per_sigma = _view_planes(camera)
+    rows = select_rows(
+        levels.cell_lo.numpy(),
+        levels.cell_m,
+        levels.cell_sigma_m.numpy(),
+        np.asarray(camera.T_world_cam[:3, 3], dtype=np.float64),
+        pixels / max(camera.K[0, 0], camera.K[1, 1]),
+        np.asarray(levels.voxel_m, dtype=np.float64),
+        camera.T_cam_world,
+        planes,
+        reach_per_sigma,
+        camera.near,
+        camera.far,
+        torch.stack(levels.cell_start).numpy(),
+        np.cumsum([0] + [s.n for s in levels.scenes[:-1]]).astype(np.int64),
+    )
+    index = torch.from_numpy(rows)
+    return GaussianScene(*(t.index_select(0, index) for t in levels.flat.tensors()))
