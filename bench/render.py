@@ -79,7 +79,10 @@ def _mode(
     ):
         setup_s = time.perf_counter() - t_setup
         writers = {c: CameraVideoWriter(Path(tmp) / f"{c}.mp4", *sizes[c], rs.fps) for c in cams}
-        r.render_step(traj, steps[0], light, lambda x: color_jitter(x, dr))  # warm-up (EGL context, caches)
+        # warm-up (EGL context, compiled kernels' caches, and each encoder, which opens at its first frame:
+        # a per-shard cost, amortised over the shard's frames, not a per-step one)
+        for c, f in r.render_step(traj, steps[0], light, lambda x: color_jitter(x, dr)).items():
+            writers[c].add(f.rgb)
         r.timings_ms = dict.fromkeys(r.timings_ms, 0.0)
         encode_ms = 0.0
         cpu0, t0 = time.process_time(), time.perf_counter()
