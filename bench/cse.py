@@ -103,7 +103,7 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
         source,
         mesh,
         world.grid,
-        swept_radius(robot, robot.new_data(), robot.carried_joints()),
+        swept_radius(robot, robot.new_data(), robot.navigation_joints()),
         max_attempts,
         np.random.default_rng(args.seed),
         robot_radius_floor_m=base_radius(robot),

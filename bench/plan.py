@@ -67,6 +67,18 @@ def main() -> None:
         default=None,
         help="plan in this exported sim layout instead of the source world",
     )
+    ap.add_argument(
+        "--details",
+        type=Path,
+        default=None,
+        help="write one JSON line per configuration (side, index, outcome, cause, detail, CPU s) here",
+    )
+    ap.add_argument(
+        "--visibility-off",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also plan with the visibility cost off (visibility_off); --no-visibility-off skips it",
+    )
     args = ap.parse_args()
 
     from services.planning.checker import TrajectoryChecker
@@ -110,7 +122,7 @@ def main() -> None:
         source,
         mesh,
         world.grid,
-        swept_radius(robot, robot.new_data(), robot.carried_joints()),
+        swept_radius(robot, robot.new_data(), robot.navigation_joints()),
         args.placements,
         rng,
         robot_radius_floor_m=base_radius(robot),
@@ -128,23 +140,58 @@ def main() -> None:
     off_cfg = dataclasses.replace(
         cfg, policy="first_feasible", respin=False, weights=VisibilityWeights(0.0, 0.0, 0.0, 0.0, 0.0)
     )
-    for label, c in (("on", cfg), ("off", off_cfg)):
+    details = args.details.open("w") if args.details else None
+
+    def detail(**row: Any) -> None:
+        if details is not None:
+            details.write(json.dumps(row) + "\n")
+            details.flush()
+
+    sides = [("on", cfg), ("off", off_cfg)] if args.visibility_off else [("on", cfg)]
+    for label, c in sides:
         planner = TrajectoryPlanner(robot, world, source, c)
         failures: Counter[str] = Counter()
         accepted, collisions, data_s = 0, 0, 0.0
         t_cpu = time.process_time()
         for i, conf in enumerate(confs.configurations):
+            t_one = time.process_time()
             res = planner.plan(conf["placement"], conf["start_base"], args.seed + i)
             if isinstance(res, PlanFailure):
                 failures[res.cause] += 1
+                detail(
+                    side=label,
+                    index=i,
+                    ok=False,
+                    cause=res.cause,
+                    detail=res.detail,
+                    contact=res.contact,
+                    cpu_s=round(time.process_time() - t_one, 2),
+                )
                 continue
             rep = checker.check(res, source)
             if not rep.ok:
                 collisions += int(
                     sum(v for k, v in rep.counts.items() if k in ("robot_scene", "self", "robot_object")) > 0
                 )
-                failures["checker:" + ",".join(k for k, v in rep.counts.items() if v)] += 1
+                cause = "checker:" + ",".join(k for k, v in rep.counts.items() if v)
+                failures[cause] += 1
+                detail(
+                    side=label,
+                    index=i,
+                    ok=False,
+                    cause=cause,
+                    detail=str(rep.counts),
+                    contact=None,
+                    cpu_s=round(time.process_time() - t_one, 2),
+                )
                 continue
+            detail(
+                side=label,
+                index=i,
+                ok=True,
+                duration_s=round(res.duration_s, 2),
+                cpu_s=round(time.process_time() - t_one, 2),
+            )
             accepted += 1
             data_s += res.duration_s
             vis[label].append(nav_visible_fraction(res, planner))
@@ -168,6 +215,8 @@ def main() -> None:
                 }
             )
     checker.close()
+    if details is not None:
+        details.close()
     out["visibility_on"] = round(float(np.mean(vis["on"])), 4) if vis["on"] else None
     out["visibility_off"] = round(float(np.mean(vis["off"])), 4) if vis["off"] else None
     print(json.dumps(out))

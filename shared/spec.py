@@ -578,6 +578,12 @@ class ArmDriftSpec(_Spec):
     recovery_s: float = Field(
         default=1.5, gt=0.0, le=30.0, description="Duration (s) of the ease-out back to the carried pose."
     )
+    attempts: int = Field(
+        default=5,
+        ge=1,
+        le=100,
+        description="Noise samples tried per navigation until one keeps every frame collision-free (ours).",
+    )
 
     @field_validator("sigma_rad")
     @classmethod

@@ -305,10 +305,10 @@ def test_arm_drift_shows_in_the_navigation_joints_and_recovers(plan: Plan, robot
     cfg = ONLY_DRIFT.arm_drift
     assert cfg is not None
     off, on = plan(OFF), plan(ONLY_DRIFT)
-    assert on.feasibility["cse"]["applied"] == ["arm_drift"]
+    assert on.feasibility["cse"]["applied"] == ["arm_drift"], on.feasibility["cse"]
     nav = _segment(on, "navigation")
     np.testing.assert_array_equal(on.base[: nav.end], off.base[: nav.end])  # the base path is the plain one
-    carried = robot.carried_joints()
+    carried = robot.navigation_joints()  # the posture the arms drive in
     for arm in robot.spec.arms:
         idx = robot.arm_joint_indices(arm)
         dev = on.joints[nav.start : nav.end][:, idx] - carried[idx]

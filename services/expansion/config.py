@@ -97,14 +97,15 @@ class ArmDriftConfig:
     n_sigma_bound: float = (
         2.0  # samples are also clipped to +-n_sigma_bound sigma (drift.sample_drift_offset)
     )
+    attempts: int = 5  # samples tried per navigation until one keeps every frame collision-free
 
     def __post_init__(self) -> None:
         _probability(self.probability, "arm_drift")
         s = self.sigma_rad
         if not s or min(s) < 0 or any(b < a for a, b in zip(s, s[1:], strict=False)):
             raise ExpansionError("arm_drift.sigma_rad must be non-empty, >= 0 and non-decreasing")
-        if not (self.max_rad > 0 and self.recovery_s > 0):
-            raise ExpansionError("arm_drift: max_rad and recovery_s must be > 0")
+        if not (self.max_rad > 0 and self.recovery_s > 0 and self.attempts >= 1):
+            raise ExpansionError("arm_drift: max_rad and recovery_s must be > 0, attempts >= 1")
 
 
 @dataclass(frozen=True)

@@ -202,15 +202,15 @@ class CollisionQuery:
 
 
 def _self_margins(robot: Robot, checker: SelfCollisionChecker) -> list[float]:
-    """Per self-collision pair: ``SELF_MARGIN_M``, or 0 for pairs already that close in the neutral or the
-    carried posture (links two joints apart along an arm, always near each other)."""
+    """Per self-collision pair: ``SELF_MARGIN_M``, or 0 for pairs already that close in the neutral, the
+    carried or the navigation posture (links two joints apart along an arm, always near each other)."""
     gm = checker.geom_model.copy()
     gd = pin.GeometryData(gm)
     for k in range(len(gm.collisionPairs)):
         gd.collisionRequests[k].security_margin = SELF_MARGIN_M
     data = robot.new_data()
     close: set[int] = set()
-    for joints in (robot.neutral_joints(), robot.carried_joints()):
+    for joints in (robot.neutral_joints(), robot.carried_joints(), robot.navigation_joints()):
         pin.computeCollisions(robot.model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints), False)
         close |= {k for k, r in enumerate(gd.collisionResults) if r.isCollision()}
     return [0.0 if k in close else SELF_MARGIN_M for k in range(len(gm.collisionPairs))]

@@ -10,6 +10,7 @@ and unknown space is not driven through).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -275,3 +276,81 @@ def with_known_floor(grid: OccupancyGrid2D, xy: NDArray[np.floating], radius_m: 
         known,
         _clearance(grid.occupied | ~known, grid.resolution_m),
     )
+
+
+def with_obstacles(
+    grid: OccupancyGrid2D,
+    footprints: Sequence[NDArray[np.floating]],
+    band_m: tuple[float, float] = (0.05, 1.8),
+) -> OccupancyGrid2D:
+    """``grid`` with more obstacles: each of ``footprints`` is a point set (N, 3) in the world frame (an
+    object's mesh vertices at its pose); its points within the height band ``band_m`` (above z = 0, as
+    :func:`occupancy_from_mesh`'s) mark the cells their xy convex hull touches (conservatively: cell
+    centres within half a cell diagonal of the hull). Used for the objects a trajectory moves around
+    (the relocated bin on the floor), which the scene mesh's grid does not hold."""
+    occupied = grid.occupied.copy()
+    res = grid.resolution_m
+    half_diag = 0.5 * math.sqrt(2.0) * res
+    for pts in footprints:
+        p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+        p = p[(p[:, 2] >= band_m[0]) & (p[:, 2] <= band_m[1])][:, :2]
+        if len(p) == 0:
+            continue
+        hull = _convex_hull_2d(p)
+        lo = grid.cell_of((hull.min(axis=0) - res)[None])[0]
+        hi = grid.cell_of((hull.max(axis=0) + res)[None])[0]
+        h, w = grid.shape
+        r0, c0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+        r1, c1 = min(int(hi[0]), h - 1), min(int(hi[1]), w - 1)
+        if r0 > r1 or c0 > c1:
+            continue
+        rr, cc = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
+        rc = np.column_stack([rr.ravel(), cc.ravel()])
+        inside = _polygon_distance(grid.centre_of(rc), hull) <= half_diag
+        occupied[rc[inside, 0], rc[inside, 1]] = True
+    return OccupancyGrid2D(
+        grid.origin_xy,
+        res,
+        occupied,
+        grid.known_floor,
+        _clearance(occupied | ~grid.known_floor, res),
+    )
+
+
+def _convex_hull_2d(p: FloatArray) -> FloatArray:
+    """Counter-clockwise hull vertices (K, 2) of points (N, 2) (monotone chain; K = 1 or 2 for degenerate
+    sets)."""
+    pts = np.unique(np.round(p, 9), axis=0)
+    if len(pts) <= 2:
+        return pts
+
+    def cross(o: FloatArray, a: FloatArray, b: FloatArray) -> float:
+        return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+    lower: list[FloatArray] = []
+    for q in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], q) <= 0:
+            lower.pop()
+        lower.append(q)
+    upper: list[FloatArray] = []
+    for q in pts[::-1]:
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], q) <= 0:
+            upper.pop()
+        upper.append(q)
+    return np.asarray(lower[:-1] + upper[:-1])
+
+
+def _polygon_distance(xy: FloatArray, hull: FloatArray) -> FloatArray:
+    """(N,) distance of points ``xy`` (N, 2) to a convex polygon (K, 2), counter-clockwise; 0 inside."""
+    if len(hull) == 1:
+        return np.asarray(np.linalg.norm(xy - hull[0], axis=1))
+    a = hull
+    b = np.roll(hull, -1, axis=0)
+    ab = b - a  # (K, 2)
+    ap = xy[:, None, :] - a[None]  # (N, K, 2)
+    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-18), 0.0, 1.0)
+    d_edge = np.linalg.norm(ap - t[..., None] * ab, axis=-1).min(axis=1)
+    if len(hull) < 3:
+        return np.asarray(d_edge)
+    inside = ((ab[None, :, 0] * ap[..., 1] - ab[None, :, 1] * ap[..., 0]) >= 0).all(axis=1)
+    return np.where(inside, 0.0, d_edge)

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from services.demo.sim.motion import trapezoid_duration, trapezoid_progress
 from services.expansion.config import (
     APPROACH_CYCLOID,
     ARM_DRIFT,
@@ -69,9 +70,10 @@ from services.expansion.robot_state import (
 from services.planning.arm_path import JointPathConfig, plan_joint_path, time_parameterize
 from services.planning.base_candidates import BaseCandidateConfig, base_candidates, object_relative_base
 from services.planning.base_path import BasePathConfig, plan_base_path, retime_base_path
+from services.planning.body_path import BodyChecker, BodyDiscs, BodyPathConfig, body_discs, plan_body_path
 from services.planning.checker import CONTACT_ACCEL_FACTOR, CheckConfig
 from services.planning.collision_world import CollisionConfig, CollisionQuery, CollisionWorld
-from services.planning.occupancy import OccupancyGrid2D, occupancy_from_mesh, with_known_floor
+from services.planning.occupancy import OccupancyGrid2D, occupancy_from_mesh, with_known_floor, with_obstacles
 from services.planning.source_task import APPROACH_WINDOW_M, SourceContact, SourceTask, contact_window
 from services.planning.trajectory import PlanFailure, Trajectory, TrajectorySegment
 from services.planning.transforms import base_matrix, invert, pose_error, rot_z, wrap_angle
@@ -89,6 +91,11 @@ from services.robots.model import BASE_NQ, FloatArray, Robot
 from services.scenes.mesh_collision import MeshBody
 
 GRAVITY = 9.81
+# backing away from furniture before turning (TrajectoryPlanner._backoff): distances tried (m), the
+# collision-check step along the way (m) and the headings checked for a free turn in place
+BACKOFF_M = (0.15, 0.3, 0.45, 0.6)
+BACKOFF_STEP_M = 0.025
+BACKOFF_TURN_SAMPLES = 36
 FINAL_APPROACH_M = 0.6
 SWEEP_STRIDE = 3  # candidate paths are swept every 3rd frame; the committed one on every frame
 SWEEP_MARGIN_M = 0.005
@@ -115,6 +122,8 @@ class PlannerConfig:
     ik_pos_tol_m: float = 0.002
     ik_rot_tol_deg: float = 1.0
     base_path: BasePathConfig = BasePathConfig()
+    # body-aware base paths (services/planning/body_path.py), tried after the whole-sweep disc; None: off
+    body_path: BodyPathConfig | None = BodyPathConfig(max_iters=1500, time_limit_s=0.4, near_ends_m=0.6)
     joint_path: JointPathConfig = JointPathConfig()
     base_v_max: float = 0.5
     base_w_max: float = math.radians(45.0)
@@ -248,6 +257,8 @@ class TrajectoryPlanner:
         self.data = robot.new_data()
         self.bodies = {n: MeshBody.from_trimesh(o.mesh) for n, o in source.objects.items()}
         self.radius = base_radius(robot)
+        self._grid = world.grid  # the grid of the contact being planned (see _plan_contact)
+        self._discs: dict[bytes, BodyDiscs] = {}
         head = robot.camera(robot.spec.head_camera)
         self.vis_cfg = VisibilityConfig.from_camera(
             head.hfov_deg, cfg.fov_margin_deg, cfg.facing_cos_min, cfg.occlusion, cfg.weights
@@ -278,7 +289,7 @@ class TrajectoryPlanner:
         self, placement: dict[int, FloatArray], start_base: FloatArray, seed: int
     ) -> Trajectory | PlanFailure:
         """One trajectory: ``placement[k]`` is the new ``T_world_obj`` of contact ``k``'s target object at
-        its reference frame; the robot starts at ``start_base`` in the carried posture."""
+        its reference frame; the robot starts at ``start_base`` in the navigation posture."""
         rng = np.random.default_rng(seed)
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
@@ -293,7 +304,7 @@ class TrajectoryPlanner:
         deltas = {k: placement[k] @ invert(c.T_world_obj_ref) for k, c in enumerate(src.contacts)}
         state = _State(
             base=np.asarray(start_base, dtype=float),
-            joints=self.robot.carried_joints(),
+            joints=self.robot.navigation_joints(),
             grippers={a: 0.0 for a in self.robot.spec.arms},
             objects=self._initial_objects(deltas),
             carried={},
@@ -347,6 +358,24 @@ class TrajectoryPlanner:
 
     def _q(self, base: FloatArray | tuple[float, float, float], joints: FloatArray) -> FloatArray:
         return self.robot.q(base, joints)
+
+    def _body_discs(self, joints: FloatArray) -> BodyDiscs:
+        """The driving body's discs in this arm posture (cached: a trajectory drives in one or two)."""
+        key = np.round(joints, 6).tobytes()
+        if key not in self._discs:
+            self._discs[key] = body_discs(self.robot, self.data, joints, self.radius)
+        return self._discs[key]
+
+    def _grid_with_objects(self, state: _State) -> OccupancyGrid2D:
+        """The world's occupancy grid with every task object (a contact's target) not in a hand marked at
+        its current pose."""
+        targets = {c.object for c in self.source.contacts}
+        footprints = [
+            self.bodies[n].mesh.vertices @ T[:3, :3].T + T[:3, 3]
+            for n, T in state.objects.items()
+            if n in targets and n not in state.carried
+        ]
+        return with_obstacles(self.world.grid, footprints) if footprints else self.world.grid
 
     def _query(
         self, state: _State, margin_m: float | None = None, self_collision: bool = True
@@ -405,7 +434,9 @@ class TrajectoryPlanner:
         # a base pose whose 2-D clearance exceeds the radius the driving robot sweeps (arms held) cannot
         # touch anything in the grid's obstacle band: its exact whole-body test is skipped while ranking
         # candidate paths (the committed path is still checked on every frame)
-        grid = self.world.grid
+        # the scene's grid plus the objects standing where this contact's robot drives (the relocated bin):
+        # base paths avoid them and the clearance shortcut below stays exact
+        grid = self._grid = self._grid_with_objects(state)
         r_clear = self._sweep_clear_radius(state)
 
         def drivable(cand: FloatArray) -> dict[str, Any] | None:
@@ -464,7 +495,7 @@ class TrajectoryPlanner:
             T_obj0 = dv @ c.T_world_obj[0]
             ref = object_relative_base(c.T_world_obj[0], c.base[0], T_obj0)
             cands = base_candidates(p_obj[:2], ref, cfg.candidates)
-            ok = self.world.grid.free(cands[:, :2], self.radius)
+            ok = grid.free(cands[:, :2], self.radius)
             tried["footprint"] += int((~ok).sum())
             for cand in cands[ok]:
                 n_cand += 1
@@ -554,15 +585,26 @@ class TrajectoryPlanner:
         point ``FINAL_APPROACH_M`` before the goal on its heading then straight in (the way an operator
         parks at furniture), and finally to the goal itself. The caller keeps the first whose retimed
         whole-body sweep is free."""
-        grid, cfg = self.world.grid, self.cfg
+        grid, cfg = self._grid, self.cfg
         r_swept = self._sweep_clear_radius(state)
         pre = cand[:2] - FINAL_APPROACH_M * np.array([np.cos(cand[2]), np.sin(cand[2])])
         straight_in = grid.segment_free(pre, cand[:2], self.radius)
-        for r in np.linspace(r_swept, self.radius, 3):
+        for i, r in enumerate(np.linspace(r_swept, self.radius, 3)):
             if straight_in and grid.free(pre[None], r)[0] and grid.free(state.base[None, :2], r)[0]:
                 path = plan_base_path(grid, state.base[:2], pre, float(r), cfg.base_path)
                 if path.waypoints is not None:
                     yield np.vstack([path.waypoints, cand[None, :2]])
+            if i == 0 and cfg.body_path is not None:
+                # the real body (arms out to the sides, turning only where it fits), to the pre-goal
+                body = self._body_discs(state.joints)
+                bp = cfg.body_path
+                ends = (state.base[:2], cand[:2])
+                if BodyChecker(grid, body, bp.turn_step_rad, ends, bp.near_ends_m).drive_free(pre, cand[:2]):
+                    res = plan_body_path(
+                        grid, body, state.base[:2], float(state.base[2]), pre, float(cand[2]), cfg.body_path
+                    )
+                    if res.waypoints is not None:
+                        yield np.vstack([res.waypoints, cand[None, :2]])
         for r in (0.5 * (r_swept + self.radius), self.radius):
             if grid.free(state.base[None, :2], r)[0]:
                 path = plan_base_path(grid, state.base[:2], cand[:2], float(r), cfg.base_path)
@@ -599,7 +641,9 @@ class TrajectoryPlanner:
         state: _State,
         rng: np.random.Generator,
     ) -> FloatArray | None:
-        seeds = [self._q(cand, state.joints)]
+        # the current posture (the navigation tuck), the carried one (the demo's free-space arms: near the
+        # manipulation postures, where the tuck is far from them), the source's own start
+        seeds = [self._q(cand, state.joints), self._q(cand, self.robot.carried_joints(state.joints))]
         if self.same_robot:
             seeds.append(self._q(cand, c.joints[0]))
         res = solve_ik_multiseed(self.robot, self.data, targets, seeds, self.cfg.ik, rng)
@@ -669,12 +713,21 @@ class TrajectoryPlanner:
         sweep = self._sweep_query(state)
         drift = self._arm_drift(len(base), state.joints)
         nav_joints = None
-        if drift is not None:
+        tries = 0
+        while drift is not None:
             try:
                 nav_joints = self._navigation_joints(k, base, state.joints, p_obj, sweep, drift.offsets)
+                break
             except _Fail:
-                assert self._cse is not None
+                assert self._cse is not None and self._cse.cfg.arm_drift is not None
                 self._cse.reject(ARM_DRIFT, "collision")
+                tries += 1
+                # another offset (the arms tuck close to the body: a wrist's noise can reach it)
+                drift = (
+                    self._draw_drift(len(base), state.joints)
+                    if tries < self._cse.cfg.arm_drift.attempts
+                    else None
+                )
         if nav_joints is None:
             nav_joints = self._navigation_joints(k, base, state.joints, p_obj, sweep, None)
         elif drift is not None:
@@ -770,6 +823,8 @@ class TrajectoryPlanner:
         timings[f"contact{k}_replay"] = time.perf_counter() - t
         t = time.perf_counter()
         record["retreat_waypoints"] = self._retreat(k, c, state, roll)
+        if k + 1 < len(self.source.contacts):
+            record["backoff_m"] = self._backoff(c, state, roll)
         timings[f"contact{k}_retreat"] = time.perf_counter() - t
         vis = cand["vis"]
         record.update(
@@ -791,12 +846,13 @@ class TrajectoryPlanner:
         return record
 
     def _retreat(self, k: int, c: SourceContact, state: _State, roll: _Rollout) -> int:
-        """After the replayed window, the acting arms go back to their carried posture (what the demo's
-        arms did through free space) by joint-space RRT-Connect, carried objects attached, every state
-        collision-checked for penetration. Returns the path's waypoint count (0: already there)."""
+        """After the replayed window, the acting arms go back to their navigation posture (the registry's
+        compact tuck, else the carried posture: what the demo's arms did through free space) by joint-space
+        RRT-Connect, carried objects attached, every state collision-checked for penetration. Returns the
+        path's waypoint count (0: already there)."""
         robot = self.robot
         idx = robot.joint_indices([j for a in c.arms for j in robot.spec.arms[a].joints])
-        goal = robot.carried_joints(state.joints)
+        goal = robot.navigation_joints(state.joints)
         if np.allclose(goal[idx], state.joints[idx], atol=1e-6):
             return 0
         query = self._query(state, 0.0)
@@ -811,7 +867,9 @@ class TrajectoryPlanner:
             j0[idx], goal[idx], robot.lower_limits[idx], robot.upper_limits[idx], valid, self.cfg.joint_path
         )
         if res.path is None:
-            raise _Fail("arm_plan", f"contact {k}: arm retreat to the carried posture failed ({res.reason})")
+            raise _Fail(
+                "arm_plan", f"contact {k}: arm retreat to the navigation posture failed ({res.reason})"
+            )
         samples = time_parameterize(res.path, self.v_max[idx], self.a_max[idx], self.source.fps)
         seq = np.repeat(j0[None], len(samples), axis=0)
         seq[:, idx] = samples
@@ -824,6 +882,47 @@ class TrajectoryPlanner:
             )
         )
         return len(res.path)
+
+    def _backoff(self, c: SourceContact, state: _State, roll: _Rollout) -> float:
+        """Back straight away from the furniture just worked at, when the robot (whole body, arms held,
+        carried objects in hand) cannot turn in place where it stands but can after the shortest of
+        :data:`BACKOFF_M`: turn-drive-turn navigation only drives forward, and parked at a table the arms
+        sweep over it when it turns. Emits the reverse drive (rest to rest, trapezoidal at the base
+        limits) as a ``retreat`` segment; returns the distance (0: it turns where it stands)."""
+        sweep = self._sweep_query(state)
+        joints = state.joints
+        yaws = np.linspace(0.0, 2.0 * math.pi, BACKOFF_TURN_SAMPLES, endpoint=False)
+
+        def turns(b: FloatArray) -> bool:
+            return not any(sweep.in_collision(self._q((b[0], b[1], b[2] + a), joints)) for a in yaws)
+
+        b0 = state.base.copy()
+        if turns(b0):
+            return 0.0
+        back = -np.array([math.cos(b0[2]), math.sin(b0[2]), 0.0])
+        done = 0.0
+        for d in BACKOFF_M:
+            steps = np.arange(done, d + 1e-9, BACKOFF_STEP_M)[1:]
+            poses = b0[None] + steps[:, None] * back[None]
+            if not self._grid.free(poses[:, :2], self.radius).all() or any(
+                sweep.in_collision(self._q(b, joints)) for b in poses
+            ):
+                return 0.0  # the way back is blocked: navigation plans from where it stands
+            done = d
+            if turns(b0 + d * back):
+                cfg = self.cfg
+                T = trapezoid_duration(d, cfg.base_v_max, cfg.base_a_max)
+                t = np.arange(1, math.ceil(T * self.source.fps) + 1) / self.source.fps
+                s = trapezoid_progress(t, d, cfg.base_v_max, cfg.base_a_max)
+                base = b0[None] + (s * d)[:, None] * back[None]
+                start = roll.n
+                self._emit_many(roll, state, base, np.repeat(joints[None], len(base), axis=0))
+                state.base = base[-1].copy()
+                roll.segments.append(
+                    TrajectorySegment("retreat", start, roll.n, f"back off: {c.label}", object=c.object)
+                )
+                return d
+        return 0.0
 
     def _respin(
         self, base: FloatArray, waypoints: FloatArray, joints: FloatArray, p_obj: FloatArray, end_yaw: float
@@ -1110,6 +1209,12 @@ class TrajectoryPlanner:
         cse = self._cse
         if cse is None or cse.cfg.arm_drift is None or not cse.draw(ARM_DRIFT):
             return None
+        return self._draw_drift(n_frames, joints)
+
+    def _draw_drift(self, n_frames: int, joints: FloatArray) -> ArmDrift | None:
+        """One arm drift sample (:meth:`_arm_drift`, already drawn), or None for a short navigation."""
+        cse = self._cse
+        assert cse is not None and cse.cfg.arm_drift is not None
         drift = arm_drift_offsets(
             cse.cfg.arm_drift, cse.rng, self.robot, joints, n_frames, self.source.fps, self.v_max, self.a_max
         )
@@ -1259,7 +1364,7 @@ class TrajectoryPlanner:
         assert cse is not None and cse.cfg.nav_start_cone is not None
         T_rest = cand["delta"] @ c.T_world_obj[0]
         p_o = T_rest[:3, 3]
-        grid = self.world.grid
+        grid = self._grid
         name = c.object
 
         def rotated_state(dpsi: float) -> _State:

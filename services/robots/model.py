@@ -169,6 +169,15 @@ class Robot:
             q[self.arm_joint_indices(arm_name)] = arm.carried_posture
         return q
 
+    def navigation_joints(self, joints: FloatArray | None = None) -> FloatArray:
+        """``joints`` (neutral by default) with every arm in its navigation posture (the carried posture
+        where the registry gives none): how generated trajectories hold the arms while the base drives."""
+        q = self.carried_joints(joints)
+        for arm_name, arm in self.spec.arms.items():
+            if arm.navigation_posture is not None:
+                q[self.arm_joint_indices(arm_name)] = arm.navigation_posture
+        return q
+
     def random_joints(self, rng: np.random.Generator) -> FloatArray:
         return rng.uniform(self.lower_limits, self.upper_limits)
 

@@ -68,6 +68,13 @@ class Arm(_Strict):
     elbow_link: str | None = Field(default=None, description="kept high by IK's secondary task when set")
     gripper: Gripper
     carried_posture: list[float]
+    navigation_posture: list[float] | None = Field(
+        default=None,
+        description=(
+            "the arm's posture while the planner drives the base (a compact tuck, so the robot sweeps a "
+            "smaller disc when it turns; a carried object stays in the hand); default: carried_posture"
+        ),
+    )
     approach_axis: tuple[float, float, float] = Field(
         default=(1.0, 0.0, 0.0),
         description="the gripper's approach direction in the ee_frame (out of the palm, toward the object)",
@@ -77,6 +84,8 @@ class Arm(_Strict):
     def _posture(self) -> Arm:
         if len(self.carried_posture) != len(self.joints):
             raise ValueError("carried_posture must give one value per arm joint")
+        if self.navigation_posture is not None and len(self.navigation_posture) != len(self.joints):
+            raise ValueError("navigation_posture must give one value per arm joint")
         if sum(v * v for v in self.approach_axis) < 1e-12:
             raise ValueError("approach_axis must be a non-zero vector")
         return self

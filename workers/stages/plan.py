@@ -137,6 +137,7 @@ def _cse_config(cse: CSESpec) -> CSEConfig:
             sigma_rad=tuple(d.sigma_rad),
             max_rad=d.max_rad,
             recovery_s=d.recovery_s,
+            attempts=d.attempts,
         )
         if d.enabled
         else None,
@@ -214,7 +215,7 @@ class ConfigureStage:
                 source,
                 mesh,
                 grid,
-                swept_radius(robot, robot.new_data(), robot.carried_joints()),
+                swept_radius(robot, robot.new_data(), robot.navigation_joints()),
                 spec.scenes.placements_per_scene,
                 rng,
                 robot_radius_floor_m=base_radius(robot),

@@ -26,6 +26,9 @@ arms:
       open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
       closed: [0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70]
     carried_posture: [0.48, -0.939, -2.99, 1.925, 0.13, -0.828, -1.016]
+    # the hand at the robot's right side (0.08 m ahead, 0.25 m out, 0.77 m up): turns in a 0.45 m disc
+    # instead of 0.84 m (search as in tiago_dual.yaml)
+    navigation_posture: [2.536, -1.521, 0.516, 1.834, -1.329, 0.902, -0.174]
     approach_axis: [1.0, 0.0, 0.0]  # hand_grasping_frame: +x out of the palm (the wrist is 13 cm along -x)
 head_camera: head
 cameras:

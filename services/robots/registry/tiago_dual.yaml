@@ -28,6 +28,11 @@ arms:
       open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
       closed: [0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70]
     carried_posture: [-0.003, -0.531, 0.969, 1.634, -1.209, 0.582, 0.405]
+    # hands beside the body (0.12 m ahead, 0.26 m out, 0.87 m up): with the left's, the robot turns in a
+    # 0.51 m disc instead of the carried posture's 0.75 m. A search over postures 5 cm inside the limits,
+    # self-collision free at every head pan/tilt, grippers not in front of the torso (where the other arm
+    # reaches) and 0.6-1.0 m up (below the head, above the base)
+    navigation_posture: [-0.783, 1.521, 2.237, 2.165, -1.792, 1.07, 0.529]
     approach_axis: [1.0, 0.0, 0.0]  # hand_grasping_frame: +x out of the palm (the wrist is 13 cm along -x)
   left:
     joints: [arm_left_1_joint, arm_left_2_joint, arm_left_3_joint, arm_left_4_joint, arm_left_5_joint,
@@ -40,6 +45,7 @@ arms:
       open: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
       closed: [0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70, 0.70]
     carried_posture: [-0.277, -0.469, 0.667, 1.747, 1.478, -0.627, 1.096]
+    navigation_posture: [-1.128, 1.521, 2.605, 2.152, -1.433, 1.011, -1.001]
     approach_axis: [1.0, 0.0, 0.0]  # hand_grasping_frame: +x out of the palm (the wrist is 13 cm along -x)
 head_camera: head
 cameras:

@@ -1,0 +1,96 @@
+"""Body-aware base paths (``services/planning/body_path.py``): a robot with arms out to the sides through a
+doorway its turning disc cannot pass, turns only where they fit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.planning.base_path import plan_base_path, retime_base_path
+from services.planning.body_path import BodyChecker, BodyDiscs, BodyPathConfig, plan_body_path
+from services.planning.occupancy import OccupancyGrid2D, _clearance
+
+RES = 0.05
+# a 0.28 m base, 0.08 m "hands" 0.3 m out to the sides and a 0.1 m held object 0.35 m ahead: 0.76 m wide,
+# turning radius 0.45 m
+BODY = BodyDiscs(
+    np.array([[0.0, 0.0], [0.0, 0.3], [0.0, -0.3], [0.35, 0.0]]), np.array([0.28, 0.08, 0.08, 0.1]), 0.28
+)
+
+
+def _grid(blocked: np.ndarray) -> OccupancyGrid2D:
+    known = np.ones_like(blocked)
+    return OccupancyGrid2D((0.0, 0.0), RES, blocked, known, _clearance(blocked, RES))
+
+
+def _two_rooms(door_m: float) -> OccupancyGrid2D:
+    """Two 3 x 3 m rooms joined at x = 3 m by a wall with a ``door_m`` wide doorway centred at y = 1.5 m."""
+    h, w = int(3.0 / RES), int(6.0 / RES)
+    blocked = np.zeros((h, w), dtype=bool)
+    blocked[[0, -1], :] = True
+    blocked[:, [0, -1]] = True
+    wall = slice(int(2.9 / RES), int(3.1 / RES))
+    blocked[:, wall] = True
+    lo, hi = round((1.5 - door_m / 2) / RES), round((1.5 + door_m / 2) / RES)
+    blocked[lo:hi, wall] = False
+    return _grid(blocked)
+
+
+def _poses_free(grid: OccupancyGrid2D, path: np.ndarray, start_yaw: float, goal_yaw: float) -> np.ndarray:
+    """The retimed turn-drive-turn poses, each checked for the whole body (no end zones)."""
+    traj = retime_base_path(path, start_yaw, goal_yaw, 30.0, 0.5, 1.0, 0.5, 1.0)
+    chk = BodyChecker(grid, BODY, math.radians(1.0))
+    return np.array([chk.pose_free(p[:2], float(p[2])) for p in traj])
+
+
+def test_through_a_doorway_narrower_than_the_turning_disc() -> None:
+    grid = _two_rooms(door_m=0.8)  # the body (0.76 m wide) fits, its 0.9 m turning disc does not
+    start, goal = np.array([1.5, 1.5]), np.array([4.5, 1.5])
+    assert plan_base_path(grid, start, goal, BODY.turning_radius_m).waypoints is None
+    res = plan_body_path(grid, BODY, start, math.pi / 2, goal, -math.pi / 2, BodyPathConfig(seed=1))
+    assert res.reason == "ok" and res.waypoints is not None
+    np.testing.assert_array_equal(res.waypoints[0], start)
+    np.testing.assert_array_equal(res.waypoints[-1], goal)
+    # every pose of the motion as the robot drives it: turning in the rooms, straight through the door
+    assert _poses_free(grid, res.waypoints, math.pi / 2, -math.pi / 2).all()
+
+
+def test_a_doorway_narrower_than_the_body_has_no_path_and_turns_need_room() -> None:
+    grid = _two_rooms(door_m=0.6)  # the base fits (0.56 m), the hands (0.76 m) do not
+    start, goal = np.array([1.5, 1.5]), np.array([4.5, 1.5])
+    assert plan_base_path(grid, start, goal, BODY.footprint_m).waypoints is not None
+    res = plan_body_path(grid, BODY, start, 0.0, goal, None, BodyPathConfig(seed=0, max_iters=600))
+    assert res.reason == "no_path" and res.waypoints is None
+    # in the doorway of a passable wall the robot can drive through but not turn
+    grid = _two_rooms(door_m=0.8)
+    chk = BodyChecker(grid, BODY, math.radians(6.0))
+    door = np.array([3.0, 1.5])
+    assert chk.drive_free(np.array([2.0, 1.5]), np.array([4.0, 1.5]))
+    assert chk.pose_free(door, 0.0) and not chk.turn_free(door, 0.0, math.pi / 2)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_paths_are_deterministic_per_seed_and_valid(seed: int) -> None:
+    grid = _two_rooms(door_m=1.0)
+    args = (grid, BODY, np.array([0.8, 0.8]), 0.0, np.array([5.2, 2.2]), math.pi)
+    a = plan_body_path(*args, BodyPathConfig(seed=seed))
+    b = plan_body_path(*args, BodyPathConfig(seed=seed))
+    assert a.waypoints is not None and b.waypoints is not None
+    np.testing.assert_array_equal(a.waypoints, b.waypoints)
+    assert _poses_free(grid, a.waypoints, 0.0, math.pi).all()
+
+
+def test_end_zones_check_only_the_footprint() -> None:
+    """Parked at furniture (the hands over a 'table' cell block), the robot may start and leave there."""
+    grid = _two_rooms(door_m=1.0)
+    blocked = grid.occupied.copy()
+    blocked[int(1.9 / RES) : int(2.2 / RES), int(1.3 / RES) : int(1.7 / RES)] = True  # a table left of it
+    grid = _grid(blocked)
+    start = np.array([1.5, 1.5])
+    strict = plan_body_path(grid, BODY, start, 0.0, np.array([4.5, 1.5]), None, BodyPathConfig())
+    assert strict.reason == "start_in_collision"
+    goal = np.array([4.5, 1.5])
+    relaxed = plan_body_path(grid, BODY, start, 0.0, goal, None, BodyPathConfig(near_ends_m=0.5))
+    assert relaxed.reason == "ok"
