@@ -82,8 +82,9 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
         _reconstruct(root)
     source = SourceTask.load(root / "recon" / "source_task")
     robot = load_robot(args.robot)
-    cfg_on = planner_config(PlanningSpec(), CSESpec())
-    cfg_off = planner_config(PlanningSpec())
+    planning = PlanningSpec() if args.policy is None else PlanningSpec(policy=args.policy)
+    cfg_on = planner_config(planning, CSESpec())
+    cfg_off = planner_config(planning)
     if args.layout == 0:
         mesh = trimesh.load(root / "recon/scene/scene_mesh.ply", force="mesh", process=False)
         assert isinstance(mesh, trimesh.Trimesh)
@@ -114,6 +115,7 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
     )
     doc: dict[str, Any] = {
         "task": source.instruction,
+        "policy": planning.policy,
         "robot": robot.id,
         "world": world.world_id,
         "sides": {},
@@ -227,6 +229,7 @@ def analyse(doc: dict[str, Any], traj_dir: Path, out_dir: Path) -> dict[str, Any
         "task": doc["task"],
         "robot": doc["robot"],
         "world": doc["world"],
+        "policy": doc.get("policy", "min_cost"),
         "trajectories_per_side": n,
         "yield": {s: round(len(sides[s]["accepted"]) / max(1, len(cpu[s])), 3) for s in ("off", "on")},
         "failures": {s: sides[s]["failures"] for s in sides},
@@ -273,6 +276,13 @@ def main() -> None:
     ap.add_argument("--robot", default="tiago_dual")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--layout", type=int, default=1, help="exported sim layout; 0 = the source world")
+    ap.add_argument(
+        "--policy",
+        choices=("min_cost", "first_feasible"),
+        default=None,
+        help="candidate policy of both sides (default: the spec's); first_feasible parks at the first "
+        "feasible candidate in generation order (the source-relative pose first), min_cost by visibility",
+    )
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--analyse-only", action="store_true", help="recompute the figures from --out")
     args = ap.parse_args()
