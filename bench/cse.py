@@ -69,7 +69,7 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
     """Plan the configurations with CSE off and on (module docstring); writes the accepted trajectories
     into ``traj_dir`` and returns ``planning.json``'s content."""
     from services.planning.checker import TrajectoryChecker
-    from services.planning.configure import configure_world
+    from services.planning.configure import configure_world, torso_height_windows
     from services.planning.planner import TrajectoryPlanner, base_radius, build_planning_world, swept_radius
     from services.planning.source_task import SourceTask
     from services.planning.trajectory import PlanFailure
@@ -109,6 +109,7 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
         np.random.default_rng(args.seed),
         robot_radius_floor_m=base_radius(robot),
         start_near=start_near,
+        height_windows=torso_height_windows(robot, source),
     ).configurations
     checker = TrajectoryChecker(
         robot, mesh.vertices, mesh.faces, {n: o.mesh for n, o in source.objects.items()}

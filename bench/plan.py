@@ -82,7 +82,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from services.planning.checker import TrajectoryChecker
-    from services.planning.configure import configure_world
+    from services.planning.configure import configure_world, torso_height_windows
     from services.planning.planner import (
         PlannerConfig,
         TrajectoryPlanner,
@@ -127,6 +127,7 @@ def main() -> None:
         rng,
         robot_radius_floor_m=base_radius(robot),
         start_near=start_near,
+        height_windows=torso_height_windows(robot, source),
     )
     checker = TrajectoryChecker(
         robot, mesh.vertices, mesh.faces, {n: o.mesh for n, o in source.objects.items()}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import logging
 import re
@@ -179,6 +180,15 @@ def test_geometric_size_reach_and_height_limits(surfaces: list[SupportSurface]) 
     assert [r.id for r in shelf] == [f"surface{index_at(surfaces, 1.6)}"]
     # a tighter height window drops the side table
     assert len(GeometricProposer(max_height_diff_m=0.1).propose(surfaces, can_request())) == 1
+    # the robot's own window (torso headroom): 0.1 m below and 0.31 m above the source height keeps the
+    # table (0.75), drops the side table (0.15 below) and lets the box tops (0.27 / 0.30 above) in only
+    # when the proposer's own limit allows them
+    req = dataclasses.replace(can_request(), height_window_m=(0.1, 0.31))
+    assert [r.height for r in GeometricProposer().propose(surfaces, req)] == [pytest.approx(0.75)]
+    wide = GeometricProposer(max_height_diff_m=0.35).propose(surfaces, req)
+    assert [round(r.height, 2) for r in wide] == [0.75, 1.02, 1.05]
+    low = dataclasses.replace(can_request(), height_window_m=(0.2, 0.01))
+    assert [round(r.height, 2) for r in GeometricProposer().propose(surfaces, low)] == [0.75, 0.6]
 
 
 def _surface(poly: np.ndarray, height: float, area: float | None = None) -> SupportSurface:

@@ -40,6 +40,7 @@ BoolArray = np.ndarray
 
 FLOOR_HEIGHT_M = 0.12  # a source support lower than this is the floor
 REACH_SLACK_M = 0.03
+TORSO_SLACK_M = 0.02  # vertical reach beyond the torso lift's range (torso_height_windows)
 FINAL_APPROACH_M = 0.6  # as the planner's: the last leg to a base goal is driven straight in
 REACH_OVERSAMPLE = 3
 
@@ -56,14 +57,47 @@ class WorldConfigurations:
     report: dict[str, Any] = field(default_factory=dict)
 
 
-def contact_requests(source: SourceTask) -> dict[int, PlacementRequest]:
-    """One placement request per contact segment: its object and the height it stood on in the demo."""
+def contact_requests(
+    source: SourceTask, height_windows: dict[int, tuple[float, float]] | None = None
+) -> dict[int, PlacementRequest]:
+    """One placement request per contact segment: its object, the height it stood on in the demo and
+    (``height_windows``) how far above and below it the robot can work."""
     out = {}
     for k, c in enumerate(source.contacts):
         obj = source.objects[c.object]
         fp = footprint_of(f"contact{k}", obj.mesh, obj.symmetric)
         height = float(c.T_world_obj_ref[2, 3] + fp.bottom_z_obj)
-        out[k] = PlacementRequest(fp, height, height < FLOOR_HEIGHT_M, instruction=source.instruction)
+        window = None if height_windows is None else height_windows.get(k)
+        out[k] = PlacementRequest(
+            fp, height, height < FLOOR_HEIGHT_M, instruction=source.instruction, height_window_m=window
+        )
+    return out
+
+
+def torso_height_windows(
+    robot: Any, source: SourceTask, slack_m: float = TORSO_SLACK_M
+) -> dict[int, tuple[float, float]]:
+    """Per contact, how far (m) below and above the demo's support height the target ``robot`` (a
+    :class:`services.robots.model.Robot`) can replay the contact: the replay keeps the demo's grasp
+    relative to the object, so a support at another height needs the torso lift to make up the
+    difference, within its range from where the demo's torso stood at the contact's first frame (plus
+    ``slack_m`` the arm's posture absorbs). A robot without a prismatic torso joint, or a torso the
+    source did not record, gets ``(slack_m, slack_m)`` or no window. Measured why: on sim layout 1 a
+    can 0.23 m above the demo's table (torso 0.15 of 0.35 m) failed whole-body IK from every base
+    candidate, best error 0.14 m."""
+    names = list(robot.spec.torso)
+    out: dict[int, tuple[float, float]] = {}
+    if len(names) != 1:
+        return {k: (slack_m, slack_m) for k in range(len(source.contacts))} if not names else out
+    name = names[0]
+    if name not in source.joint_names:
+        return out
+    i_src = source.joint_names.index(name)
+    j = robot.joint_index(name)
+    lo, hi = float(robot.lower_limits[j]), float(robot.upper_limits[j])
+    for k, c in enumerate(source.contacts):
+        t = float(np.clip(c.joints[0][i_src], lo, hi))
+        out[k] = (t - lo + slack_m, hi - t + slack_m)
     return out
 
 
@@ -162,14 +196,16 @@ def configure_world(
     cfg: PlacementConfig | None = None,
     robot_radius_floor_m: float = 0.3,
     start_near: FloatArray | None = None,
+    height_windows: dict[int, tuple[float, float]] | None = None,
 ) -> WorldConfigurations:
     """``n`` configurations of ``mesh``'s world for the task (see the module docstring). A configuration
     whose object lies farther from every cell a base of ``robot_radius_floor_m`` fits in than the source
     base stood from it (plus ``REACH_SLACK_M``) is out of reach and skipped ("reachable by the robot"):
-    a can in the middle of a large table."""
+    a can in the middle of a large table. ``height_windows`` (:func:`torso_height_windows`) limit the
+    support heights per contact."""
     proposer = proposer or GeometricProposer()
     surfaces = detect_support_surfaces(mesh)
-    requests = contact_requests(source)
+    requests = contact_requests(source, height_windows)
     regions = {k: proposer.propose(surfaces, r) for k, r in requests.items()}
     scene = MeshBody.from_trimesh(mesh)
     bodies = {k: MeshBody.from_trimesh(source.objects[c.object].mesh) for k, c in enumerate(source.contacts)}

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -469,7 +469,14 @@ class TrajectoryPlanner:
             segment replayed frame by frame, collision-checked."""
             cand = info["base_goal"]
             targets = {a: dv @ c.T_world_ee[a][s0] for a in c.arms}
-            ik = self._solve_start(cand, targets, c, state, rng)
+            ik = self._solve_start(
+                cand,
+                targets,
+                c,
+                state,
+                rng,
+                lambda q: not replay_query.in_collision(q, ignore=contact_ignore),
+            )
             if ik is None or replay_query.in_collision(ik, ignore=contact_ignore):
                 tried["ik"] += 1
                 return None
@@ -640,13 +647,16 @@ class TrajectoryPlanner:
         c: SourceContact,
         state: _State,
         rng: np.random.Generator,
+        accept: Callable[[FloatArray], bool] | None = None,
     ) -> FloatArray | None:
+        """Whole-body IK to the contact's first targets at base ``cand`` (the first converged solution
+        ``accept`` takes), refined to the replay's tolerance; None when no seed gets there."""
         # the current posture (the navigation tuck), the carried one (the demo's free-space arms: near the
         # manipulation postures, where the tuck is far from them), the source's own start
         seeds = [self._q(cand, state.joints), self._q(cand, self.robot.carried_joints(state.joints))]
         if self.same_robot:
             seeds.append(self._q(cand, c.joints[0]))
-        res = solve_ik_multiseed(self.robot, self.data, targets, seeds, self.cfg.ik, rng)
+        res = solve_ik_multiseed(self.robot, self.data, targets, seeds, self.cfg.ik, rng, accept)
         if not res.success:
             return None
         # converge to the replay's tolerance here, where the approach will end: otherwise the first replayed

@@ -9,6 +9,7 @@ angle of ``R_ee^T R_target`` in radians.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -203,12 +204,15 @@ def solve_ik_multiseed(
     seeds: list[FloatArray],
     cfg: IKConfig = IKConfig(),
     rng: np.random.Generator | None = None,
+    accept: Callable[[FloatArray], bool] | None = None,
 ) -> IKResult:
     """IK from each given seed (e.g. current, then source posture), then random seeds.
 
     Random seeds keep the base and the non-active joints of the first seed and
     draw active joints uniformly within limits. Returns the first converged
-    solution, else the one with the smallest worst-arm position error.
+    solution that ``accept`` (e.g. a collision test) takes, else the one with the
+    smallest worst-arm position error (``success`` False when it converged but was
+    not accepted).
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     candidates = list(seeds)
@@ -228,7 +232,9 @@ def solve_ik_multiseed(
         res = solve_ik(robot, data, targets, q0, cfg)
         res.seeds_tried, res.seed_index = k + 1, k
         if res.success:
-            return res
+            if accept is None or accept(res.q):
+                return res
+            res.success = False  # converged, but rejected (e.g. in collision): try the next seed
         if best is None or res.worst_pos_err_m < best.worst_pos_err_m:
             best = res
     assert best is not None

@@ -100,6 +100,15 @@ class PlacementRequest:
     source_on_floor: bool
     reach_height_m: tuple[float, float] = (0.35, 1.1)  # support heights the robot can work at
     instruction: str = ""
+    # (below, above) the source height (m) that the robot can bring the demo's grasp to (its torso's
+    # headroom, see planning.configure.torso_height_windows); None: no such limit
+    height_window_m: tuple[float, float] | None = None
+
+    def in_height_window(self, height: float) -> bool:
+        if self.height_window_m is None:
+            return True
+        below, above = self.height_window_m
+        return -below <= height - self.source_height_m <= above
 
 
 class RegionProposer(Protocol):
@@ -143,10 +152,11 @@ def _height_words(height: float, source: float) -> str:
 class GeometricProposer:
     """Surfaces that can hold the object, reachable, near the source height; floor objects: the floor.
 
-    Non-floor candidates need a height within ``request.reach_height_m`` and within
-    ``max_height_diff_m`` of the source height, ``fill >= 0.5`` (a solid top, not an outline such as wall
-    tops) and a non-empty outline after shrinking by the object's radius + ``min_margin_m``. Ranked by
-    height difference (to the centimetre), then larger usable area.
+    Non-floor candidates need a height within ``request.reach_height_m``, within
+    ``max_height_diff_m`` of the source height and inside ``request.height_window_m``, ``fill >= 0.5``
+    (a solid top, not an outline such as wall tops) and a non-empty outline after shrinking by the
+    object's radius + ``min_margin_m``. Ranked by height difference (to the centimetre), then larger
+    usable area.
     """
 
     max_height_diff_m: float = 0.25
@@ -164,6 +174,7 @@ class GeometricProposer:
             if not s.is_floor and (
                 not lo <= s.height <= hi
                 or abs(s.height - request.source_height_m) > self.max_height_diff_m
+                or not request.in_height_window(s.height)
                 or s.fill < self.min_fill
             ):
                 continue
@@ -327,7 +338,10 @@ class VLMProposer:
         return [
             i
             for i, s in enumerate(surfaces)
-            if (s.is_floor or (lo <= s.height <= hi and s.fill >= self.min_fill))
+            if (
+                s.is_floor
+                or (lo <= s.height <= hi and request.in_height_window(s.height) and s.fill >= self.min_fill)
+            )
             and usable_area(s, clearance) > 0.0
         ]
 

@@ -194,7 +194,7 @@ class ConfigureStage:
         return [{"world": w, "index": i, "position": k} for k, (i, w) in enumerate(world_ids(spec))]
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
-        from services.planning.configure import configure_world
+        from services.planning.configure import configure_world, torso_height_windows
         from services.planning.planner import PlannerConfig, base_radius, planning_grid, swept_radius
         from services.robots.model import load_robot
         from services.scenes.placement import placements_plot
@@ -220,6 +220,7 @@ class ConfigureStage:
                 rng,
                 robot_radius_floor_m=base_radius(robot),
                 start_near=driven,
+                height_windows=torso_height_windows(robot, source),
             )
             doc = {
                 "world": params["world"],
