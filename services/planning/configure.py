@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from services.planning.occupancy import OccupancyGrid2D
+from services.planning.occupancy import OccupancyGrid2D, with_obstacles
 from services.planning.source_task import SourceContact, SourceTask
 from services.planning.transforms import rot_z, yaw_of
 from services.scenes.mesh_collision import MeshBody
@@ -246,8 +246,16 @@ def configure_world(
             T[:3, :3] = rot_z(p.yaw) @ rot_z(-yaw_of(T_src)) @ T_src[:3, :3]
             T[:3, 3] = p.T_world_obj[:3, 3]
             placement[k] = T
+        # the robot starts clear of the placed objects too (the planner's grids mark them: a bin placed on
+        # the demo's path would otherwise stand where the robot starts)
+        placed = [bodies[k].mesh.vertices @ T[:3, :3].T + T[:3, 3] for k, T in placement.items()]
         start = sample_start_base(
-            grid, placement[0][:2, 3], robot_radius_m, rng, near=start_near, region=drivable
+            with_obstacles(grid, placed),
+            placement[0][:2, 3],
+            robot_radius_m,
+            rng,
+            near=start_near,
+            region=drivable,
         )
         if start is None:
             failures["no_start_pose"] += 1

@@ -257,7 +257,9 @@ class TrajectoryPlanner:
         self.data = robot.new_data()
         self.bodies = {n: MeshBody.from_trimesh(o.mesh) for n, o in source.objects.items()}
         self.radius = base_radius(robot)
-        self._grid = world.grid  # the grid of the contact being planned (see _plan_contact)
+        # the grids of the contact being planned (see _plan_contact): with every task object, and without
+        # the contact's own target (where the robot parks next to it)
+        self._grid = self._grid_goal = world.grid
         self._discs: dict[bytes, BodyDiscs] = {}
         head = robot.camera(robot.spec.head_camera)
         self.vis_cfg = VisibilityConfig.from_camera(
@@ -366,10 +368,10 @@ class TrajectoryPlanner:
             self._discs[key] = body_discs(self.robot, self.data, joints, self.radius)
         return self._discs[key]
 
-    def _grid_with_objects(self, state: _State) -> OccupancyGrid2D:
-        """The world's occupancy grid with every task object (a contact's target) not in a hand marked at
-        its current pose."""
-        targets = {c.object for c in self.source.contacts}
+    def _grid_with_objects(self, state: _State, exclude: str | None = None) -> OccupancyGrid2D:
+        """The world's occupancy grid with every task object (a contact's target) not in a hand, other than
+        ``exclude``, marked at its current pose."""
+        targets = {c.object for c in self.source.contacts} - {exclude}
         footprints = [
             self.bodies[n].mesh.vertices @ T[:3, :3].T + T[:3, 3]
             for n, T in state.objects.items()
@@ -435,8 +437,11 @@ class TrajectoryPlanner:
         # touch anything in the grid's obstacle band: its exact whole-body test is skipped while ranking
         # candidate paths (the committed path is still checked on every frame)
         # the scene's grid plus the objects standing where this contact's robot drives (the relocated bin):
-        # base paths avoid them and the clearance shortcut below stays exact
+        # base paths avoid them and the clearance shortcut below stays exact. Base goals and the last
+        # straight leg use the grid without this contact's target: the demo parked a few cm from it, the
+        # grid's cell-conservative outline would push every base out of reach (the exact 3-D gates decide)
         grid = self._grid = self._grid_with_objects(state)
+        goal_grid = self._grid_goal = self._grid_with_objects(state, exclude=c.object)
         r_clear = self._sweep_clear_radius(state)
 
         def drivable(cand: FloatArray) -> dict[str, Any] | None:
@@ -502,7 +507,7 @@ class TrajectoryPlanner:
             T_obj0 = dv @ c.T_world_obj[0]
             ref = object_relative_base(c.T_world_obj[0], c.base[0], T_obj0)
             cands = base_candidates(p_obj[:2], ref, cfg.candidates)
-            ok = grid.free(cands[:, :2], self.radius)
+            ok = goal_grid.free(cands[:, :2], self.radius)
             tried["footprint"] += int((~ok).sum())
             for cand in cands[ok]:
                 n_cand += 1
@@ -592,10 +597,10 @@ class TrajectoryPlanner:
         point ``FINAL_APPROACH_M`` before the goal on its heading then straight in (the way an operator
         parks at furniture), and finally to the goal itself. The caller keeps the first whose retimed
         whole-body sweep is free."""
-        grid, cfg = self._grid, self.cfg
+        grid, goal_grid, cfg = self._grid, self._grid_goal, self.cfg
         r_swept = self._sweep_clear_radius(state)
         pre = cand[:2] - FINAL_APPROACH_M * np.array([np.cos(cand[2]), np.sin(cand[2])])
-        straight_in = grid.segment_free(pre, cand[:2], self.radius)
+        straight_in = goal_grid.segment_free(pre, cand[:2], self.radius)
         for i, r in enumerate(np.linspace(r_swept, self.radius, 3)):
             if straight_in and grid.free(pre[None], r)[0] and grid.free(state.base[None, :2], r)[0]:
                 path = plan_base_path(grid, state.base[:2], pre, float(r), cfg.base_path)
@@ -606,15 +611,17 @@ class TrajectoryPlanner:
                 body = self._body_discs(state.joints)
                 bp = cfg.body_path
                 ends = (state.base[:2], cand[:2])
-                if BodyChecker(grid, body, bp.turn_step_rad, ends, bp.near_ends_m).drive_free(pre, cand[:2]):
+                if BodyChecker(goal_grid, body, bp.turn_step_rad, ends, bp.near_ends_m).drive_free(
+                    pre, cand[:2]
+                ):
                     res = plan_body_path(
                         grid, body, state.base[:2], float(state.base[2]), pre, float(cand[2]), cfg.body_path
                     )
                     if res.waypoints is not None:
                         yield np.vstack([res.waypoints, cand[None, :2]])
         for r in (0.5 * (r_swept + self.radius), self.radius):
-            if grid.free(state.base[None, :2], r)[0]:
-                path = plan_base_path(grid, state.base[:2], cand[:2], float(r), cfg.base_path)
+            if goal_grid.free(state.base[None, :2], r)[0]:
+                path = plan_base_path(goal_grid, state.base[:2], cand[:2], float(r), cfg.base_path)
                 if path.waypoints is not None:
                     yield path.waypoints
 
@@ -914,7 +921,7 @@ class TrajectoryPlanner:
         for d in BACKOFF_M:
             steps = np.arange(done, d + 1e-9, BACKOFF_STEP_M)[1:]
             poses = b0[None] + steps[:, None] * back[None]
-            if not self._grid.free(poses[:, :2], self.radius).all() or any(
+            if not self._grid_goal.free(poses[:, :2], self.radius).all() or any(
                 sweep.in_collision(self._q(b, joints)) for b in poses
             ):
                 return 0.0  # the way back is blocked: navigation plans from where it stands
@@ -1374,7 +1381,7 @@ class TrajectoryPlanner:
         assert cse is not None and cse.cfg.nav_start_cone is not None
         T_rest = cand["delta"] @ c.T_world_obj[0]
         p_o = T_rest[:3, 3]
-        grid = self._grid
+        grid = self._grid_goal  # the cone's straight drive ends next to the target
         name = c.object
 
         def rotated_state(dpsi: float) -> _State:
