@@ -197,19 +197,9 @@ def base_radius(robot: Robot) -> float:
 def swept_radius(robot: Robot, data: Any, joints: FloatArray, margin_m: float = 0.05) -> float:
     """Radius (m) of the disc about the base z axis that the whole robot stays in while it turns in place
     with ``joints`` held: the farthest bounding sphere of its collision geometries (frames without
-    geometry, like virtual sensor frames, do not count) plus ``margin_m`` (the occupancy grid measures
-    clearance between cell centres), at least the footprint's radius."""
-    import pinocchio as pin
-
-    gm = robot.collision_model
-    gd = pin.GeometryData(gm)
-    pin.updateGeometryPlacements(robot.model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints))
-    r = 0.0
-    for g, M in zip(gm.geometryObjects, gd.oMg, strict=True):
-        geom = g.geometry
-        geom.computeLocalAABB()
-        centre = M.act(np.asarray(geom.aabb_center, dtype=float))
-        r = max(r, float(np.hypot(centre[0], centre[1])) + float(geom.aabb_radius))
+    geometry, like virtual sensor frames, do not count; :func:`body_path.body_discs`) plus ``margin_m``
+    (the occupancy grid measures clearance between cell centres), at least the footprint's radius."""
+    r = body_discs(robot, data, joints, base_radius(robot), margin_m=0.0).turning_radius_m
     return max(base_radius(robot), r + margin_m)
 
 
