@@ -101,6 +101,20 @@ def body_discs(
     return BodyDiscs(C[keep], R[keep], float(footprint_m))
 
 
+def poses_clear(
+    grid: OccupancyGrid2D, body: BodyDiscs, poses: FloatArray, slack_m: float
+) -> NDArray[np.bool_]:
+    """(N,) whether at each base pose ``(x, y, yaw)`` (N, 3, world frame) every disc of ``body`` has grid
+    clearance of at least its radius plus ``slack_m``."""
+    p = np.asarray(poses, float).reshape(-1, 3)
+    cos, sin = np.cos(p[:, 2:3]), np.sin(p[:, 2:3])
+    c = body.centres
+    wx = p[:, :1] + cos * c[None, :, 0] - sin * c[None, :, 1]
+    wy = p[:, 1:2] + sin * c[None, :, 0] + cos * c[None, :, 1]
+    clearance = grid.clearance_at(np.column_stack([wx.ravel(), wy.ravel()])).reshape(wx.shape)
+    return np.asarray(np.all(clearance >= body.radii[None] + slack_m, axis=1))
+
+
 @dataclass(frozen=True)
 class BodyPathConfig:
     """RRT settings: ``step_m`` the longest tree edge, ``goal_bias`` the chance a sample is the other tree's

@@ -87,10 +87,16 @@ class OccupancyGrid2D:
 
     def clearance_at(self, xy: NDArray[np.floating]) -> FloatArray:
         """(N,) clearance (m) of the cells holding world points ``xy`` (N, 2); 0.0 outside the grid."""
-        rc = self.cell_of(xy)
-        inside = self.contains(rc)
-        out = np.zeros(len(rc))
-        out[inside] = self.clearance_m[rc[inside, 0], rc[inside, 1]]
+        # cell_of / contains inlined: this is the planners' innermost test
+        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        col = np.floor((p[:, 0] - self.origin_xy[0]) / self.resolution_m).astype(np.int64)
+        row = np.floor((p[:, 1] - self.origin_xy[1]) / self.resolution_m).astype(np.int64)
+        h, w = self.clearance_m.shape
+        inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+        if inside.all():
+            return np.asarray(self.clearance_m[row, col], dtype=np.float64)
+        out = np.zeros(len(p))
+        out[inside] = self.clearance_m[row[inside], col[inside]]
         return out
 
     def free(self, xy: NDArray[np.floating], radius_m: float) -> BoolArray:

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -70,7 +71,14 @@ from services.expansion.robot_state import (
 from services.planning.arm_path import JointPathConfig, plan_joint_path, time_parameterize
 from services.planning.base_candidates import BaseCandidateConfig, base_candidates, object_relative_base
 from services.planning.base_path import BasePathConfig, plan_base_path, retime_base_path
-from services.planning.body_path import BodyChecker, BodyDiscs, BodyPathConfig, body_discs, plan_body_path
+from services.planning.body_path import (
+    BodyChecker,
+    BodyDiscs,
+    BodyPathConfig,
+    body_discs,
+    plan_body_path,
+    poses_clear,
+)
 from services.planning.checker import CONTACT_ACCEL_FACTOR, CheckConfig
 from services.planning.collision_world import CollisionConfig, CollisionQuery, CollisionWorld
 from services.planning.occupancy import OccupancyGrid2D, occupancy_from_mesh, with_known_floor, with_obstacles
@@ -103,6 +111,7 @@ DRIVEN_FLOOR_MARGIN_M = 0.12  # the floor a little beyond the demo robot's footp
 HEAD_LIMIT_MARGIN_RAD = 0.05
 
 
+QUERY_CACHE = 8  # collision queries kept per planner (TrajectoryPlanner._query)
 REPLAY_POS_TOL_M = 1e-4  # per-frame replay IK tolerances (see TrajectoryPlanner._replay_ik_config)
 REPLAY_ROT_TOL_RAD = 1e-3
 
@@ -251,6 +260,10 @@ class TrajectoryPlanner:
         # the contact's own target (where the robot parks next to it)
         self._grid = self._grid_goal = world.grid
         self._discs: dict[bytes, BodyDiscs] = {}
+        self._swept: dict[bytes, float] = {}
+        # collision queries by world configuration (object poses, carried objects, margins): building one
+        # copies the geometry model and its broadphase (~45 ms); a contact asks for the same few repeatedly
+        self._queries: OrderedDict[tuple[Any, ...], CollisionQuery] = OrderedDict()
         head = robot.camera(robot.spec.head_camera)
         self.vis_cfg = VisibilityConfig.from_camera(
             head.hfov_deg, cfg.fov_margin_deg, cfg.facing_cos_min, cfg.occlusion, cfg.weights
@@ -358,6 +371,28 @@ class TrajectoryPlanner:
             self._discs[key] = body_discs(self.robot, self.data, joints, self.radius)
         return self._discs[key]
 
+    def _swept_radius(self, joints: FloatArray) -> float:
+        """:func:`swept_radius` of this posture (cached like :meth:`_body_discs`)."""
+        key = np.round(joints, 6).tobytes()
+        if key not in self._swept:
+            self._swept[key] = swept_radius(self.robot, self.data, joints)
+        return self._swept[key]
+
+    def _drive_discs(self, state: _State) -> BodyDiscs:
+        """Floor discs (base frame) bounding the driving robot as ``state`` holds it: one per collision
+        geometry (unpadded) and one per carried object (its vertices' planar extent about their xy box
+        centre)."""
+        robot_discs = body_discs(self.robot, self.data, state.joints, self.radius, margin_m=0.0)
+        centres, radii = [robot_discs.centres], [robot_discs.radii]
+        q0 = self._q((0.0, 0.0, 0.0), state.joints)
+        for name, (arm, T_ee_obj) in state.carried.items():
+            T = ee_pose(self.robot, self.data, q0, arm) @ T_ee_obj
+            xy = (self.bodies[name].mesh.vertices @ T[:3, :3].T + T[:3, 3])[:, :2]
+            centre = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+            centres.append(centre[None])
+            radii.append(np.array([float(np.linalg.norm(xy - centre, axis=1).max())]))
+        return BodyDiscs(np.vstack(centres), np.concatenate(radii), self.radius)
+
     def _grid_with_objects(self, state: _State, exclude: str | None = None) -> OccupancyGrid2D:
         """The world's occupancy grid with every task object (a contact's target) not in a hand, other than
         ``exclude``, marked at its current pose."""
@@ -374,13 +409,29 @@ class TrajectoryPlanner:
     ) -> CollisionQuery:
         """Collision query for the world as ``state`` has it: objects not in a hand placed, carried ones on
         their hands; clearances ``margin_m`` from the scene and objects (default: the config's); without
-        the robot's self pairs when ``self_collision`` is False."""
-        return self.world.collision.query(
-            {n: (self.bodies[n], T) for n, T in state.objects.items() if n not in state.carried},
+        the robot's self pairs when ``self_collision`` is False. The last :data:`QUERY_CACHE` distinct
+        ones are kept (a query answers for exactly the configuration it was built for)."""
+        placed = {n: T for n, T in state.objects.items() if n not in state.carried}
+        key = (
+            tuple((n, np.asarray(T, float).tobytes()) for n, T in sorted(placed.items())),
+            tuple((n, arm, np.asarray(T, float).tobytes()) for n, (arm, T) in sorted(state.carried.items())),
+            margin_m,
+            self_collision,
+        )
+        query = self._queries.get(key)
+        if query is not None:
+            self._queries.move_to_end(key)
+            return query
+        query = self.world.collision.query(
+            {n: (self.bodies[n], T) for n, T in placed.items()},
             {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
             margins=None if margin_m is None else (margin_m, margin_m),
             self_collision=self_collision,
         )
+        self._queries[key] = query
+        if len(self._queries) > QUERY_CACHE:
+            self._queries.popitem(last=False)
+        return query
 
     # ---- one contact segment ------------------------------------------------------------------------
     def _plan_contact(
@@ -423,16 +474,20 @@ class TrajectoryPlanner:
         drive = self._query(state, SWEEP_MARGIN_M, self_collision=False)
         # the replayed contact is the demo's own: checked for penetration, without clearance margins
         replay_query = self._query(state, 0.0)
-        # a base pose whose 2-D clearance exceeds the radius the driving robot sweeps (arms held) cannot
-        # touch anything in the grid's obstacle band: its exact whole-body test is skipped while ranking
-        # candidate paths (the committed path is still checked on every frame)
+        # a base pose where every disc of the driving body (arms held, carried objects in hand) clears the
+        # grid's obstacle band (below) cannot touch anything there: its exact whole-body
+        # test is skipped while ranking candidate paths (the committed path is still checked on every frame)
         # the scene's grid plus the objects standing where this contact's robot drives (the relocated bin):
         # base paths avoid them and the clearance shortcut below stays exact. Base goals and the last
         # straight leg use the grid without this contact's target: the demo parked a few cm from it, the
         # grid's cell-conservative outline would push every base out of reach (the exact 3-D gates decide)
         grid = self._grid = self._grid_with_objects(state)
         goal_grid = self._grid_goal = self._grid_with_objects(state, exclude=c.object)
-        r_clear = self._sweep_clear_radius(state)
+        drive_discs = self._drive_discs(state)
+        # a disc clears the grid's obstacle band when its clearance exceeds its radius by the sweep's margin
+        # plus a cell's diagonal (the grid measures between cell centres; the disc's centre and an
+        # obstacle's point lie anywhere in their cells)
+        clear_slack = SWEEP_MARGIN_M + math.sqrt(2.0) * grid.resolution_m
 
         def drivable(cand: FloatArray) -> dict[str, Any] | None:
             """The cheap gates: the robot as it drives (arms held) fits at the goal and along a retimed path,
@@ -445,7 +500,7 @@ class TrajectoryPlanner:
                 n_paths += 1
                 retimed = self._retime(wp, float(state.base[2]), float(cand[2]))
                 swept = retimed[:: max(1, SWEEP_STRIDE)]
-                near = grid.clearance_at(swept[:, :2]) < r_clear
+                near = ~poses_clear(grid, drive_discs, swept, clear_slack)
                 if not any(drive.in_collision(self._q(b, state.joints)) for b in swept[near]):
                     waypoints, base = wp, retimed
                     break
@@ -578,7 +633,7 @@ class TrajectoryPlanner:
         """The 2-D clearance at which the driving robot (``state.joints`` held, any heading) provably misses
         everything in the occupancy grid's obstacle band: its swept radius plus the sweep's margin plus one
         cell (the grid measures clearance between cell centres, the base stands anywhere in its cell)."""
-        r = swept_radius(self.robot, self.data, state.joints)
+        r = self._swept_radius(state.joints)
         return r + SWEEP_MARGIN_M + self.world.grid.resolution_m
 
     def _base_paths(self, state: _State, cand: FloatArray) -> Iterator[FloatArray]:
@@ -650,9 +705,21 @@ class TrajectoryPlanner:
         ``accept`` takes), refined to the replay's tolerance; None when no seed gets there."""
         # the current posture (the navigation tuck), the carried one (the demo's free-space arms: near the
         # manipulation postures, where the tuck is far from them), the source's own start
-        seeds = [self._q(cand, state.joints), self._q(cand, self.robot.carried_joints(state.joints))]
+        # posture. IK moves only the torso and the contact's arms, and so does the approach: every seed keeps
+        # the other joints where they are (a seed's other arm would stand in the replay's first frame, a
+        # jump from where the approach left it)
+        moved = self.robot.joint_indices(
+            [*self.robot.spec.torso, *(j for a in c.arms for j in self.robot.spec.arms[a].joints)]
+        )
+
+        def seed(joints: FloatArray) -> FloatArray:
+            j = state.joints.copy()
+            j[moved] = joints[moved]
+            return self._q(cand, j)
+
+        seeds = [self._q(cand, state.joints), seed(self.robot.carried_joints(state.joints))]
         if self.same_robot:
-            seeds.append(self._q(cand, c.joints[0]))
+            seeds.append(seed(c.joints[0]))
         res = solve_ik_multiseed(self.robot, self.data, targets, seeds, self.cfg.ik, rng, accept)
         if not res.success:
             return None

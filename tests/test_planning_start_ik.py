@@ -1,0 +1,53 @@
+"""The start IK of a contact (``TrajectoryPlanner._solve_start``) moves only the joints the approach moves.
+
+Its seeds include the demo's carried posture and the source's own start posture; the IK then changes the
+torso and the contact's arms only. A seed's other arm would therefore stand in the replay's first frame,
+while the approach (torso + contact arms) leaves it where navigation did: a jump of up to 3 rad in one
+frame, found by the independent checker as a joint velocity / acceleration violation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from services.planning.planner import (
+    PlannerConfig,
+    PlanningWorld,
+    TrajectoryPlanner,
+    _State,
+    build_planning_world,
+)
+from services.planning.source_task import contact_window
+from services.robots.model import BASE_NQ, load_robot
+from tests.test_expansion_planner import BASE_SRC, make_scene, make_source
+
+
+def test_every_seed_keeps_the_idle_arm_where_navigation_left_it() -> None:
+    robot = load_robot("tiago_dual")
+    source = make_source(robot)
+    scene: trimesh.Trimesh = make_scene()
+    world: PlanningWorld = build_planning_world("synthetic", scene, robot)
+    planner = TrajectoryPlanner(robot, world, source, PlannerConfig())
+    c = source.contacts[0]
+    s0, _ = contact_window(c)
+    targets = {a: c.T_world_ee[a][s0] for a in c.arms}
+    nav = robot.navigation_joints(robot.carried_joints())
+    state = _State(BASE_SRC.copy(), nav.copy(), {"right": 0.0, "left": 0.0}, {"box": c.T_world_obj[0]}, {})
+    idle = robot.arm_joint_indices("left")
+    assert not np.allclose(robot.carried_joints()[idle], nav[idle])  # the seeds differ there
+    assert not np.allclose(c.joints[0][idle], nav[idle])
+
+    # reject the first converged solutions: the later seeds (carried posture, source start) answer
+    for skip in (0, 1, 2):
+        answers: list[np.ndarray] = []
+
+        def accept(q: np.ndarray, answers: list[np.ndarray] = answers, skip: int = skip) -> bool:
+            answers.append(q)
+            return len(answers) > skip
+
+        q = planner._solve_start(BASE_SRC, targets, c, state, np.random.default_rng(0), accept)
+        assert q is not None and len(answers) == skip + 1
+        np.testing.assert_array_equal(q[BASE_NQ:][idle], nav[idle])
+        head = robot.joint_indices(robot.spec.head)
+        np.testing.assert_array_equal(q[BASE_NQ:][head], nav[head])
