@@ -450,12 +450,13 @@ class PlanningSpec(_Spec):
         default=ArmLimitsSpec(), description="Arm velocity/acceleration limits."
     )
     symmetric_yaw_variants: int = Field(
-        default=4,
+        default=16,
         ge=1,
         le=72,
         description=(
             "Object-yaw variants tried for rotationally symmetric objects, evenly spaced over 360 deg "
-            "(1 = only the sampled yaw). The paper tries 'several'; the count is ours."
+            "(1 = only the sampled yaw); each variant gets the candidate rays nearest its own "
+            "object-relative source pose. The paper tries 'several'; the count is ours (one per ray)."
         ),
     )
     collision_margin_m: float = Field(

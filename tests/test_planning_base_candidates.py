@@ -11,6 +11,7 @@ from services.planning.base_candidates import (
     BaseCandidateConfig,
     BaseCandidateError,
     base_candidates,
+    in_bearing_sector,
     object_relative_base,
 )
 
@@ -109,3 +110,33 @@ def test_bad_config_raises() -> None:
         BaseCandidateConfig(rings=0)
     with pytest.raises(BaseCandidateError, match="p_obj_xy"):
         base_candidates(np.zeros(3), np.zeros(3))
+
+
+@pytest.mark.parametrize("variants", [2, 4, 16])
+def test_symmetric_variant_sectors_partition_the_rays(variants: int) -> None:
+    # a symmetric object tried in V yaw variants: variant j's reference pose is the source's rotated by
+    # 2 pi j / V about the object; each candidate ray belongs to exactly one variant's sector, the one
+    # whose reference bearing is nearest
+    p_obj = np.array([1.0, -0.5])
+    ref0 = np.array([0.2, -0.9, 0.4])
+    cfg = BaseCandidateConfig(rings=3, rays=16)
+    owners = []
+    for j in range(variants):
+        a = 2 * math.pi * j / variants
+        rel = ref0[:2] - p_obj
+        ref = np.array(
+            [
+                p_obj[0] + math.cos(a) * rel[0] - math.sin(a) * rel[1],
+                p_obj[1] + math.sin(a) * rel[0] + math.cos(a) * rel[1],
+                ref0[2] + a,
+            ]
+        )
+        ring = base_candidates(p_obj, ref0, cfg)[1:]  # the same rays for every variant: variant 0's fan
+        owners.append(in_bearing_sector(ring, p_obj, ref, math.pi / variants))
+        phi = np.arctan2(ring[:, 1] - p_obj[1], ring[:, 0] - p_obj[0])
+        phi_ref = math.atan2(ref[1] - p_obj[1], ref[0] - p_obj[0])
+        assert np.all(np.abs(_wrap(phi[owners[-1]] - phi_ref)) <= math.pi / variants + 1e-9)
+    counts = np.sum(owners, axis=0)
+    np.testing.assert_array_equal(counts, 1)
+    if variants == cfg.rays:  # one ray (all its rings) per variant: the one at its own reference bearing
+        assert all(int(o.sum()) == cfg.rings for o in owners)

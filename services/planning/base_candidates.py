@@ -112,3 +112,20 @@ def base_candidates(
         return ring_poses
     source = np.array([ref[0], ref[1], float(_wrap_pi(ref[2]))])
     return np.vstack([source[None, :], ring_poses])
+
+
+def in_bearing_sector(
+    cands: ArrayLike, p_obj_xy: ArrayLike, base_ref: ArrayLike, half_width_rad: float
+) -> NDArray[np.bool_]:
+    """(K,) whether each candidate ``(x, y, yaw)`` stands within ``(-half_width, half_width]`` of
+    ``base_ref``'s bearing from the object (world frame). For a rotationally symmetric object tried in
+    ``V`` yaw variants, ``half_width = pi / V`` gives each variant the rays nearest its own reference
+    bearing: every ray is served by the variant whose relocation puts the demo's object-relative pose
+    there, and by no other."""
+    c = np.asarray(cands, dtype=np.float64).reshape(-1, 3)
+    o = np.asarray(p_obj_xy, dtype=np.float64).reshape(2)
+    ref = np.asarray(base_ref, dtype=np.float64).reshape(3)
+    phi_ref = math.atan2(ref[1] - o[1], ref[0] - o[0])
+    d = _wrap_pi(np.arctan2(c[:, 1] - o[1], c[:, 0] - o[0]) - phi_ref)
+    eps = 1e-9  # a ray on the boundary belongs to the sector on its clockwise side only
+    return np.asarray((d > -half_width_rad + eps) & (d <= half_width_rad + eps))

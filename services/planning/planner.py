@@ -69,7 +69,12 @@ from services.expansion.robot_state import (
     expand_nav_start,
 )
 from services.planning.arm_path import JointPathConfig, plan_joint_path, time_parameterize
-from services.planning.base_candidates import BaseCandidateConfig, base_candidates, object_relative_base
+from services.planning.base_candidates import (
+    BaseCandidateConfig,
+    base_candidates,
+    in_bearing_sector,
+    object_relative_base,
+)
 from services.planning.base_path import BasePathConfig, plan_base_path, retime_base_path
 from services.planning.body_path import (
     BodyChecker,
@@ -140,7 +145,7 @@ class PlannerConfig:
     base_alpha_max: float = math.radians(90.0)
     arm_velocity_scale: float = 0.5
     arm_acceleration: float = 2.0
-    symmetric_yaw_variants: int = 4
+    symmetric_yaw_variants: int = 16
     collision: CollisionConfig = CollisionConfig()
     commit_tries: int = 8  # feasible candidates tried in cost order before the segment fails
     grid_resolution_m: float = 0.05
@@ -255,6 +260,10 @@ class TrajectoryPlanner:
         self.source = source
         self.data = robot.new_data()
         self.bodies = {n: MeshBody.from_trimesh(o.mesh) for n, o in source.objects.items()}
+        # the robot collides with an object's convex hull, as the independent checker does: a reconstructed
+        # object is an open, partial surface (the sides the cameras saw), and a base parked over the
+        # unseen half of a bin passes between its triangles
+        self.solids = {n: MeshBody.from_trimesh(o.mesh.convex_hull) for n, o in source.objects.items()}
         self.radius = base_radius(robot)
         # the grids of the contact being planned (see _plan_contact): with every task object, and without
         # the contact's own target (where the robot parks next to it)
@@ -423,8 +432,8 @@ class TrajectoryPlanner:
             self._queries.move_to_end(key)
             return query
         query = self.world.collision.query(
-            {n: (self.bodies[n], T) for n, T in placed.items()},
-            {n: (arm, self.bodies[n], T) for n, (arm, T) in state.carried.items()},
+            {n: (self.solids[n], T) for n, T in placed.items()},
+            {n: (arm, self.solids[n], T) for n, (arm, T) in state.carried.items()},
             margins=None if margin_m is None else (margin_m, margin_m),
             self_collision=self_collision,
         )
@@ -449,7 +458,14 @@ class TrajectoryPlanner:
         s0, _ = self.windows[k]
         p_obj = (delta @ c.T_world_obj[s0])[:3, 3]
         variants = [delta]
-        if self.source.objects[c.object].symmetric and cfg.symmetric_yaw_variants > 1 and not c.carried_in:
+        # a symmetric target (the bin) may be approached from any side with the demo's object-relative pose:
+        # its relocation rotated about its axis. Not a target the robot holds (carried in: rotating it would
+        # turn the hand's grasp)
+        if (
+            self.source.objects[c.object].symmetric
+            and cfg.symmetric_yaw_variants > 1
+            and c.object not in c.carried_in
+        ):
             for j in range(1, cfg.symmetric_yaw_variants):
                 R = np.eye(4)
                 R[:3, :3] = rot_z(2 * math.pi * j / cfg.symmetric_yaw_variants)
@@ -552,6 +568,8 @@ class TrajectoryPlanner:
             T_obj0 = dv @ c.T_world_obj[0]
             ref = object_relative_base(c.T_world_obj[0], c.base[0], T_obj0)
             cands = base_candidates(p_obj[:2], ref, cfg.candidates)
+            if len(variants) > 1:  # each ray from the variant that puts the demo's relative pose nearest it
+                cands = cands[in_bearing_sector(cands, p_obj[:2], ref, math.pi / len(variants))]
             ok = goal_grid.free(cands[:, :2], self.radius)
             tried["footprint"] += int((~ok).sum())
             for cand in cands[ok]:

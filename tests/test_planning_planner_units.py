@@ -1,6 +1,7 @@
-"""The start IK of a contact (``TrajectoryPlanner._solve_start``) moves only the joints the approach moves.
+"""Units of the whole-body planner that its end-to-end tests cannot pin down.
 
-Its seeds include the demo's carried posture and the source's own start posture; the IK then changes the
+The start IK of a contact (``TrajectoryPlanner._solve_start``) moves only the joints the approach moves:
+its seeds include the demo's carried posture and the source's own start posture; the IK then changes the
 torso and the contact's arms only. A seed's other arm would therefore stand in the replay's first frame,
 while the approach (torso + contact arms) leaves it where navigation did: a jump of up to 3 rad in one
 frame, found by the independent checker as a joint velocity / acceleration violation.
@@ -18,8 +19,9 @@ from services.planning.planner import (
     _State,
     build_planning_world,
 )
-from services.planning.source_task import contact_window
+from services.planning.source_task import SourceObject, contact_window
 from services.robots.model import BASE_NQ, load_robot
+from services.scenes.mesh_collision import MeshBody
 from tests.test_expansion_planner import BASE_SRC, make_scene, make_source
 
 
@@ -51,3 +53,33 @@ def test_every_seed_keeps_the_idle_arm_where_navigation_left_it() -> None:
         np.testing.assert_array_equal(q[BASE_NQ:][idle], nav[idle])
         head = robot.joint_indices(robot.spec.head)
         np.testing.assert_array_equal(q[BASE_NQ:][head], nav[head])
+
+
+def test_the_robot_collides_with_an_objects_hull_not_only_its_surface() -> None:
+    # a reconstructed object is an open surface (the sides the cameras saw): three walls of a 1.6 m box,
+    # open at one side, the top and the bottom. A base parked inside passes between its triangles; the
+    # planner tests the hull, as the independent checker does.
+    robot = load_robot("tiago_dual")
+    source = make_source(robot)
+    h, z0, z1 = 0.8, 0.05, 0.65
+    corners = [(h, -h), (h, h), (-h, h), (-h, -h)]
+    vertices, faces = [], []
+    for (xa, ya), (xb, yb) in zip(corners[:-1], corners[1:], strict=True):
+        i = len(vertices)
+        vertices += [(xa, ya, z0), (xb, yb, z0), (xb, yb, z1), (xa, ya, z1)]
+        faces += [(i, i + 1, i + 2), (i, i + 2, i + 3)]
+    shell = trimesh.Trimesh(np.array(vertices), np.array(faces), process=False)
+    source.objects["box"] = SourceObject("box", shell, False)
+    world = build_planning_world("synthetic", make_scene(), robot)
+    planner = TrajectoryPlanner(robot, world, source, PlannerConfig())
+    T_shell = np.eye(4)
+    T_shell[:2, 3] = (3.0, 3.0)
+    base = np.array([3.0, 3.0, 0.3])
+    joints = robot.navigation_joints(robot.carried_joints())
+    state = _State(base, joints, {}, {"box": T_shell}, {})
+    q = robot.q(base, joints)
+    surface = world.collision.query({"box": (MeshBody.from_trimesh(shell), T_shell)}, {}, margins=(0.0, 0.0))
+    assert not surface.in_collision(q)  # nothing of the robot crosses a wall
+    assert planner._query(state, 0.0).in_collision(q)
+    T_shell[:2, 3] = (6.0, 3.0)  # and it is the hull of the object where it stands, nothing more
+    assert not planner._query(state, 0.0).in_collision(q)
