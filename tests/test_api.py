@@ -121,7 +121,6 @@ def assert_problems(body: Json, hint: bool = True) -> list[Json]:
     return list(errors)
 
 
-
 @pytest.fixture(scope="module")
 def pristine(tmp_path_factory: pytest.TempPathFactory) -> FactoryBundle:
     return make_bundle(tmp_path_factory.mktemp("api_pristine") / "bundle")
@@ -233,8 +232,9 @@ class TestCoreFlow:
         kinds = [(e["kind"], e["data"].get("status")) for e in polled["items"]]
         assert kinds[0] == ("job", "queued") and kinds[-1] == ("job", "succeeded")
         after = polled["items"][2]["id"]
-        r = h.client.get(f"/v1/jobs/{job['id']}/events", params={"after": after, "stream": "false"},
-                         headers=h.headers)
+        r = h.client.get(
+            f"/v1/jobs/{job['id']}/events", params={"after": after, "stream": "false"}, headers=h.headers
+        )
         assert [e["id"] for e in r.json()["items"]] == [e["id"] for e in polled["items"] if e["id"] > after]
         sse = h.client.get(f"/v1/jobs/{job['id']}/events", headers=h.headers)
         assert sse.status_code == 200
@@ -377,8 +377,11 @@ def harness_demo(harness: ApiHarness, archive: bytes) -> tuple[ApiHarness, str]:
         ({"trajectories_per_scene": "many"}, "spec.trajectories_per_scene", "valid integer"),
         ({"seed": -1}, "spec.seed", "greater than or equal to 0"),
         ({"colour": "blue"}, "spec.colour", "Extra inputs"),
-        ({"cse": {"object_state_expansion": {"yaw_deg": 5}}}, "spec.cse.object_state_expansion.yaw_deg",
-         "Extra inputs"),
+        (
+            {"cse": {"object_state_expansion": {"yaw_deg": 5}}},
+            "spec.cse.object_state_expansion.yaw_deg",
+            "Extra inputs",
+        ),
         ({"robots": []}, "spec.robots", "at least 1"),
         ({"robots": ["Bad Name"]}, "spec.robots[0]", "pattern"),
         ({"spec_version": 2}, "spec.spec_version", "1"),
@@ -672,12 +675,21 @@ BUNDLE_CORRUPTIONS: dict[str, tuple[Callable[[Path], object], str, str]] = {
         "manifest.json",
         "not valid JSON",
     ),
-    "manifest_not_object": (lambda b: (b / schema.MANIFEST).write_text("[1, 2]"), "manifest.json",
-                            "must be a JSON object"),
-    "schema_missing_field": (lambda b: edit_manifest(b, lambda m: m.pop("fps")), "manifest.json:fps",
-                             "Field required"),
-    "unsupported_format_version": (lambda b: edit_manifest(b, lambda m: m.update(format_version=2)),
-                                   "manifest.json:format_version", "unsupported format_version 2"),
+    "manifest_not_object": (
+        lambda b: (b / schema.MANIFEST).write_text("[1, 2]"),
+        "manifest.json",
+        "must be a JSON object",
+    ),
+    "schema_missing_field": (
+        lambda b: edit_manifest(b, lambda m: m.pop("fps")),
+        "manifest.json:fps",
+        "Field required",
+    ),
+    "unsupported_format_version": (
+        lambda b: edit_manifest(b, lambda m: m.update(format_version=2)),
+        "manifest.json:format_version",
+        "unsupported format_version 2",
+    ),
     "unknown_robot": (
         lambda b: edit_manifest(b, lambda m: m.update(robot_id="r2d2")),
         "manifest.json:robot_id",
@@ -688,8 +700,11 @@ BUNDLE_CORRUPTIONS: dict[str, tuple[Callable[[Path], object], str, str]] = {
         "manifest.json:cameras.right_wrist.mount.frame",
         "no frame 'nope_link'",
     ),
-    "head_camera_unknown": (lambda b: edit_manifest(b, lambda m: m.update(head_camera="front")),
-                            "manifest.json:head_camera", "'front' is not one of the cameras"),
+    "head_camera_unknown": (
+        lambda b: edit_manifest(b, lambda m: m.update(head_camera="front")),
+        "manifest.json:head_camera",
+        "'front' is not one of the cameras",
+    ),
     "segment_out_of_bounds": (
         lambda b: edit_manifest(b, lambda m: m["segments"][1].update(end=20)),
         "manifest.json:segments[1]",
@@ -737,7 +752,9 @@ BUNDLE_CORRUPTIONS: dict[str, tuple[Callable[[Path], object], str, str]] = {
         "missing RGB frame 4",
     ),
     "missing_video": (
-        lambda b: (b / schema.rgb_video_path("head")).unlink(), "cameras/head/rgb.mp4", "missing"
+        lambda b: (b / schema.rgb_video_path("head")).unlink(),
+        "cameras/head/rgb.mp4",
+        "missing",
     ),
     "corrupt_video": (
         lambda b: (b / schema.rgb_video_path("head")).write_bytes(
@@ -792,15 +809,27 @@ def _tar_gz_bomb() -> bytes:
 ARCHIVE_CASES: dict[str, tuple[Callable[[Path], bytes], str, str]] = {
     "not_an_archive": (lambda b: b"hello, not an archive\n" * 40, "upload", "not a supported archive"),
     "random_bytes": (lambda b: np.random.default_rng(1).bytes(4096), "upload", "not a supported archive"),
-    "zip_slip": (lambda b: _zip_bundle_plus(b, "../evil.txt", b"pwned"), ":../evil.txt",
-                 "path escapes the target folder"),
-    "tar_slip": (lambda b: tar_with(b, lambda tf: add_file(tf, "bundle/../../evil.txt", b"x")),
-                 ":bundle/../../evil.txt", "path escapes the target folder"),
-    "tar_absolute_path": (lambda b: tar_with(b, lambda tf: add_file(tf, "/etc/evil", b"x")), ":/etc/evil",
-                          "absolute path"),
+    "zip_slip": (
+        lambda b: _zip_bundle_plus(b, "../evil.txt", b"pwned"),
+        ":../evil.txt",
+        "path escapes the target folder",
+    ),
+    "tar_slip": (
+        lambda b: tar_with(b, lambda tf: add_file(tf, "bundle/../../evil.txt", b"x")),
+        ":bundle/../../evil.txt",
+        "path escapes the target folder",
+    ),
+    "tar_absolute_path": (
+        lambda b: tar_with(b, lambda tf: add_file(tf, "/etc/evil", b"x")),
+        ":/etc/evil",
+        "absolute path",
+    ),
     "zip_absolute_path": (lambda b: _zip_bundle_plus(b, "/tmp/evil", b"x"), ":/tmp/evil", "absolute path"),
-    "tar_symlink": (lambda b: tar_with(b, lambda tf: add_link(tf, "bundle/link.png", "/etc/passwd")),
-                    ":bundle/link.png", "symbolic link"),
+    "tar_symlink": (
+        lambda b: tar_with(b, lambda tf: add_link(tf, "bundle/link.png", "/etc/passwd")),
+        ":bundle/link.png",
+        "symbolic link",
+    ),
     "tar_hardlink": (
         lambda b: tar_with(b, lambda tf: add_link(tf, "bundle/hard.png", "bundle/x", tarfile.LNKTYPE)),
         ":bundle/hard.png",

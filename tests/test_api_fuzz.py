@@ -131,8 +131,14 @@ def test_random_upload_bytes_are_4xx(
 @given(
     ctype=st.one_of(
         st.text(st.characters(min_codepoint=32, max_codepoint=126), max_size=60),
-        st.sampled_from(["multipart/form-data; boundary=", "multipart/form-data; boundary=\"\"",
-                         "multipart/form-data; boundary=a; boundary=b", "application/zip; x=\"unterminated"]),
+        st.sampled_from(
+            [
+                "multipart/form-data; boundary=",
+                'multipart/form-data; boundary=""',
+                "multipart/form-data; boundary=a; boundary=b",
+                'application/zip; x="unterminated',
+            ]
+        ),
     ),
     body=st.binary(max_size=512),
 )

@@ -37,7 +37,6 @@ def bundle(pristine: FactoryBundle, tmp_path: Path) -> Path:
     return path
 
 
-
 def where(problems: list[Problem]) -> list[str]:
     return [p.where for p in problems]
 

@@ -53,9 +53,7 @@ def finished_job(server: Server, key: str, bundle: Path, tmp_path_factory: pytes
 
 
 @pytest.fixture(autouse=True)
-def connection(
-    server: Server, key: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> Iterator[None]:
+def connection(server: Server, key: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """Every test talks to the module's server with its key (env), and no user config file is read."""
     cfg = tmp_path / "config.json"
     cfg.write_text("{}")

@@ -71,7 +71,13 @@ def test_service_end_to_end_with_the_cli(
         job = json.loads(status.stdout)
         assert job["status"] == "succeeded"
         assert [s["name"] for s in job["stages"]] == [
-            "ingest", "reconstruct", "configure", "plan", "render", "package", "report"
+            "ingest",
+            "reconstruct",
+            "configure",
+            "plan",
+            "render",
+            "package",
+            "report",
         ]
         assert all(s["shards_failed"] == 0 for s in job["stages"])
 

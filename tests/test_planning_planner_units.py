@@ -63,7 +63,8 @@ def test_the_robot_collides_with_an_objects_hull_not_only_its_surface() -> None:
     source = make_source(robot)
     h, z0, z1 = 0.8, 0.05, 0.65
     corners = [(h, -h), (h, h), (-h, h), (-h, -h)]
-    vertices, faces = [], []
+    vertices: list[tuple[float, float, float]] = []
+    faces: list[tuple[int, int, int]] = []
     for (xa, ya), (xb, yb) in zip(corners[:-1], corners[1:], strict=True):
         i = len(vertices)
         vertices += [(xa, ya, z0), (xb, yb, z0), (xb, yb, z1), (xa, ya, z1)]

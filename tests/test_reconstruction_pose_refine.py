@@ -43,8 +43,9 @@ C_ERR = se2_matrix(0.03, -0.02, np.radians(1.5))
 CLEAN = PoseRefineConfig(min_eigenvalue=0.01)
 
 
-def _register(model: TSDFSurface, T_true: F, depth: NDArray[np.float32], cfg: PoseRefineConfig,
-              C_err: F = C_ERR) -> tuple[F, F, PlanarFit]:
+def _register(
+    model: TSDFSurface, T_true: F, depth: NDArray[np.float32], cfg: PoseRefineConfig, C_err: F = C_ERR
+) -> tuple[F, F, PlanarFit]:
     """Register ``depth`` seen from ``T_true`` but posed at the drifted ``inv(C_err) @ T_true``."""
     T_odo = np.linalg.inv(C_err) @ T_true
     p_cam = depth_points(depth, K, None, cfg.pixel_stride, cfg.max_depth_m)
@@ -212,8 +213,14 @@ def test_refinement_reduces_the_recorded_camera_pose_error(recorded_demo: tuple[
 def test_refinement_on_the_bimanual_demo(tmp_path: Path) -> None:
     from services.demo.sim.record import RecordConfig, record_demo
 
-    cfg = RecordConfig(task="bimanual_box", fps=10.0, head_resolution=(320, 200), wrist_resolution=(160, 96),
-                       workers=2, mask_cameras=("head", "left_wrist", "right_wrist"))
+    cfg = RecordConfig(
+        task="bimanual_box",
+        fps=10.0,
+        head_resolution=(320, 200),
+        wrist_resolution=(160, 96),
+        workers=2,
+        mask_cameras=("head", "left_wrist", "right_wrist"),
+    )
     summary = record_demo(cfg, tmp_path / "bundle")
     _, _, refined, raw = _refine_demo(tmp_path / "bundle", Path(summary["ground_truth"]))
     # measured 3.30 / 6.99 / 8.09 cm refined, from 8.39 / 16.65 / 18.81 cm; the carried box hides most

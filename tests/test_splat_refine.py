@@ -60,4 +60,3 @@ def test_zero_iterations_is_a_no_op() -> None:
     scene = splat_scene(seed_splats(wall, [], SplatSeedConfig(spacing_m=0.1)))
     same, report = refine_splats(scene, [], PhotometricRefineConfig(iters=0))
     assert same is scene and report == {"iters": 0}
-

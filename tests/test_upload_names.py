@@ -13,8 +13,15 @@ from tests.conftest import ApiHarness
 
 @pytest.mark.parametrize(
     ("given", "expected"),
-    [(None, "upload"), ("", "upload"), ("demo.tar.gz", "demo.tar.gz"), ("../../etc/passwd", "passwd"),
-     ("C:\\Users\\me\\b.zip", "b.zip"), ("..", "upload"), ("a\x00b.zip", "ab.zip")],
+    [
+        (None, "upload"),
+        ("", "upload"),
+        ("demo.tar.gz", "demo.tar.gz"),
+        ("../../etc/passwd", "passwd"),
+        ("C:\\Users\\me\\b.zip", "b.zip"),
+        ("..", "upload"),
+        ("a\x00b.zip", "ab.zip"),
+    ],
 )
 def test_display_name_is_one_safe_component(given: str | None, expected: str) -> None:
     assert display_name(given) == expected

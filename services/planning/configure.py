@@ -20,6 +20,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
+from services.planning.base_candidates import object_relative_base
 from services.planning.occupancy import OccupancyGrid2D, with_obstacles
 from services.planning.source_task import SourceContact, SourceTask
 from services.planning.transforms import rot_z, yaw_of
@@ -40,6 +41,11 @@ BoolArray = np.ndarray
 
 FLOOR_HEIGHT_M = 0.12  # a source support lower than this is the floor
 REACH_SLACK_M = 0.03
+# a placed object that is not rotationally symmetric keeps the demo's object-relative approach: a base must
+# fit at the demo's distance within this of the demo's bearing from it (the replay keeps the hand's pose
+# relative to the object, so from the far side the arm would have to turn the grasp around)
+SIDE_FAN_RAD = math.radians(60.0)
+SIDE_FAN_RAYS = 9
 TORSO_SLACK_M = 0.02  # vertical reach beyond the torso lift's range (torso_height_windows)
 FINAL_APPROACH_M = 0.6  # as the planner's: the last leg to a base goal is driven straight in
 REACH_OVERSAMPLE = 3
@@ -185,6 +191,24 @@ def reachable_from(
     return f
 
 
+def demo_side_reachable(
+    reachable: Callable[[FloatArray, float], bool],
+    contact: SourceContact,
+    T_world_obj: FloatArray,
+) -> bool:
+    """Whether a base can stand (``reachable(xy, 0)``) at the source's base-object distance from the placed
+    object ``T_world_obj`` within ``SIDE_FAN_RAD`` of the bearing the source base had in the object's
+    frame (world frame, the object's yaw applied)."""
+    ref = object_relative_base(contact.T_world_obj_ref, contact.base[contact.ref], T_world_obj)
+    o = np.asarray(T_world_obj, dtype=float)[:2, 3]
+    rel = ref[:2] - o
+    r, phi = float(np.hypot(rel[0], rel[1])), math.atan2(rel[1], rel[0])
+    return any(
+        reachable(o + r * np.array([math.cos(phi + a), math.sin(phi + a)]), 0.0)
+        for a in np.linspace(-SIDE_FAN_RAD, SIDE_FAN_RAD, SIDE_FAN_RAYS)
+    )
+
+
 def configure_world(
     source: SourceTask,
     mesh: trimesh.Trimesh,
@@ -201,7 +225,9 @@ def configure_world(
     """``n`` configurations of ``mesh``'s world for the task (see the module docstring). A configuration
     whose object lies farther from every cell a base of ``robot_radius_floor_m`` fits in than the source
     base stood from it (plus ``REACH_SLACK_M``) is out of reach and skipped ("reachable by the robot"):
-    a can in the middle of a large table. ``height_windows`` (:func:`torso_height_windows`) limit the
+    a can in the middle of a large table. An object that is not rotationally symmetric must leave a base
+    room on the side the demo approached it from (:func:`demo_side_reachable`; else ``approach_blocked``): a
+    bin turned with that side to the wall. ``height_windows`` (:func:`torso_height_windows`) limit the
     support heights per contact."""
     proposer = proposer or GeometricProposer()
     surfaces = detect_support_surfaces(mesh)
@@ -222,6 +248,7 @@ def configure_world(
     failures = dict(failures)
     failures.setdefault("no_start_pose", 0)
     failures.setdefault("out_of_reach", 0)
+    failures.setdefault("approach_blocked", 0)
     reach = {k: source_reach(c) + REACH_SLACK_M for k, c in enumerate(source.contacts)}
     # where the robot can drive with its arms held (it turns in place at waypoints, sweeping its whole
     # radius) and connected to the start: every object must be reachable from there by the final
@@ -246,6 +273,13 @@ def configure_world(
             T[:3, :3] = rot_z(p.yaw) @ rot_z(-yaw_of(T_src)) @ T_src[:3, :3]
             T[:3, 3] = p.T_world_obj[:3, 3]
             placement[k] = T
+        if not all(
+            demo_side_reachable(reachable, c, placement[k])
+            for k, c in enumerate(source.contacts)
+            if not source.objects[c.object].symmetric
+        ):
+            failures["approach_blocked"] += 1
+            continue
         # the robot starts clear of the placed objects too (the planner's grids mark them: a bin placed on
         # the demo's path would otherwise stand where the robot starts)
         placed = [bodies[k].mesh.vertices @ T[:3, :3].T + T[:3, 3] for k, T in placement.items()]

@@ -9,6 +9,7 @@ and unknown space is not driven through).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
+from scipy.spatial import ConvexHull, QhullError
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -329,6 +331,9 @@ def _convex_hull_2d(p: FloatArray) -> FloatArray:
     pts = np.unique(np.round(p, 9), axis=0)
     if len(pts) <= 2:
         return pts
+    if len(pts) > 64:  # the chain below on qhull's hull vertices only: the same hull, in the same order
+        with contextlib.suppress(QhullError):  # collinear: the chain handles it
+            pts = pts[np.sort(ConvexHull(pts).vertices)]
 
     def cross(o: FloatArray, a: FloatArray, b: FloatArray) -> float:
         return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))

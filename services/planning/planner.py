@@ -722,10 +722,10 @@ class TrajectoryPlanner:
         """Whole-body IK to the contact's first targets at base ``cand`` (the first converged solution
         ``accept`` takes), refined to the replay's tolerance; None when no seed gets there."""
         # the current posture (the navigation tuck), the carried one (the demo's free-space arms: near the
-        # manipulation postures, where the tuck is far from them), the source's own start
-        # posture. IK moves only the torso and the contact's arms, and so does the approach: every seed keeps
-        # the other joints where they are (a seed's other arm would stand in the replay's first frame, a
-        # jump from where the approach left it)
+        # manipulation postures, where the tuck is far from them), the source's own posture at the replayed
+        # window's first frame (where the targets are). IK moves only the torso and the contact's arms, and
+        # so does the approach: every seed keeps the other joints where they are (a seed's other arm would
+        # stand in the replay's first frame, a jump from where the approach left it)
         moved = self.robot.joint_indices(
             [*self.robot.spec.torso, *(j for a in c.arms for j in self.robot.spec.arms[a].joints)]
         )
@@ -737,7 +737,7 @@ class TrajectoryPlanner:
 
         seeds = [self._q(cand, state.joints), seed(self.robot.carried_joints(state.joints))]
         if self.same_robot:
-            seeds.append(seed(c.joints[0]))
+            seeds.append(seed(c.joints[contact_window(c)[0]]))  # the demo at the targets' frame
         res = solve_ik_multiseed(self.robot, self.data, targets, seeds, self.cfg.ik, rng, accept)
         if not res.success:
             return None
