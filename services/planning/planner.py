@@ -458,9 +458,9 @@ class TrajectoryPlanner:
         s0, _ = self.windows[k]
         p_obj = (delta @ c.T_world_obj[s0])[:3, 3]
         variants = [delta]
-        # a symmetric target (the bin) may be approached from any side with the demo's object-relative pose:
-        # its relocation rotated about its axis. Not a target the robot holds (carried in: rotating it would
-        # turn the hand's grasp)
+        # a rotationally symmetric target (the can) may be approached from any side with the demo's
+        # object-relative pose: its relocation rotated about its axis. Not a target the robot holds
+        # (carried in: rotating it would turn the hand's grasp)
         if (
             self.source.objects[c.object].symmetric
             and cfg.symmetric_yaw_variants > 1
@@ -491,8 +491,8 @@ class TrajectoryPlanner:
         # the replayed contact is the demo's own: checked for penetration, without clearance margins
         replay_query = self._query(state, 0.0)
         # a base pose where every disc of the driving body (arms held, carried objects in hand) clears the
-        # grid's obstacle band (below) cannot touch anything there: its exact whole-body
-        # test is skipped while ranking candidate paths (the committed path is still checked on every frame)
+        # grid's obstacle band (below) cannot touch anything there: its exact whole-body test is skipped
+        # while ranking candidate paths (the committed path is still checked on every frame)
         # the scene's grid plus the objects standing where this contact's robot drives (the relocated bin):
         # base paths avoid them and the clearance shortcut below stays exact. Base goals and the last
         # straight leg use the grid without this contact's target: the demo parked a few cm from it, the
