@@ -94,12 +94,14 @@ def test_a_rendered_step_equals_an_independent_render(planned_job: dict) -> None
         _renders(planned_job), key=lambda r: (r["world"] != "sim_layout/1", r["robot"], r["trajectory"])
     )[0]
     spec = TaskSpec.model_validate(planned_job["view"]["spec"])
+    def plan_of(trajectory: Path) -> tuple[str, str]:
+        report = json.loads((trajectory.parent / "plan_report.json").read_text())
+        return report["robot"], report["world"]
+
     plan_dir = next(
         p.parent
         for (_, n), p in _by_name(planned_job, "plan").items()
-        if n == r["trajectory"]
-        and json.loads((p.parent / "plan_report.json").read_text())["robot"] == r["robot"]
-        and json.loads((p.parent / "plan_report.json").read_text())["world"] == r["world"]
+        if n == r["trajectory"] and plan_of(p) == (r["robot"], r["world"])
     )
     traj = resample(Trajectory.load(plan_dir / r["trajectory"]), spec.render.fps)
     robot = load_robot(traj.robot_id)
