@@ -233,3 +233,17 @@ def test_tiago_right_arm_approach_is_self_collision_free() -> None:
     np.testing.assert_array_equal(samples[-1], goal)
     check = joint_limits_ok(samples, fps, lower, upper, v_max, a_max)
     assert check["position_ok"] and check["velocity_ok"] and check["acceleration_ok"]
+
+
+def test_a_free_via_posture_takes_two_straight_edges_and_a_blocked_one_falls_back() -> None:
+    # over the box (its top is y = 0.6; the edges pass x = -+0.3 at y = 0.625): START -> via -> GOAL, no RRT
+    via = np.array([0.0, 1.0])
+    res = plan_joint_path(START, GOAL, LOWER, UPPER, box_free, JointPathConfig(seed=3), via=[via])
+    assert res.reason == "ok" and res.path is not None
+    np.testing.assert_array_equal(res.path, [START, via, GOAL])
+    # a via inside the box (or whose edges cross it) is skipped: RRT-Connect plans around as before
+    for bad in (np.array([0.0, 0.0]), np.array([0.0, 0.5])):
+        res = plan_joint_path(START, GOAL, LOWER, UPPER, box_free, JointPathConfig(seed=3), via=[bad])
+        assert res.reason == "ok" and res.path is not None
+        assert not any(np.array_equal(p, bad) for p in res.path)
+        assert all(edge_valid(a, b, box_free, 0.02) for a, b in zip(res.path[:-1], res.path[1:], strict=True))

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -202,11 +202,14 @@ def plan_joint_path(
     upper: FloatArray,
     is_valid: StateValidity,
     cfg: JointPathConfig | None = None,
+    via: Sequence[FloatArray] = (),
 ) -> JointPathResult:
     """Joint-space path from ``q_start`` to ``q_goal`` within ``[lower, upper]`` whose edges all pass
     :func:`edge_valid` with ``cfg.resolution_rad``.
 
-    The straight edge is tried first (most approaches are short); otherwise OMPL RRT-Connect
+    The straight edge is tried first (most approaches are short), then two straight edges through each
+    of ``via`` in turn (e.g. the arm's carried posture, up and clear of the furniture); otherwise OMPL
+    RRT-Connect
     (single-threaded: ``is_valid`` is a Python callback), OMPL's vertex reduction and shortcutting,
     then our seeded random shortcutting. ``is_valid`` receives a fresh numpy copy of each state and
     need not check the bounds (start and goal outside them are rejected here; OMPL samples inside).
@@ -242,6 +245,14 @@ def plan_joint_path(
             return result(None, reason)
     if edge_valid(q_start, q_goal, counted, cfg.resolution_rad):
         return result(np.stack([q_start, q_goal]), "ok")
+    for v in via:
+        v = _check_vector("via", v, n)
+        if np.any(v < lower - tol) or np.any(v > upper + tol) or not counted(v.copy()):
+            continue
+        if edge_valid(q_start, v, counted, cfg.resolution_rad) and edge_valid(
+            v, q_goal, counted, cfg.resolution_rad
+        ):
+            return result(np.stack([q_start, v, q_goal]), "ok")
 
     remaining = cfg.time_limit_s - (time.perf_counter() - t0)
     path = _ompl_plan(q_start, q_goal, lower, upper, counted, cfg, remaining)

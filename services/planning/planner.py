@@ -864,6 +864,7 @@ class TrajectoryPlanner:
             return free(self._q(state.base, jj))
 
         lo, hi = self.robot.lower_limits[idx], self.robot.upper_limits[idx]
+        via = [self.robot.carried_joints(j0)[idx]]  # the acting arms up in the demo's free-space posture
         j0[head_idx] = goal_j[head_idx]
         goal_row = j0.copy()
         goal_row[idx] = goal_j[idx]  # the approach's last row: the replay's first posture on these joints
@@ -872,7 +873,7 @@ class TrajectoryPlanner:
         tail = np.zeros((0, len(j0)))
         res = None
         if cycloid is not None:
-            res = plan_joint_path(j0[idx], cycloid.joints[0][idx], lo, hi, valid, cfg.joint_path)
+            res = plan_joint_path(j0[idx], cycloid.joints[0][idx], lo, hi, valid, cfg.joint_path, via)
             if res.path is None:
                 assert self._cse is not None
                 self._cse.reject(APPROACH_CYCLOID, "arm_plan")
@@ -881,7 +882,7 @@ class TrajectoryPlanner:
                 tail = cycloid.joints[1:]
                 events.append(cycloid.event(k))
         if res is None:
-            res = plan_joint_path(j0[idx], goal_j[idx], lo, hi, valid, cfg.joint_path)
+            res = plan_joint_path(j0[idx], goal_j[idx], lo, hi, valid, cfg.joint_path, via)
         if res.path is None:
             raise _Fail("arm_plan", f"contact {k}: arm approach RRT-Connect failed ({res.reason})")
         samples = time_parameterize(res.path, self.v_max[idx], self.a_max[idx], self.source.fps)
@@ -956,7 +957,13 @@ class TrajectoryPlanner:
             return not query.in_collision(self._q(state.base, jj))
 
         res = plan_joint_path(
-            j0[idx], goal[idx], robot.lower_limits[idx], robot.upper_limits[idx], valid, self.cfg.joint_path
+            j0[idx],
+            goal[idx],
+            robot.lower_limits[idx],
+            robot.upper_limits[idx],
+            valid,
+            self.cfg.joint_path,
+            via=[robot.carried_joints(j0)[idx]],  # up through the demo's free-space posture
         )
         if res.path is None:
             raise _Fail(
