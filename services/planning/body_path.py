@@ -101,17 +101,22 @@ def body_discs(
     return BodyDiscs(C[keep], R[keep], float(footprint_m))
 
 
+def disc_clearance(grid: OccupancyGrid2D, centres: FloatArray, xy: FloatArray, yaw: FloatArray) -> FloatArray:
+    """(N, K) grid clearance at the world centres of discs ``centres`` (K, 2, base frame) with the base at
+    ``xy`` (N, 2) and heading ``yaw`` (N,)."""
+    cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    wx = xy[:, :1] + cos * centres[None, :, 0] - sin * centres[None, :, 1]
+    wy = xy[:, 1:2] + sin * centres[None, :, 0] + cos * centres[None, :, 1]
+    return grid.clearance_at(np.column_stack([wx.ravel(), wy.ravel()])).reshape(wx.shape)
+
+
 def poses_clear(
     grid: OccupancyGrid2D, body: BodyDiscs, poses: FloatArray, slack_m: float
 ) -> NDArray[np.bool_]:
     """(N,) whether at each base pose ``(x, y, yaw)`` (N, 3, world frame) every disc of ``body`` has grid
     clearance of at least its radius plus ``slack_m``."""
     p = np.asarray(poses, float).reshape(-1, 3)
-    cos, sin = np.cos(p[:, 2:3]), np.sin(p[:, 2:3])
-    c = body.centres
-    wx = p[:, :1] + cos * c[None, :, 0] - sin * c[None, :, 1]
-    wy = p[:, 1:2] + sin * c[None, :, 0] + cos * c[None, :, 1]
-    clearance = grid.clearance_at(np.column_stack([wx.ravel(), wy.ravel()])).reshape(wx.shape)
+    clearance = disc_clearance(grid, np.asarray(body.centres, float), p[:, :2], p[:, 2])
     return np.asarray(np.all(clearance >= body.radii[None] + slack_m, axis=1))
 
 
@@ -163,11 +168,7 @@ class BodyChecker:
                 xy, yaw = xy[~near], yaw[~near]
                 if len(xy) == 0:
                     return True
-        cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        wx = xy[:, :1] + cos * self.c[None, :, 0] - sin * self.c[None, :, 1]
-        wy = xy[:, 1:] + sin * self.c[None, :, 0] + cos * self.c[None, :, 1]
-        clearance = self.grid.clearance_at(np.column_stack([wx.ravel(), wy.ravel()])).reshape(wx.shape)
-        return bool(np.all(clearance >= radii[None]))
+        return bool(np.all(disc_clearance(self.grid, self.c, xy, yaw) >= radii[None]))
 
     def pose_free(self, xy: FloatArray, yaw: float) -> bool:
         return self._free(np.asarray(xy, float).reshape(1, 2), np.array([yaw]), self.r)

@@ -331,7 +331,8 @@ def _convex_hull_2d(p: FloatArray) -> FloatArray:
     pts = np.unique(np.round(p, 9), axis=0)
     if len(pts) <= 2:
         return pts
-    if len(pts) > 64:  # the chain below on qhull's hull vertices only: the same hull, in the same order
+    if len(pts) > 64:  # the chain below on qhull's hull vertices only: the same hull (up to vertices of a
+        # numerically flat sliver, which qhull merges), in the same order
         with contextlib.suppress(QhullError):  # collinear: the chain handles it
             pts = pts[np.sort(ConvexHull(pts).vertices)]
 

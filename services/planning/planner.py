@@ -396,7 +396,8 @@ class TrajectoryPlanner:
         q0 = self._q((0.0, 0.0, 0.0), state.joints)
         for name, (arm, T_ee_obj) in state.carried.items():
             T = ee_pose(self.robot, self.data, q0, arm) @ T_ee_obj
-            xy = (self.bodies[name].mesh.vertices @ T[:3, :3].T + T[:3, 3])[:, :2]
+            # the hull's vertices hold the mesh's extreme points: the same disc from far fewer of them
+            xy = (self.solids[name].mesh.vertices @ T[:3, :3].T + T[:3, 3])[:, :2]
             centre = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
             centres.append(centre[None])
             radii.append(np.array([float(np.linalg.norm(xy - centre, axis=1).max())]))
