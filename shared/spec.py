@@ -382,8 +382,14 @@ class BaseRRTConnectSpec(_Spec):
 class ArmRRTConnectSpec(_Spec):
     """Joint-space RRT-Connect for the arm approach from the navigation pose to the segment start."""
 
+    max_checks: int = Field(
+        default=15000,
+        ge=100,
+        le=10_000_000,
+        description="Collision-checked states per query: the search's budget, the same on any machine.",
+    )
     time_limit_s: float = Field(
-        default=1.0, gt=0.0, le=120.0, description="Planning time limit per query (s)."
+        default=30.0, gt=0.0, le=120.0, description="Wall-clock cap per query on top of max_checks (s)."
     )
     range_rad: float | None = Field(
         default=None,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -122,10 +123,25 @@ def test_enclosed_goal_gives_no_path_within_time_limit() -> None:
         r = max(abs(q[0] - 0.5), abs(q[1] - 0.5))  # square ring 0.2 <= r <= 0.3 around (0.5, 0.5)
         return not 0.2 <= r <= 0.3
 
-    cfg = JointPathConfig(time_limit_s=0.2)
+    cfg = JointPathConfig(time_limit_s=0.2, max_checks=None)
     res = plan_joint_path(START, np.array([0.5, 0.5]), LOWER, UPPER, ring_free, cfg)
     assert res.reason == "no_path" and res.path is None
     assert 0.2 <= res.planning_time_s < 0.2 + 0.5
+
+
+def test_the_search_stops_at_its_check_budget_whatever_the_clock() -> None:
+    def slow_ring_free(q: FloatArray) -> bool:
+        time.sleep(2e-5)  # a slow machine: the budget, not the time limit, ends the search
+        r = max(abs(q[0] - 0.5), abs(q[1] - 0.5))
+        return not 0.2 <= r <= 0.3
+
+    cfg = JointPathConfig(time_limit_s=60.0, max_checks=3000)
+    runs = [plan_joint_path(START, np.array([0.5, 0.5]), LOWER, UPPER, slow_ring_free, cfg) for _ in range(2)]
+    for res in runs:
+        assert res.reason == "no_path" and res.planning_time_s < 30.0
+        # one RRT-Connect iteration checks at most one extension's states past the budget
+        assert 3000 <= res.checks < 3000 + 200
+    assert runs[0].checks == runs[1].checks  # deterministic
 
 
 def test_bad_input_raises() -> None:

@@ -34,7 +34,10 @@ class JointPathError(ValueError):
 
 @dataclass(frozen=True)
 class JointPathConfig:
-    time_limit_s: float = 1.0  # wall-clock budget of the RRT-Connect search
+    # the search's budget: state checks (the same answer on a fast, a slow or a busy machine), and a
+    # wall-clock cap on top (None checks: time only)
+    max_checks: int | None = 15000
+    time_limit_s: float = 30.0
     range_rad: float | None = None  # RRT-Connect step (L2 in joint space); None: OMPL's default
     resolution_rad: float = 0.02  # largest step (inf-norm) between two checked states on an edge
     shortcut_rounds: int = 30  # random vertex-to-vertex shortcut attempts after OMPL's simplifier
@@ -134,8 +137,10 @@ def _ompl_plan(
     is_valid: StateValidity,
     cfg: JointPathConfig,
     time_limit_s: float,
+    exhausted: Callable[[], bool],
 ) -> FloatArray | None:
-    """RRT-Connect + OMPL's simplifier in a real vector space; None if no exact solution in time."""
+    """RRT-Connect + OMPL's simplifier in a real vector space; None if no exact solution before
+    ``exhausted()`` (checked every iteration) or ``time_limit_s``."""
     from ompl import base as ob
     from ompl import geometric as og
     from ompl import util as ou
@@ -179,7 +184,12 @@ def _ompl_plan(
             planner.setRange(cfg.range_rad)
         planner.setProblemDefinition(pdef)
         planner.setup()
-        planner.solve(max(time_limit_s, 1e-3))
+        planner.solve(
+            ob.plannerOrTerminationCondition(
+                ob.timedPlannerTerminationCondition(max(time_limit_s, 1e-3)),
+                ob.PlannerTerminationCondition(exhausted),
+            )
+        )
         if not pdef.hasExactSolution():
             return None
         path = pdef.getSolutionPath()
@@ -215,8 +225,15 @@ def plan_joint_path(
     need not check the bounds (start and goal outside them are rejected here; OMPL samples inside).
     """
     cfg = cfg or JointPathConfig()
-    if cfg.resolution_rad <= 0 or cfg.time_limit_s <= 0 or cfg.shortcut_rounds < 0:
-        raise JointPathError(f"bad JointPathConfig {cfg}: resolution and time limit must be positive")
+    if (
+        cfg.resolution_rad <= 0
+        or cfg.time_limit_s <= 0
+        or cfg.shortcut_rounds < 0
+        or (cfg.max_checks is not None and cfg.max_checks <= 0)
+    ):
+        raise JointPathError(
+            f"bad JointPathConfig {cfg}: resolution, time limit and check budget must be positive"
+        )
     q_start = np.asarray(q_start, dtype=float)
     if q_start.ndim != 1 or len(q_start) == 0:
         raise JointPathError(f"q_start must be a non-empty vector, got shape {q_start.shape}")
@@ -255,7 +272,17 @@ def plan_joint_path(
             return result(np.stack([q_start, v, q_goal]), "ok")
 
     remaining = cfg.time_limit_s - (time.perf_counter() - t0)
-    path = _ompl_plan(q_start, q_goal, lower, upper, counted, cfg, remaining)
+    budget = cfg.max_checks
+    path = _ompl_plan(
+        q_start,
+        q_goal,
+        lower,
+        upper,
+        counted,
+        cfg,
+        remaining,
+        (lambda: checks >= budget) if budget is not None else (lambda: False),
+    )
     if path is None:
         return result(None, "no_path")
     path[0], path[-1] = q_start, q_goal  # exact ends (OMPL copies them as given)

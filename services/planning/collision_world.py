@@ -8,6 +8,12 @@ The scene collider is the world's mesh with the floor removed (triangles entirel
 cut into ``tile_m`` xy tiles so that the broadphase only runs the narrow phase of a link against the
 scene tiles around it (one BVH spanning the room would put every link inside its bounding box).
 
+Robot geometry comes twice: the URDF's link geometries for the self pairs (their filtering is per link
+pair), and per joint body one BVH of all its triangle meshes and boxes (exact: a box is 12 triangles) with
+its spheres and cylinders as they are, for every pair against the world. A hand has some forty link
+geometries on one rigid body; merged, the broadphase no longer visits their mutual overlaps on every query
+(robot-vs-scene queries ~2.5x faster, same answers).
+
 Checked pairs: the robot's self-collision pairs (:class:`~services.robots.collision.SelfCollisionChecker`
 filtering: no adjacent links, none touching in the neutral posture), every robot link against every scene
 tile and every placed object, and carried objects (attached to an end-effector frame) against the scene,
@@ -19,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import coal
 import numpy as np
 import pinocchio as pin
 import trimesh
@@ -31,6 +38,57 @@ from services.scenes.mesh_collision import MeshBody, bvh_from_arrays
 IntArray = NDArray[np.int64]
 
 SELF_MARGIN_M = 0.01
+
+
+def padded_bvh(vertices: FloatArray, faces: IntArray, pad_m: float) -> coal.BVHModelOBBRSS:
+    """A BVH of the triangles whose bounding box (what the broadphase compares) is ``pad_m`` larger on every
+    side: two vertices no triangle uses, at the box's corners moved out. The broadphase ignores security
+    margins; padded, a pair closer than a margin <= ``pad_m`` always reaches the narrow phase, which sees
+    only the triangles. (Robot links are not padded: their boxes are cubes around their bounding spheres,
+    far larger than the links; a self pair closer than its 1 cm between two such cubes can be missed.)"""
+    v = np.asarray(vertices, dtype=float)
+    return bvh_from_arrays(np.vstack([v, v.min(axis=0) - pad_m, v.max(axis=0) + pad_m]), faces)
+
+
+def _triangles(geom: pin.GeometryObject) -> tuple[FloatArray, IntArray] | None:
+    """``(vertices, faces)`` of a mesh or box geometry in its parent joint's frame; None for other shapes."""
+    g = geom.geometry
+    if isinstance(g, coal.BVHModelOBBRSS):
+        v = np.asarray(g.vertices(), dtype=float)
+        f = np.array([[t[0], t[1], t[2]] for t in (g.tri_indices(i) for i in range(g.num_tris))], np.int64)
+    elif isinstance(g, coal.Box):
+        box = trimesh.creation.box(extents=2.0 * np.asarray(g.halfSide, dtype=float))
+        v, f = np.asarray(box.vertices, dtype=float), np.asarray(box.faces, dtype=np.int64)
+    else:
+        return None
+    M = geom.placement.homogeneous
+    return v @ M[:3, :3].T + M[:3, 3], f
+
+
+def joint_bodies(geoms: list[pin.GeometryObject]) -> list[pin.GeometryObject]:
+    """The robot's collision geometry per rigid body: for each joint one BVH of every mesh and box on it (in
+    the joint's frame, named ``body_<first geometry>``, parented to that geometry's frame), then every
+    other shape (sphere, cylinder) unchanged. Collides with anything exactly as its parts together do."""
+    merged: dict[int, list[tuple[pin.GeometryObject, FloatArray, IntArray]]] = {}
+    others = []
+    for g in geoms:
+        tri = _triangles(g)
+        if tri is None:
+            others.append(g)
+        else:
+            merged.setdefault(g.parentJoint, []).append((g, *tri))
+    out = []
+    for joint, parts in merged.items():
+        first = parts[0][0]
+        offsets = np.cumsum([0] + [len(v) for _, v, _ in parts[:-1]])
+        v = np.vstack([v for _, v, _ in parts])
+        f = np.vstack([f + o for (_, _, f), o in zip(parts, offsets, strict=True)])
+        out.append(
+            pin.GeometryObject(
+                f"body_{first.name}", joint, first.parentFrame, pin.SE3.Identity(), bvh_from_arrays(v, f)
+            )
+        )
+    return out + [pin.GeometryObject(g) for g in others]
 
 
 @dataclass(frozen=True)
@@ -75,20 +133,49 @@ class CollisionWorld:
         self.robot = robot
         self.cfg = cfg
         checker = self_checker or SelfCollisionChecker(robot)
-        self._self_pairs = [(p.first, p.second) for p in checker.geom_model.collisionPairs]
-        self._self_margins = _self_margins(robot, checker)
-        self._base = checker.geom_model.copy()
-        self._base.removeAllCollisionPairs()
-        self.n_robot_geoms = len(self._base.geometryObjects)
-        self._tiles = []
-        for k, (v, f) in enumerate(scene_tiles(scene_mesh, cfg.floor_clearance_m, cfg.tile_m)):
-            gid = self._base.addGeometryObject(
-                pin.GeometryObject(f"scene_tile_{k}", 0, 0, pin.SE3.Identity(), bvh_from_arrays(v, f))
-            )
-            self._tiles.append(gid)
-        self._link_of = [
-            str(robot.model.frames[g.parentFrame].name)
-            for g in self._base.geometryObjects[: self.n_robot_geoms]
+        # self pairs: the link geometries, margins per pair, one broadphase shared by every query
+        self._self_model = checker.geom_model.copy()
+        self._self_data = pin.GeometryData(self._self_model)
+        for k, m in enumerate(_self_margins(robot, checker)):
+            self._self_data.collisionRequests[k].security_margin = m
+        self._self_manager = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(
+            robot.model, self._self_model, self._self_data
+        )
+        self._self_kin = robot.new_data()
+        # the world's pairs: joint bodies [0, n_bodies), then scene tiles
+        bodies = joint_bodies(list(checker.geom_model.geometryObjects))
+        self.pad_m = max(cfg.scene_margin_m, cfg.object_margin_m)
+        tiles = [
+            pin.GeometryObject(f"scene_tile_{k}", 0, 0, pin.SE3.Identity(), padded_bvh(v, f, self.pad_m))
+            for k, (v, f) in enumerate(scene_tiles(scene_mesh, cfg.floor_clearance_m, cfg.tile_m))
+        ]
+        self._padded: dict[int, tuple[MeshBody, coal.BVHModelOBBRSS]] = {}
+        self._base = _geometry_model([*bodies, *tiles])
+        self.bodies = range(len(bodies))
+        self.tiles = range(len(bodies), len(bodies) + len(tiles))
+        self._body_joint = [g.parentJoint for g in bodies]
+
+    def padded(self, body: MeshBody) -> coal.BVHModelOBBRSS:
+        """``body``'s BVH padded by :attr:`pad_m` (:func:`padded_bvh`), built once per body."""
+        hit = self._padded.get(id(body))
+        if hit is None or hit[0] is not body:
+            v, f = np.asarray(body.mesh.vertices), np.asarray(body.mesh.faces)
+            hit = self._padded[id(body)] = (body, padded_bvh(v, f, self.pad_m))
+        return hit[1]
+
+    def self_collides(self, q: FloatArray) -> bool:
+        """True if two robot links are closer than their pair's margin at ``q`` (not thread-safe: one
+        world per worker)."""
+        return bool(pin.computeCollisions(self.robot.model, self._self_kin, self._self_manager, q, True))
+
+    def self_colliding_pairs(self, q: FloatArray) -> list[tuple[str, str]]:
+        """Names of the self-colliding link geometry pairs at ``q``."""
+        gm, gd = self._self_model, self._self_data
+        pin.computeCollisions(self.robot.model, self._self_kin, gm, gd, q, False)
+        return [
+            (gm.geometryObjects[p.first].name, gm.geometryObjects[p.second].name)
+            for p, res in zip(gm.collisionPairs, gd.collisionResults, strict=True)
+            if res.isCollision()
         ]
 
     def query(
@@ -122,37 +209,39 @@ class CollisionQuery:
         cfg = world.cfg
         if margins is not None:
             cfg = CollisionConfig(margins[0], margins[1], cfg.floor_clearance_m, cfg.tile_m)
+        if max(cfg.scene_margin_m, cfg.object_margin_m) > world.pad_m:
+            raise ValueError(f"margins {margins} exceed the world's broadphase padding {world.pad_m} m")
         self.robot = robot
+        self.world = world
+        self.self_collision = self_collision
         gm = world._base.copy()
-        n_rob = world.n_robot_geoms
+        bodies, tiles = world.bodies, world.tiles
         self._object_pairs: dict[str, list[int]] = {}
-        # self pairs keep SELF_MARGIN_M: the checker (and a real controller) sees convex hulls of the links
-        self_pairs = zip(world._self_pairs, world._self_margins, strict=True) if self_collision else []
-        pairs: list[tuple[int, int, float]] = [(a, b, m) for (a, b), m in self_pairs]
-        pairs += [(i, t, cfg.scene_margin_m) for i in range(n_rob) for t in world._tiles]
+        pairs: list[tuple[int, int, float]] = [(i, t, cfg.scene_margin_m) for i in bodies for t in tiles]
         obj_ids: dict[str, int] = {}
         for name, (body, T) in placed.items():
             obj_ids[name] = gm.addGeometryObject(
-                pin.GeometryObject(f"object_{name}", 0, 0, pin.SE3(np.asarray(T, dtype=float)), body.bvh)
+                pin.GeometryObject(
+                    f"object_{name}", 0, 0, pin.SE3(np.asarray(T, dtype=float)), world.padded(body)
+                )
             )
-            for i in range(n_rob):
+            for i in bodies:
                 pairs.append((i, obj_ids[name], cfg.object_margin_m))
-        hand_links: dict[str, set[str]] = {}
         for name, (arm, body, T_ee_obj) in carried.items():
             fid = robot.frame_id(robot.spec.arms[arm].ee_frame)
             frame = robot.model.frames[fid]
             placement = frame.placement * pin.SE3(np.asarray(T_ee_obj, dtype=float))  # joint <- obj
             gid = gm.addGeometryObject(
-                pin.GeometryObject(f"carried_{name}", frame.parentJoint, fid, placement, body.bvh)
+                pin.GeometryObject(f"carried_{name}", frame.parentJoint, fid, placement, world.padded(body))
             )
             obj_ids[name] = gid
-            hand_links[name] = _hand_links(robot, arm)
-            pairs += [(gid, t, cfg.scene_margin_m) for t in world._tiles]
+            hand = _hand_joints(robot, arm)
+            pairs += [(gid, t, cfg.scene_margin_m) for t in tiles]
             pairs += [(gid, obj_ids[o], cfg.object_margin_m) for o in placed]
             pairs += [
                 (i, gid, cfg.object_margin_m)
-                for i in range(n_rob)
-                if world._link_of[i] not in hand_links[name]
+                for i in bodies
+                if world._body_joint[i - bodies.start] not in hand
             ]
         for a, b, _ in pairs:
             gm.addCollisionPair(pin.CollisionPair(a, b))
@@ -186,7 +275,9 @@ class CollisionQuery:
     def in_collision(self, q: FloatArray, ignore: frozenset[str] = frozenset()) -> bool:
         """True if any checked pair is closer than its margin at ``q``; objects in ``ignore`` are skipped."""
         self._set_disabled(ignore)
-        return bool(pin.computeCollisions(self.robot.model, self.data, self._manager, q, True))
+        if pin.computeCollisions(self.robot.model, self.data, self._manager, q, True):
+            return True
+        return self.self_collision and self.world.self_collides(q)
 
     def colliding_pairs(self, q: FloatArray, ignore: frozenset[str] = frozenset()) -> list[tuple[str, str]]:
         """Names of the colliding geometry pairs at ``q`` (narrow phase over every active pair)."""
@@ -198,11 +289,12 @@ class CollisionQuery:
             if gd.activeCollisionPairs[k] and res.isCollision():
                 p = gm.collisionPairs[k]
                 out.append((self._names[p.first], self._names[p.second]))
-        return out
+        return out + (self.world.self_colliding_pairs(q) if self.self_collision else [])
 
 
 def _self_margins(robot: Robot, checker: SelfCollisionChecker) -> list[float]:
-    """Per self-collision pair: ``SELF_MARGIN_M``, or 0 for pairs already that close in the neutral, the
+    """Per self-collision pair (the checker (and a real controller) sees convex hulls of the links, which
+    are larger than their meshes): ``SELF_MARGIN_M``, or 0 for pairs already that close in the neutral, the
     carried or the navigation posture (links two joints apart along an arm, always near each other)."""
     gm = checker.geom_model.copy()
     gd = pin.GeometryData(gm)
@@ -216,12 +308,19 @@ def _self_margins(robot: Robot, checker: SelfCollisionChecker) -> list[float]:
     return [0.0 if k in close else SELF_MARGIN_M for k in range(len(gm.collisionPairs))]
 
 
-def _hand_links(robot: Robot, arm: str) -> set[str]:
-    """Links of the arm's hand: the wrist link and every link below it in the kinematic tree."""
+def _hand_joints(robot: Robot, arm: str) -> set[int]:
+    """Joints of the arm's hand: the wrist link's joint and every joint below it in the kinematic tree."""
     model = robot.model
     wrist = robot.model.frames[robot.frame_id(robot.spec.arms[arm].wrist_link)].parentJoint
     below = {wrist}
     for j in range(wrist + 1, model.njoints):
         if model.parents[j] in below:
             below.add(j)
-    return {str(f.name) for f in model.frames if f.parentJoint in below}
+    return below
+
+
+def _geometry_model(geoms: list[pin.GeometryObject]) -> pin.GeometryModel:
+    gm = pin.GeometryModel()
+    for g in geoms:
+        gm.addGeometryObject(g)
+    return gm

@@ -137,7 +137,8 @@ class PlannerConfig:
     ik_rot_tol_deg: float = 1.0
     base_path: BasePathConfig = BasePathConfig()
     # body-aware base paths (services/planning/body_path.py), tried after the whole-sweep disc; None: off
-    body_path: BodyPathConfig | None = BodyPathConfig(max_iters=1500, time_limit_s=0.4, near_ends_m=0.6)
+    # bounded by iterations (the same answer on any machine); the time limit is only a cap
+    body_path: BodyPathConfig | None = BodyPathConfig(max_iters=1500, time_limit_s=5.0, near_ends_m=0.6)
     joint_path: JointPathConfig = JointPathConfig()
     base_v_max: float = 0.5
     base_w_max: float = math.radians(45.0)

@@ -81,7 +81,11 @@ def planner_config(p: PlanningSpec, cse: CSESpec | None = None) -> PlannerConfig
         ik_pos_tol_m=p.ik.position_tolerance_m,
         ik_rot_tol_deg=p.ik.rotation_tolerance_deg,
         base_path=BasePathConfig(time_limit_s=p.base_rrt.time_limit_s, range_m=p.base_rrt.range_m),
-        joint_path=JointPathConfig(time_limit_s=p.arm_rrt.time_limit_s, range_rad=p.arm_rrt.range_rad),
+        joint_path=JointPathConfig(
+            max_checks=p.arm_rrt.max_checks,
+            time_limit_s=p.arm_rrt.time_limit_s,
+            range_rad=p.arm_rrt.range_rad,
+        ),
         base_v_max=p.base_limits.linear_velocity_m_s,
         base_w_max=math.radians(p.base_limits.angular_velocity_deg_s),
         base_a_max=p.base_limits.linear_acceleration_m_s2,
