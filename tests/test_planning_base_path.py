@@ -225,6 +225,26 @@ def test_blocked_corridor_forces_a_detour_through_the_gap() -> None:
     assert bound - 2 * RES < length < 1.15 * bound
 
 
+def test_goals_near_an_earlier_answer_reuse_its_way_through_the_gap() -> None:
+    g = _corridor()
+    start = np.array([-1.5, -1.5])
+    previous: list[np.ndarray] = []
+    first = plan_base_path(g, start, (-1.5, 1.5), RADIUS, previous=previous)
+    assert first.reason == "ok" and len(previous) == 1  # a search's answer is kept
+    assert previous[0] is first.waypoints
+    for goal in (np.array([-1.2, 1.6]), np.array([-1.8, 1.2]), np.array([0.0, 1.5])):
+        r = plan_base_path(g, start, goal, RADIUS, previous=previous)
+        assert r.reason == "ok" and r.waypoints is not None
+        w = r.waypoints
+        np.testing.assert_array_equal(w[0], start)
+        np.testing.assert_array_equal(w[-1], goal)
+        assert all(g.segment_free(w[i], w[i + 1], RADIUS) for i in range(len(w) - 1))
+        assert len(previous) == 1  # reused: no new search
+    # another start does not reuse the first start's answers
+    other = plan_base_path(g, (1.5, -1.5), (-1.5, 1.5), RADIUS, previous=previous)
+    assert other.reason == "ok" and len(previous) == 2
+
+
 def test_start_or_goal_in_collision_and_walled_off_goal() -> None:
     g = _corridor()
     assert plan_base_path(g, (-1.5, -1.5), (-1.0, 0.0), RADIUS).reason == "goal_in_collision"

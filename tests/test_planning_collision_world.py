@@ -22,7 +22,7 @@ from services.planning.collision_world import (
     scene_tiles,
 )
 from services.robots.collision import SelfCollisionChecker
-from services.robots.model import Robot, load_robot
+from services.robots.model import BASE_NQ, Robot, load_robot
 from services.scenes.mesh_collision import MeshBody, bvh_from_arrays
 
 
@@ -151,3 +151,39 @@ def test_queries_answer_like_every_link_pair_checked_one_by_one(case: str) -> No
             )
         hits.append(ref)
     assert 0.15 < np.mean(hits) < 0.85  # the configurations exercise both answers
+
+
+@pytest.mark.parametrize("moving", [("arm_right",), ("arm_left", "torso")])
+def test_a_moving_joints_query_answers_like_the_full_one_around_a_free_posture(
+    moving: tuple[str, ...],
+) -> None:
+    robot = load_robot("tiago_dual")
+    world = CollisionWorld(robot, _scene())
+    can = trimesh.creation.cylinder(radius=0.033, height=0.12)
+    T_ee = np.eye(4)
+    T_ee[:3, 3] = (0.0, 0.0, 0.08)
+    carried = {"can": ("right", _body(can), T_ee)}
+    names = [
+        j
+        for m in moving
+        for j in (robot.spec.torso if m == "torso" else robot.spec.arms[m.split("_")[1]].joints)
+    ]
+    full = world.query({}, carried)
+    part = world.query({}, carried, moving=frozenset(names))
+    n_full = len(full.geom_model.collisionPairs) + len(world._self_pairs(None).model.collisionPairs)
+    n_part = len(part.geom_model.collisionPairs) + len(
+        world._self_pairs(frozenset(names)).model.collisionPairs
+    )
+    assert n_part < n_full
+    ref = robot.q((0.0, 0.0, 0.0), robot.navigation_joints())
+    assert not full.in_collision(ref)
+    idx = robot.joint_indices(names)
+    rng = np.random.default_rng(3)
+    hits = []
+    for _ in range(150):
+        q = ref.copy()
+        q[BASE_NQ + np.asarray(idx)] = robot.random_joints(rng)[idx]
+        hit = full.in_collision(q)
+        assert part.in_collision(q) == hit
+        hits.append(hit)
+    assert 0.1 < np.mean(hits) < 0.9

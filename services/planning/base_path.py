@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -165,12 +166,30 @@ def _ompl_solve(
         ou.setLogLevel(previous_level)
 
 
+def reuse_path(
+    grid: OccupancyGrid2D, previous: Sequence[FloatArray], goal: FloatArray, radius_m: float
+) -> FloatArray | None:
+    """A path to ``goal`` grown from earlier answers from the same start (each (K, 2), edges free at
+    ``radius_m``): the first whose points (one every 2 cells) reach the goal by one free straight edge,
+    from the point farthest along it, shortcut greedily; None if none does."""
+    for path in previous:
+        dense = _densify(path, 2.0 * grid.resolution_m)
+        for i in range(len(dense) - 1, -1, -1):
+            if grid.segment_free(dense[i], goal, radius_m):
+                out = _shortcut(grid, np.vstack([dense[: i + 1], goal[None]]), radius_m)
+                if out is not None and _edges_free(grid, out, radius_m):
+                    return out
+                break
+    return None
+
+
 def plan_base_path(
     grid: OccupancyGrid2D,
     start_xy: NDArray[np.floating] | tuple[float, float],
     goal_xy: NDArray[np.floating] | tuple[float, float],
     radius_m: float,
     cfg: BasePathConfig = BasePathConfig(),
+    previous: list[FloatArray] | None = None,
 ) -> BasePathResult:
     """Collision-free xy polyline for a round base of ``radius_m`` from ``start_xy`` to ``goal_xy``.
 
@@ -178,6 +197,10 @@ def plan_base_path(
     the footprint is the base's circumscribed disc. The solution is simplified by OMPL, then
     shortcut greedily with straight lines; every returned edge passes
     :meth:`OccupancyGrid2D.segment_free` (a path is never returned otherwise).
+
+    ``previous``: RRT-Connect answers from this start on this grid at this radius (the planner's goals
+    around one object share most of their way): a goal one straight edge away from one of them reuses
+    it (:func:`reuse_path`) instead of a new search; a new search's answer is appended.
     """
     t0 = time.perf_counter()
     start = _as_xy(start_xy, "start_xy")
@@ -198,6 +221,10 @@ def plan_base_path(
         return done(np.stack([start, goal]), "ok")
     if grid.segment_free(start, goal, radius_m):
         return done(np.stack([start, goal]), "ok")
+    if previous:
+        reused = reuse_path(grid, [p for p in previous if np.array_equal(p[0], start)], goal, radius_m)
+        if reused is not None:
+            return done(reused, "ok")
 
     solved = _ompl_solve(grid, start, goal, radius_m, cfg)
     if solved is None:
@@ -213,6 +240,8 @@ def plan_base_path(
         if path is None:
             path = _shortcut(grid, candidate, radius_m)
         if path is not None and _edges_free(grid, path, radius_m):
+            if previous is not None:
+                previous.append(path)
             return done(path, "ok")
     # OMPL's motion checks sample other points than segment_free: a corner of a blocked cell clipped
     # between its samples can split the two. Densify the raw path and shortcut that instead.
@@ -220,6 +249,8 @@ def plan_base_path(
     if np.all(grid.free(dense, radius_m)):
         path = _shortcut_forward(grid, dense, radius_m)
         if path is not None and _edges_free(grid, path, radius_m):
+            if previous is not None:
+                previous.append(path)
             return done(path, "ok")
     return done(None, "no_path")
 

@@ -133,15 +133,21 @@ class CollisionWorld:
         self.robot = robot
         self.cfg = cfg
         checker = self_checker or SelfCollisionChecker(robot)
-        # self pairs: the link geometries, margins per pair, one broadphase shared by every query
-        self._self_model = checker.geom_model.copy()
-        self._self_data = pin.GeometryData(self._self_model)
-        for k, m in enumerate(_self_margins(robot, checker)):
-            self._self_data.collisionRequests[k].security_margin = m
-        self._self_manager = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(
-            robot.model, self._self_model, self._self_data
-        )
+        # self pairs: the link geometries, margins per pair, broadphases shared by every query (one per
+        # set of moving joints)
+        self._links = checker.geom_model
+        self._self_margin = _self_margins(robot, checker)
+        self._self: dict[frozenset[str] | None, _SelfPairs] = {}
+        self._self_data = self._self_pairs(None).data
         self._self_kin = robot.new_data()
+        # pinocchio joints from each joint up to the root (the planar base's joint included)
+        self._chain: list[frozenset[int]] = []
+        for j in range(robot.model.njoints):
+            up = set()
+            while j > 0:
+                up.add(j)
+                j = robot.model.parents[j]
+            self._chain.append(frozenset(up))
         # the world's pairs: joint bodies [0, n_bodies), then scene tiles
         bodies = joint_bodies(list(checker.geom_model.geometryObjects))
         self.pad_m = max(cfg.scene_margin_m, cfg.object_margin_m)
@@ -163,14 +169,53 @@ class CollisionWorld:
             hit = self._padded[id(body)] = (body, padded_bvh(v, f, self.pad_m))
         return hit[1]
 
-    def self_collides(self, q: FloatArray) -> bool:
-        """True if two robot links are closer than their pair's margin at ``q`` (not thread-safe: one
-        world per worker)."""
-        return bool(pin.computeCollisions(self.robot.model, self._self_kin, self._self_manager, q, True))
+    def varies(self, joint_a: int, joint_b: int, moving: frozenset[int] | None) -> bool:
+        """Whether geometries on pinocchio joints ``joint_a`` and ``joint_b`` (0: the world) can move
+        relative to each other when only the joints ``moving`` (pinocchio ids; None: every joint and the
+        base) move: some moving joint lies on one's chain to the root and not on the other's."""
+        if moving is None:
+            return True
+        return bool((self._chain[joint_a] ^ self._chain[joint_b]) & moving)
 
-    def self_colliding_pairs(self, q: FloatArray) -> list[tuple[str, str]]:
+    def joint_ids(self, moving: frozenset[str] | None) -> frozenset[int] | None:
+        """Pinocchio joint ids of the robot joints named ``moving`` (None stays None)."""
+        if moving is None:
+            return None
+        return frozenset(int(self.robot.model.getJointId(n)) for n in moving)
+
+    def _self_pairs(self, moving: frozenset[str] | None) -> _SelfPairs:
+        hit = self._self.get(moving)
+        if hit is None:
+            ids = self.joint_ids(moving)
+            links = self._links
+            gm = links.copy()
+            gm.removeAllCollisionPairs()
+            margins = []
+            for pair, m in zip(links.collisionPairs, self._self_margin, strict=True):
+                a, b = links.geometryObjects[pair.first], links.geometryObjects[pair.second]
+                if self.varies(a.parentJoint, b.parentJoint, ids):
+                    gm.addCollisionPair(pair)
+                    margins.append(m)
+            gd = pin.GeometryData(gm)
+            for k, m in enumerate(margins):
+                gd.collisionRequests[k].security_margin = m
+            manager = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(self.robot.model, gm, gd)
+            hit = self._self[moving] = _SelfPairs(gm, gd, manager)
+        return hit
+
+    def self_collides(self, q: FloatArray, moving: frozenset[str] | None = None) -> bool:
+        """True if two robot links are closer than their pair's margin at ``q``; with ``moving`` (joint
+        names) only the pairs those joints move relative to each other (see :meth:`query`). Not
+        thread-safe: one world per worker."""
+        manager = self._self_pairs(moving).manager
+        return bool(pin.computeCollisions(self.robot.model, self._self_kin, manager, q, True))
+
+    def self_colliding_pairs(
+        self, q: FloatArray, moving: frozenset[str] | None = None
+    ) -> list[tuple[str, str]]:
         """Names of the self-colliding link geometry pairs at ``q``."""
-        gm, gd = self._self_model, self._self_data
+        pairs = self._self_pairs(moving)
+        gm, gd = pairs.model, pairs.data
         pin.computeCollisions(self.robot.model, self._self_kin, gm, gd, q, False)
         return [
             (gm.geometryObjects[p.first].name, gm.geometryObjects[p.second].name)
@@ -184,12 +229,17 @@ class CollisionWorld:
         carried: dict[str, tuple[str, MeshBody, FloatArray]] | None = None,
         margins: tuple[float, float] | None = None,
         self_collision: bool = True,
+        moving: frozenset[str] | None = None,
     ) -> CollisionQuery:
         """A query object for one configuration of the world: ``placed`` objects (static, ``T_world_obj``)
         and ``carried`` ones (``arm``, body, ``T_ee_obj``) attached to that arm's end-effector frame.
         ``self_collision=False`` leaves out the robot's self pairs (thousands): for a robot that only moves
-        its base (held joints: self-collision does not change with the base pose)."""
-        return CollisionQuery(self, placed or {}, carried or {}, margins, self_collision)
+        its base (held joints: self-collision does not change with the base pose).
+
+        ``moving`` (robot joint names; None: all and the base) keeps only the pairs whose relative pose
+        those joints change: exact for configurations that differ only in them from one the full query
+        finds free (an arm's joint-space search from a checked start, the base parked)."""
+        return CollisionQuery(self, placed or {}, carried or {}, margins, self_collision, moving)
 
 
 class CollisionQuery:
@@ -202,9 +252,11 @@ class CollisionQuery:
         carried: dict[str, tuple[str, MeshBody, FloatArray]],
         margins: tuple[float, float] | None = None,
         self_collision: bool = True,
+        moving: frozenset[str] | None = None,
     ):
         """``margins`` (scene, objects) override the config's clearances (e.g. 0 for the replayed contact);
-        ``self_collision`` False drops the self pairs (see :meth:`CollisionWorld.query`)."""
+        ``self_collision`` False drops the self pairs, ``moving`` the pairs those joints do not move (see
+        :meth:`CollisionWorld.query`)."""
         robot = world.robot
         cfg = world.cfg
         if margins is not None:
@@ -214,6 +266,7 @@ class CollisionQuery:
         self.robot = robot
         self.world = world
         self.self_collision = self_collision
+        self.moving = moving
         gm = world._base.copy()
         bodies, tiles = world.bodies, world.tiles
         self._object_pairs: dict[str, list[int]] = {}
@@ -243,6 +296,9 @@ class CollisionQuery:
                 for i in bodies
                 if world._body_joint[i - bodies.start] not in hand
             ]
+        ids = world.joint_ids(moving)
+        geoms = gm.geometryObjects
+        pairs = [pr for pr in pairs if world.varies(geoms[pr[0]].parentJoint, geoms[pr[1]].parentJoint, ids)]
         for a, b, _ in pairs:
             gm.addCollisionPair(pin.CollisionPair(a, b))
         self.geom_model = gm
@@ -277,7 +333,7 @@ class CollisionQuery:
         self._set_disabled(ignore)
         if pin.computeCollisions(self.robot.model, self.data, self._manager, q, True):
             return True
-        return self.self_collision and self.world.self_collides(q)
+        return self.self_collision and self.world.self_collides(q, self.moving)
 
     def colliding_pairs(self, q: FloatArray, ignore: frozenset[str] = frozenset()) -> list[tuple[str, str]]:
         """Names of the colliding geometry pairs at ``q`` (narrow phase over every active pair)."""
@@ -289,7 +345,14 @@ class CollisionQuery:
             if gd.activeCollisionPairs[k] and res.isCollision():
                 p = gm.collisionPairs[k]
                 out.append((self._names[p.first], self._names[p.second]))
-        return out + (self.world.self_colliding_pairs(q) if self.self_collision else [])
+        return out + (self.world.self_colliding_pairs(q, self.moving) if self.self_collision else [])
+
+
+@dataclass(frozen=True)
+class _SelfPairs:
+    model: pin.GeometryModel
+    data: pin.GeometryData
+    manager: pin.BroadPhaseManager_DynamicAABBTreeCollisionManager
 
 
 def _self_margins(robot: Robot, checker: SelfCollisionChecker) -> list[float]:

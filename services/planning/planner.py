@@ -116,7 +116,7 @@ DRIVEN_FLOOR_MARGIN_M = 0.12  # the floor a little beyond the demo robot's footp
 HEAD_LIMIT_MARGIN_RAD = 0.05
 
 
-QUERY_CACHE = 8  # collision queries kept per planner (TrajectoryPlanner._query)
+QUERY_CACHE = 16  # collision queries kept per planner (TrajectoryPlanner._query)
 REPLAY_POS_TOL_M = 1e-4  # per-frame replay IK tolerances (see TrajectoryPlanner._replay_ik_config)
 REPLAY_ROT_TOL_RAD = 1e-3
 
@@ -269,6 +269,8 @@ class TrajectoryPlanner:
         # the grids of the contact being planned (see _plan_contact): with every task object, and without
         # the contact's own target (where the robot parks next to it)
         self._grid = self._grid_goal = world.grid
+        # base RRT-Connect answers of that contact from where its navigation starts (plan_base_path reuses)
+        self._base_rrt_paths: dict[tuple[str, float], list[FloatArray]] = {}
         self._discs: dict[bytes, BodyDiscs] = {}
         self._swept: dict[bytes, float] = {}
         # collision queries by world configuration (object poses, carried objects, margins): building one
@@ -416,18 +418,24 @@ class TrajectoryPlanner:
         return with_obstacles(self.world.grid, footprints) if footprints else self.world.grid
 
     def _query(
-        self, state: _State, margin_m: float | None = None, self_collision: bool = True
+        self,
+        state: _State,
+        margin_m: float | None = None,
+        self_collision: bool = True,
+        moving: frozenset[str] | None = None,
     ) -> CollisionQuery:
         """Collision query for the world as ``state`` has it: objects not in a hand placed, carried ones on
         their hands; clearances ``margin_m`` from the scene and objects (default: the config's); without
-        the robot's self pairs when ``self_collision`` is False. The last :data:`QUERY_CACHE` distinct
-        ones are kept (a query answers for exactly the configuration it was built for)."""
+        the robot's self pairs when ``self_collision`` is False; only the pairs the joints ``moving`` move
+        (see :meth:`CollisionWorld.query`). The last :data:`QUERY_CACHE` distinct ones are kept (a query
+        answers for exactly the configuration it was built for)."""
         placed = {n: T for n, T in state.objects.items() if n not in state.carried}
         key = (
             tuple((n, np.asarray(T, float).tobytes()) for n, T in sorted(placed.items())),
             tuple((n, arm, np.asarray(T, float).tobytes()) for n, (arm, T) in sorted(state.carried.items())),
             margin_m,
             self_collision,
+            moving,
         )
         query = self._queries.get(key)
         if query is not None:
@@ -438,6 +446,7 @@ class TrajectoryPlanner:
             {n: (arm, self.solids[n], T) for n, (arm, T) in state.carried.items()},
             margins=None if margin_m is None else (margin_m, margin_m),
             self_collision=self_collision,
+            moving=moving,
         )
         self._queries[key] = query
         if len(self._queries) > QUERY_CACHE:
@@ -501,6 +510,7 @@ class TrajectoryPlanner:
         # grid's cell-conservative outline would push every base out of reach (the exact 3-D gates decide)
         grid = self._grid = self._grid_with_objects(state)
         goal_grid = self._grid_goal = self._grid_with_objects(state, exclude=c.object)
+        self._base_rrt_paths = {}
         drive_discs = self._drive_discs(state)
         # a disc clears the grid's obstacle band when its clearance exceeds its radius by the sweep's margin
         # plus a cell's diagonal (the grid measures between cell centres; the disc's centre and an
@@ -668,7 +678,8 @@ class TrajectoryPlanner:
         straight_in = goal_grid.segment_free(pre, cand[:2], self.radius)
         for i, r in enumerate(np.linspace(r_swept, self.radius, 3)):
             if straight_in and grid.free(pre[None], r)[0] and grid.free(state.base[None, :2], r)[0]:
-                path = plan_base_path(grid, state.base[:2], pre, float(r), cfg.base_path)
+                reuse = self._base_rrt_paths.setdefault(("grid", float(r)), [])
+                path = plan_base_path(grid, state.base[:2], pre, float(r), cfg.base_path, reuse)
                 if path.waypoints is not None:
                     yield np.vstack([path.waypoints, cand[None, :2]])
             if i == 0 and cfg.body_path is not None:
@@ -686,7 +697,8 @@ class TrajectoryPlanner:
                         yield np.vstack([res.waypoints, cand[None, :2]])
         for r in (0.5 * (r_swept + self.radius), self.radius):
             if goal_grid.free(state.base[None, :2], r)[0]:
-                path = plan_base_path(goal_grid, state.base[:2], cand[:2], float(r), cfg.base_path)
+                reuse = self._base_rrt_paths.setdefault(("goal_grid", float(r)), [])
+                path = plan_base_path(goal_grid, state.base[:2], cand[:2], float(r), cfg.base_path, reuse)
                 if path.waypoints is not None:
                     yield path.waypoints
 
@@ -837,9 +849,11 @@ class TrajectoryPlanner:
         # arm approach
         t = time.perf_counter()
         q_goal = cand["q_ik"]  # the look-at posture the replay was computed from
-        idx = self.robot.joint_indices(
-            [*self.robot.spec.torso, *(j for a in c.arms for j in self.robot.spec.arms[a].joints)]
-        )
+        moving = [*self.robot.spec.torso, *(j for a in c.arms for j in self.robot.spec.arms[a].joints)]
+        idx = self.robot.joint_indices(moving)
+        # the arm search moves only these joints, the base parked: the pairs they do not move are checked
+        # once, at the start
+        arm_query = self._query(state, 0.0, moving=frozenset(moving))
         head_idx = self.robot.joint_indices(self.robot.spec.head)
         j0 = state.joints.copy()
         goal_j = q_goal[BASE_NQ:]
@@ -856,14 +870,23 @@ class TrajectoryPlanner:
                 for a in c.arms
             )
 
+        def ignored(q: FloatArray) -> frozenset[str]:
+            return near_ignore if approach_near(q) else approach_ignore
+
         def free(q: FloatArray) -> bool:
-            return not query.in_collision(q, ignore=near_ignore if approach_near(q) else approach_ignore)
+            return not arm_query.in_collision(q, ignore=ignored(q))
 
         def valid(x: FloatArray) -> bool:
             jj = j0.copy()
             jj[idx] = x
             jj[head_idx] = goal_j[head_idx]
             return free(self._q(state.base, jj))
+
+        q_start = j0.copy()
+        q_start[head_idx] = goal_j[head_idx]
+        q_start_full = self._q(state.base, q_start)
+        if query.in_collision(q_start_full, ignore=ignored(q_start_full)):
+            raise _Fail("arm_plan", f"contact {k}: the arm approach starts in collision")
 
         lo, hi = self.robot.lower_limits[idx], self.robot.upper_limits[idx]
         via = [self.robot.carried_joints(j0)[idx]]  # the acting arms up in the demo's free-space posture
@@ -950,8 +973,12 @@ class TrajectoryPlanner:
         goal = robot.navigation_joints(state.joints)
         if np.allclose(goal[idx], state.joints[idx], atol=1e-6):
             return 0
-        query = self._query(state, 0.0)
         j0 = state.joints.copy()
+        if self._query(state, 0.0).in_collision(self._q(state.base, j0)):
+            raise _Fail("arm_plan", f"contact {k}: the arm retreat starts in collision")
+        # only the acting arms move, the base parked: the pairs they do not move were checked just now
+        arms = frozenset(j for a in c.arms for j in robot.spec.arms[a].joints)
+        query = self._query(state, 0.0, moving=arms)
 
         def valid(x: FloatArray) -> bool:
             jj = j0.copy()
