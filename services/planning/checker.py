@@ -403,6 +403,8 @@ class TrajectoryChecker:
         # resetBasePositionAndOrientation places the base's inertial frame: compose with its offset
         dyn = p.getDynamicsInfo(self.body, -1, physicsClientId=c)
         self._T_base_inertial = poses_from_pybullet(np.asarray(dyn[3]), np.asarray(dyn[4]))
+        self._base_inertial = (list(dyn[3]), list(dyn[4]))
+        self._joint_values: dict[int, float] = {}  # what the robot's joints were last reset to
         self._gripper_joints = {
             arm: [j for j in spec.gripper.joints if j in self.joint_index]
             for arm, spec in self.robot.spec.arms.items()
@@ -487,18 +489,25 @@ class TrajectoryChecker:
     def _set_base(self, base: FloatArray) -> None:
         """Planar base pose ``(x, y, yaw)`` (world); pybullet places the base's inertial frame."""
         x, y, yaw = (float(v) for v in base)
-        T = np.eye(4)
-        T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
-        T[:2, 3] = (x, y)
-        T = T @ self._T_base_inertial
-        p.resetBasePositionAndOrientation(
-            self.body, T[:3, 3].tolist(), matrix_to_quat_xyzw(T[:3, :3]).tolist(), physicsClientId=self.client
+        pos, orn = p.multiplyTransforms(
+            (x, y, 0.0), (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)), *self._base_inertial
         )
+        p.resetBasePositionAndOrientation(self.body, pos, orn, physicsClientId=self.client)
+
+    def _set_joints(self, idx: list[int], values: list[float]) -> None:
+        """Reset the joints at pybullet indices ``idx`` whose value changed since they were last set."""
+        last = self._joint_values
+        changed = [(j, v) for j, v in zip(idx, values, strict=True) if last.get(j) != v]
+        if changed:
+            p.resetJointStatesMultiDof(
+                self.body, [j for j, _ in changed], [[v] for _, v in changed], physicsClientId=self.client
+            )
+            last.update(changed)
 
     def _set_robot(self, base: FloatArray, joints: FloatArray, idx: list[int]) -> None:
         """Base pose and the joints at pybullet joint indices ``idx``."""
         self._set_base(base)
-        p.resetJointStatesMultiDof(self.body, idx, [[float(v)] for v in joints], physicsClientId=self.client)
+        self._set_joints(idx, [float(v) for v in joints])
 
     def _reset_posture(self) -> None:
         """Neutral joints and open hands: nothing a trajectory leaves out keeps a previous check's value."""
@@ -517,12 +526,7 @@ class TrajectoryChecker:
             if not names:
                 continue
             values = self.robot.gripper_joint_values(arm, closure)
-            p.resetJointStatesMultiDof(
-                self.body,
-                [self.joint_index[j] for j in names],
-                [[float(values[j])] for j in names],
-                physicsClientId=self.client,
-            )
+            self._set_joints([self.joint_index[j] for j in names], [float(values[j]) for j in names])
 
     def link_poses(self, links: list[int]) -> FloatArray:
         """(L, 4, 4) ``T_world_link`` (URDF link frames) of the current state, by pybullet FK."""
@@ -628,6 +632,8 @@ class TrajectoryChecker:
                 grip_last = grip
             for name in objects:
                 T = traj.objects[name][i]
+                if i > 0 and np.array_equal(T, traj.objects[name][i - 1]):
+                    continue  # standing still: pybullet has it there
                 p.resetBasePositionAndOrientation(
                     self.object_bodies[name],
                     T[:3, 3].tolist(),

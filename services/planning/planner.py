@@ -816,13 +816,12 @@ class TrajectoryPlanner:
             )
         # the approach ends at the replayed window's first posture, itself checked for penetration only
         query = self._query(state, 0.0)
-        sweep = self._sweep_query(state)
         drift = self._arm_drift(len(base), state.joints)
         nav_joints = None
         tries = 0
         while drift is not None:
             try:
-                nav_joints = self._navigation_joints(k, base, state.joints, p_obj, sweep, drift.offsets)
+                nav_joints = self._navigation_joints(k, base, state.joints, p_obj, state, drift.offsets)
                 break
             except _Fail:
                 assert self._cse is not None and self._cse.cfg.arm_drift is not None
@@ -835,7 +834,7 @@ class TrajectoryPlanner:
                     else None
                 )
         if nav_joints is None:
-            nav_joints = self._navigation_joints(k, base, state.joints, p_obj, sweep, None)
+            nav_joints = self._navigation_joints(k, base, state.joints, p_obj, state, None)
         elif drift is not None:
             events.append(drift.event(k, roll.n))
         start = roll.n
@@ -1304,14 +1303,27 @@ class TrajectoryPlanner:
         base: FloatArray,
         joints0: FloatArray,
         p_obj: FloatArray,
-        sweep: CollisionQuery,
+        state: _State,
         offsets: FloatArray | None,
     ) -> FloatArray:
         """Joints (N, J) along the navigation ``base`` (N, 3): ``joints0`` plus ``offsets`` (N, J, the arm
-        drift; None: none), the head looking at ``p_obj``, every frame checked with ``sweep``."""
+        drift; None: none), the head looking at ``p_obj``, every frame checked as the driving sweep
+        (:meth:`_sweep_query` of ``state``'s objects)."""
+        sweep = self._sweep_query(state)
         nav_joints = []
         joints = joints0.copy()
         head = self.robot.spec.head_camera
+        # arms held, only the head turns: of the self pairs only the head's can change (all are checked on
+        # the first frame); the robot against the world is checked in full on every frame
+        world_only = self._query(state, SWEEP_MARGIN_M, self_collision=False)
+        head_joints = frozenset(self.robot.spec.head)
+
+        def collides(q: FloatArray, i: int) -> bool:
+            if offsets is not None:
+                return sweep.in_collision(q)
+            moving = head_joints if i > 0 else None
+            return world_only.in_collision(q) or self.world.collision.self_collides(q, moving)
+
         for i, b in enumerate(base):
             if offsets is None:
                 q = look_at(self.robot, self.data, self._q(b, joints), head, p_obj)
@@ -1323,7 +1335,7 @@ class TrajectoryPlanner:
                 joints[self._head_idx] = (
                     head_now  # the head carries on from frame to frame; the drift does not
                 )
-            if sweep.in_collision(q):
+            if collides(q, i):
                 raise _Fail(
                     "collision",
                     f"contact {k}: the navigation sweep collides at base {np.round(b, 2)}: "

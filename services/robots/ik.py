@@ -9,6 +9,7 @@ angle of ``R_ee^T R_target`` in radians.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -257,27 +258,29 @@ def look_at(
     the direction to the point, over ``joints`` (the registry's head joints by default),
     within joint limits. Other coordinates of ``q`` are unchanged.
     """
-    from services.robots.kinematics import camera_pose
-
     names = joints if joints is not None else robot.spec.head
     idx_j = np.asarray(robot.joint_indices(names))
     cols = BASE_NV + idx_j
-    frame = robot.camera(camera).frame
+    qi = BASE_NQ + idx_j
+    lo, hi = robot.lower_limits[idx_j], robot.upper_limits[idx_j]
+    fid = robot.frame_id(robot.camera(camera).frame)
+    T_frame_cam = robot.T_frame_cam(camera)
+    target = np.asarray(p_world, dtype=float)
     q = q.copy()
     for _ in range(iters):
-        T = camera_pose(robot, data, q, camera)
-        d = np.asarray(p_world, dtype=float) - T[:3, 3]
-        d /= max(float(np.linalg.norm(d)), 1e-9)
-        err = np.cross(T[:3, 2], d)
-        if np.linalg.norm(err) < 1e-4 and T[:3, 2] @ d > 0:
+        # one forward kinematics pass per iteration: the Jacobian's also places the camera's frame
+        J_full = pin.computeFrameJacobian(robot.model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+        T = data.oMf[fid].homogeneous @ T_frame_cam
+        z = T[:3, 2]
+        d = target - T[:3, 3]
+        d /= max(math.sqrt(float(d @ d)), 1e-9)
+        err = np.array([z[1] * d[2] - z[2] * d[1], z[2] * d[0] - z[0] * d[2], z[0] * d[1] - z[1] * d[0]])
+        facing = float(z @ d)
+        n_err = math.sqrt(float(err @ err))
+        if n_err < 1e-4 and facing > 0:
             break
-        if T[:3, 2] @ d < 0:  # pointing away: rotate by a big step about any perpendicular axis
-            err = err / max(float(np.linalg.norm(err)), 1e-9)
-        J = pin.computeFrameJacobian(robot.model, data, q, robot.frame_id(frame), pin.LOCAL_WORLD_ALIGNED)[
-            3:, cols
-        ]
-        dq = np.linalg.lstsq(J, err, rcond=None)[0]
-        q[BASE_NQ + idx_j] = np.clip(
-            q[BASE_NQ + idx_j] + np.clip(dq, -0.5, 0.5), robot.lower_limits[idx_j], robot.upper_limits[idx_j]
-        )
+        if facing < 0:  # pointing away: rotate by a big step about any perpendicular axis
+            err = err / max(n_err, 1e-9)
+        dq = np.linalg.lstsq(J_full[3:, cols], err, rcond=None)[0]
+        q[qi] = np.clip(q[qi] + np.clip(dq, -0.5, 0.5), lo, hi)
     return q
