@@ -405,6 +405,7 @@ class TrajectoryChecker:
         self._T_base_inertial = poses_from_pybullet(np.asarray(dyn[3]), np.asarray(dyn[4]))
         self._base_inertial = (list(dyn[3]), list(dyn[4]))
         self._joint_values: dict[int, float] = {}  # what the robot's joints were last reset to
+        self._base_pose: tuple[float, float, float] | None = None  # and its base
         self._gripper_joints = {
             arm: [j for j in spec.gripper.joints if j in self.joint_index]
             for arm, spec in self.robot.spec.arms.items()
@@ -489,6 +490,9 @@ class TrajectoryChecker:
     def _set_base(self, base: FloatArray) -> None:
         """Planar base pose ``(x, y, yaw)`` (world); pybullet places the base's inertial frame."""
         x, y, yaw = (float(v) for v in base)
+        if self._base_pose == (x, y, yaw):
+            return  # parked (approach, replay, retreat): pybullet has it there
+        self._base_pose = (x, y, yaw)
         pos, orn = p.multiplyTransforms(
             (x, y, 0.0), (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)), *self._base_inertial
         )
