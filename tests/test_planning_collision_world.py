@@ -125,7 +125,7 @@ def test_queries_answer_like_every_link_pair_checked_one_by_one(case: str) -> No
     n_self = len(SelfCollisionChecker(robot).geom_model.collisionPairs)
     for k, m in enumerate(pair_margins):
         if k < n_self:  # self pairs: the planner's per-pair margins are 0 for always-close neighbours
-            m = world._self_data.collisionRequests[k].security_margin
+            m = world._self_pairs(None).data.collisionRequests[k].security_margin
             if not self_pairs:
                 gd.deactivateCollisionPair(k)
         elif margins is not None:

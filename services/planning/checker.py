@@ -402,7 +402,6 @@ class TrajectoryChecker:
                 p.resetJointState(self.body, self.joint_index[name], value, physicsClientId=c)
         # resetBasePositionAndOrientation places the base's inertial frame: compose with its offset
         dyn = p.getDynamicsInfo(self.body, -1, physicsClientId=c)
-        self._T_base_inertial = poses_from_pybullet(np.asarray(dyn[3]), np.asarray(dyn[4]))
         self._base_inertial = (list(dyn[3]), list(dyn[4]))
         self._joint_values: dict[int, float] = {}  # what the robot's joints were last reset to
         self._base_pose: tuple[float, float, float] | None = None  # and its base

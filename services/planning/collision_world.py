@@ -15,9 +15,9 @@ geometries on one rigid body; merged, the broadphase no longer visits their mutu
 (robot-vs-scene queries ~2.5x faster, same answers).
 
 Checked pairs: the robot's self-collision pairs (:class:`~services.robots.collision.SelfCollisionChecker`
-filtering: no adjacent links, none touching in the neutral posture), every robot link against every scene
-tile and every placed object, and carried objects (attached to an end-effector frame) against the scene,
-the placed objects and the robot's links other than the carrying hand's. Objects can be switched off per
+filtering: no adjacent links, none touching in the neutral posture), every robot body against every
+scene tile and every placed object, and carried objects (attached to an end-effector frame) against the
+scene, the placed objects and the robot's bodies other than the carrying hand's. Objects can be switched off per
 query (the target object while the hand is in contact with it).
 """
 
@@ -138,7 +138,6 @@ class CollisionWorld:
         self._links = checker.geom_model
         self._self_margin = _self_margins(robot, checker)
         self._self: dict[frozenset[str] | None, _SelfPairs] = {}
-        self._self_data = self._self_pairs(None).data
         self._self_kin = robot.new_data()
         # pinocchio joints from each joint up to the root (the planar base's joint included)
         self._chain: list[frozenset[int]] = []

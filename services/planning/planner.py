@@ -821,7 +821,7 @@ class TrajectoryPlanner:
         tries = 0
         while drift is not None:
             try:
-                nav_joints = self._navigation_joints(k, base, state.joints, p_obj, state, drift.offsets)
+                nav_joints = self._navigation_joints(k, base, p_obj, state, drift.offsets)
                 break
             except _Fail:
                 assert self._cse is not None and self._cse.cfg.arm_drift is not None
@@ -834,7 +834,7 @@ class TrajectoryPlanner:
                     else None
                 )
         if nav_joints is None:
-            nav_joints = self._navigation_joints(k, base, state.joints, p_obj, state, None)
+            nav_joints = self._navigation_joints(k, base, p_obj, state, None)
         elif drift is not None:
             events.append(drift.event(k, roll.n))
         start = roll.n
@@ -881,15 +881,13 @@ class TrajectoryPlanner:
             jj[head_idx] = goal_j[head_idx]
             return free(self._q(state.base, jj))
 
-        q_start = j0.copy()
-        q_start[head_idx] = goal_j[head_idx]
-        q_start_full = self._q(state.base, q_start)
-        if query.in_collision(q_start_full, ignore=ignored(q_start_full)):
+        j0[head_idx] = goal_j[head_idx]
+        q_start = self._q(state.base, j0)
+        if query.in_collision(q_start, ignore=ignored(q_start)):
             raise _Fail("arm_plan", f"contact {k}: the arm approach starts in collision")
 
         lo, hi = self.robot.lower_limits[idx], self.robot.upper_limits[idx]
         via = [self.robot.carried_joints(j0)[idx]]  # the acting arms up in the demo's free-space posture
-        j0[head_idx] = goal_j[head_idx]
         goal_row = j0.copy()
         goal_row[idx] = goal_j[idx]  # the approach's last row: the replay's first posture on these joints
         # the cone-cycloid end of the approach (Robot State Expansion), after a joint path to its start
@@ -1301,14 +1299,14 @@ class TrajectoryPlanner:
         self,
         k: int,
         base: FloatArray,
-        joints0: FloatArray,
         p_obj: FloatArray,
         state: _State,
         offsets: FloatArray | None,
     ) -> FloatArray:
-        """Joints (N, J) along the navigation ``base`` (N, 3): ``joints0`` plus ``offsets`` (N, J, the arm
-        drift; None: none), the head looking at ``p_obj``, every frame checked as the driving sweep
+        """Joints (N, J) along the navigation ``base`` (N, 3): ``state.joints`` plus ``offsets`` (N, J, the
+        arm drift; None: none), the head looking at ``p_obj``, every frame checked as the driving sweep
         (:meth:`_sweep_query` of ``state``'s objects)."""
+        joints0 = state.joints
         sweep = self._sweep_query(state)
         nav_joints = []
         joints = joints0.copy()
