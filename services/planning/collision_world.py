@@ -17,8 +17,8 @@ geometries on one rigid body; merged, the broadphase no longer visits their mutu
 Checked pairs: the robot's self-collision pairs (:class:`~services.robots.collision.SelfCollisionChecker`
 filtering: no adjacent links, none touching in the neutral posture), every robot body against every
 scene tile and every placed object, and carried objects (attached to an end-effector frame) against the
-scene, the placed objects and the robot's bodies other than the carrying hand's. Objects can be switched off per
-query (the target object while the hand is in contact with it).
+scene, the placed objects and the robot's bodies other than the carrying hand's. Objects can be switched
+off per query (the target object while the hand is in contact with it).
 """
 
 from __future__ import annotations
