@@ -9,6 +9,8 @@ frame, found by the independent checker as a joint velocity / acceleration viola
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import trimesh
 
@@ -16,13 +18,15 @@ from services.planning.planner import (
     PlannerConfig,
     PlanningWorld,
     TrajectoryPlanner,
+    _Fail,
     _State,
     build_planning_world,
 )
 from services.planning.source_task import SourceObject, contact_window
+from services.planning.trajectory import Trajectory
 from services.robots.model import BASE_NQ, load_robot
 from services.scenes.mesh_collision import MeshBody
-from tests.test_expansion_planner import BASE_SRC, make_scene, make_source
+from tests.test_expansion_planner import BASE_SRC, PLACEMENT, SEED, START, make_scene, make_source
 
 
 def test_every_seed_keeps_the_idle_arm_where_navigation_left_it() -> None:
@@ -84,3 +88,33 @@ def test_the_robot_collides_with_an_objects_hull_not_only_its_surface() -> None:
     assert planner._query(state, 0.0).in_collision(q)
     T_shell[:2, 3] = (6.0, 3.0)  # and it is the hull of the object where it stands, nothing more
     assert not planner._query(state, 0.0).in_collision(q)
+
+
+def test_first_feasible_gives_way_to_the_next_candidate_when_a_commit_fails() -> None:
+    # the first feasible candidate (generation order: the demo's object-relative pose first) is committed;
+    # when its commit fails (an arm approach RRT-Connect that finds no path, here injected), the next
+    # feasible candidate in the same order is committed, as min_cost does in cost order
+    robot = load_robot("tiago_dual")
+    source = make_source(robot)
+    world = build_planning_world("synthetic", make_scene(), robot)
+    cfg = PlannerConfig(policy="first_feasible")
+    plain = TrajectoryPlanner(robot, world, source, cfg).plan({0: PLACEMENT}, START, SEED)
+    assert isinstance(plain, Trajectory), plain
+    [contact] = [s for s in plain.segments if s.kind == "contact"]
+
+    goals: list[np.ndarray] = []
+
+    class FirstCommitFails(TrajectoryPlanner):
+        def _commit(self, k: int, c: Any, cand: dict[str, Any], *args: Any) -> dict[str, Any]:
+            goals.append(np.array(cand["base_goal"]))
+            if len(goals) == 1:
+                raise _Fail("arm_plan", "injected: no arm approach")
+            return super()._commit(k, c, cand, *args)
+
+    res = FirstCommitFails(robot, world, source, cfg).plan({0: PLACEMENT}, START, SEED)
+    assert isinstance(res, Trajectory), res
+    assert len(goals) == 2
+    np.testing.assert_allclose(goals[0], plain.base[contact.start], atol=1e-9)  # the one plain committed
+    assert np.linalg.norm(goals[1][:2] - goals[0][:2]) > 0.01 or abs(goals[1][2] - goals[0][2]) > 0.01
+    [contact_res] = [s for s in res.segments if s.kind == "contact"]
+    np.testing.assert_allclose(res.base[contact_res.start], goals[1], atol=1e-9)

@@ -572,42 +572,36 @@ class TrajectoryPlanner:
         # Candidates passing the cheap gates, then the expensive ones lazily in commit order: by cost for
         # min_cost (the first to pass them all is the argmin over the feasible set, eq. b*), in generation
         # order for first_feasible. Same choice as evaluating every candidate fully (select_candidate), at a
-        # fraction of the IK.
+        # fraction of the IK. A candidate whose commit fails (its arm approach, say) gives way to the next
+        # feasible one in the same order, under either policy.
         n_cand = 0
-        drives: list[tuple[float, int, FloatArray, dict[str, Any]]] = []
-        first_full: dict[str, Any] | None = None
-        for vi, dv in enumerate(variants):
-            T_obj0 = dv @ c.T_world_obj[0]
-            ref = object_relative_base(c.T_world_obj[0], c.base[0], T_obj0)
-            cands = base_candidates(p_obj[:2], ref, cfg.candidates)
-            if len(variants) > 1:  # each ray from the variant that puts the demo's relative pose nearest it
-                cands = cands[in_bearing_sector(cands, p_obj[:2], ref, math.pi / len(variants))]
-            ok = goal_grid.free(cands[:, :2], self.radius)
-            tried["footprint"] += int((~ok).sum())
-            for cand in cands[ok]:
-                n_cand += 1
-                info = drivable(cand)
-                if info is None:
-                    continue
-                if cfg.policy == "first_feasible":
-                    first_full = reaches(vi, dv, info)
-                    if first_full is not None:
-                        break
-                else:
-                    drives.append((float(info["vis"].cost), vi, dv, info))
-            if first_full is not None:
-                break
-        drives.sort(key=lambda d: d[0])  # stable: ties keep generation order (select_candidate's rule)
+
+        def drivable_in_generation_order() -> Iterator[tuple[int, FloatArray, dict[str, Any]]]:
+            nonlocal n_cand
+            for vi, dv in enumerate(variants):
+                T_obj0 = dv @ c.T_world_obj[0]
+                ref = object_relative_base(c.T_world_obj[0], c.base[0], T_obj0)
+                cands = base_candidates(p_obj[:2], ref, cfg.candidates)
+                if len(variants) > 1:  # each ray from the variant that puts the demo's relative pose nearest
+                    cands = cands[in_bearing_sector(cands, p_obj[:2], ref, math.pi / len(variants))]
+                ok = goal_grid.free(cands[:, :2], self.radius)
+                tried["footprint"] += int((~ok).sum())
+                for cand in cands[ok]:
+                    n_cand += 1
+                    info = drivable(cand)
+                    if info is not None:
+                        yield vi, dv, info
 
         def feasible_in_order() -> Iterator[dict[str, Any]]:
-            if first_full is not None:
-                yield first_full
-            for _, vi, dv, info in drives:
+            source = drivable_in_generation_order()
+            if cfg.policy != "first_feasible":  # stable sort: ties keep generation order (select_candidate)
+                source = iter(sorted(source, key=lambda d: float(d[2]["vis"].cost)))
+            timings[f"contact{k}_candidates"] = time.perf_counter() - t
+            for vi, dv, info in source:
                 full = reaches(vi, dv, info)
                 if full is not None:
                     yield full
 
-        timings[f"contact{k}_candidates"] = time.perf_counter() - t
         last: _Fail | None = None
         n_feasible = 0
         for nominal in feasible_in_order():
