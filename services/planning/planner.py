@@ -101,6 +101,7 @@ from services.planning.visibility import (
 from services.robots.ik import IKConfig, look_at, solve_ik, solve_ik_multiseed
 from services.robots.kinematics import camera_pose, ee_pose
 from services.robots.model import BASE_NQ, FloatArray, Robot
+from services.robots.reach import ArmReach, arm_reach, out_of_reach
 from services.scenes.mesh_collision import MeshBody
 
 GRAVITY = 9.81
@@ -119,6 +120,10 @@ HEAD_LIMIT_MARGIN_RAD = 0.05
 QUERY_CACHE = 16  # collision queries kept per planner (TrajectoryPlanner._query)
 REPLAY_POS_TOL_M = 1e-4  # per-frame replay IK tolerances (see TrajectoryPlanner._replay_ik_config)
 REPLAY_ROT_TOL_RAD = 1e-3
+
+
+# beyond an arm's reach bound by this much a start target is skipped (IK converges within 1 mm)
+REACH_SLACK_M = 0.005
 
 
 @dataclass(frozen=True)
@@ -298,6 +303,8 @@ class TrajectoryPlanner:
         self._head_hfov_rad = math.radians(head.hfov_deg - 2.0 * cfg.fov_margin_deg)
         self.bottom = {n: float(o.mesh.vertices[:, 2].min()) for n, o in source.objects.items()}
         self.windows = [contact_window(c) for c in source.contacts]  # replayed frames per contact
+        # per arm, the bound beyond which no posture reaches (None: the tree admits no bound)
+        self._reach: dict[str, ArmReach | None] = {a: arm_reach(robot, a) for a in robot.spec.arms}
         self._cse: CSERun | None = None  # this plan() call's Corrective State Expansion (cfg.cse)
         self._object_check: ObjectPoseCheck | None = None  # built on first use (a BVH of the scene)
 
@@ -579,6 +586,7 @@ class TrajectoryPlanner:
         def drivable_in_generation_order() -> Iterator[tuple[int, FloatArray, dict[str, Any]]]:
             nonlocal n_cand
             for vi, dv in enumerate(variants):
+                p_targets = [(self._reach[a], (dv @ c.T_world_ee[a][s0])[:3, 3]) for a in c.arms]
                 T_obj0 = dv @ c.T_world_obj[0]
                 ref = object_relative_base(c.T_world_obj[0], c.base[0], T_obj0)
                 cands = base_candidates(p_obj[:2], ref, cfg.candidates)
@@ -588,6 +596,11 @@ class TrajectoryPlanner:
                 tried["footprint"] += int((~ok).sum())
                 for cand in cands[ok]:
                     n_cand += 1
+                    # a first target no posture reaches from here: the start IK (reaches) would fail on
+                    # every seed, so the candidate never commits; skipping its base path changes nothing
+                    if any(r is not None and out_of_reach(r, cand, p, REACH_SLACK_M) for r, p in p_targets):
+                        tried["reach"] += 1
+                        continue
                     info = drivable(cand)
                     if info is not None:
                         yield vi, dv, info
