@@ -388,6 +388,13 @@ class ArmRRTConnectSpec(_Spec):
         le=10_000_000,
         description="Collision-checked states per query: the search's budget, the same on any machine.",
     )
+    first_pass_checks: int | None = Field(
+        default=5000,
+        ge=100,
+        le=10_000_000,
+        description="Budget of a candidate's first search; one that runs out is retried with max_checks "
+        "after the other feasible candidates failed (None = max_checks at once).",
+    )
     time_limit_s: float = Field(
         default=30.0, gt=0.0, le=120.0, description="Wall-clock cap per query on top of max_checks (s)."
     )

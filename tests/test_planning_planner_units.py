@@ -118,3 +118,42 @@ def test_first_feasible_gives_way_to_the_next_candidate_when_a_commit_fails() ->
     assert np.linalg.norm(goals[1][:2] - goals[0][:2]) > 0.01 or abs(goals[1][2] - goals[0][2]) > 0.01
     [contact_res] = [s for s in res.segments if s.kind == "contact"]
     np.testing.assert_allclose(res.base[contact_res.start], goals[1], atol=1e-9)
+
+
+def test_a_search_that_runs_out_of_its_first_pass_budget_is_retried_last_with_the_full_one() -> None:
+    # candidate A's arm search runs out of the reduced first-pass budget (injected), B fails outright; with
+    # two commit tries the planner then retries A with the full budget and commits it
+    robot = load_robot("tiago_dual")
+    source = make_source(robot)
+    world = build_planning_world("synthetic", make_scene(), robot)
+    cfg = PlannerConfig(commit_tries=2)
+    assert cfg.first_pass_arm_checks is not None and cfg.joint_path.max_checks is not None
+    assert cfg.first_pass_arm_checks < cfg.joint_path.max_checks
+    goals: list[np.ndarray] = []
+    budgets: list[int | None] = []
+
+    class HardThenFailing(TrajectoryPlanner):
+        def _commit(self, k: int, c: Any, cand: dict[str, Any], *args: Any) -> dict[str, Any]:
+            goals.append(np.array(cand["base_goal"]))
+            budgets.append(self._joint_path_cfg.max_checks)
+            if len(goals) == 1:
+                raise _Fail("arm_plan", "injected: out of checks", budget_spent=True)
+            if len(goals) == 2:
+                raise _Fail("arm_plan", "injected: no path")
+            return super()._commit(k, c, cand, *args)
+
+    res = HardThenFailing(robot, world, source, cfg).plan({0: PLACEMENT}, START, SEED)
+    assert isinstance(res, Trajectory), res
+    assert budgets == [cfg.first_pass_arm_checks, cfg.first_pass_arm_checks, cfg.joint_path.max_checks]
+    np.testing.assert_array_equal(goals[2], goals[0])
+    assert not np.array_equal(goals[1], goals[0])
+    [contact] = [s for s in res.segments if s.kind == "contact"]
+    np.testing.assert_allclose(res.base[contact.start], goals[0], atol=1e-9)
+
+    # a first-pass failure that is not the budget's is not retried: the contact fails
+    class AlwaysFailing(TrajectoryPlanner):
+        def _commit(self, k: int, c: Any, cand: dict[str, Any], *args: Any) -> dict[str, Any]:
+            raise _Fail("arm_plan", "injected: no path")
+
+    failed = AlwaysFailing(robot, world, source, cfg).plan({0: PLACEMENT}, START, SEED)
+    assert not isinstance(failed, Trajectory) and failed.cause == "arm_plan"

@@ -68,7 +68,7 @@ from services.expansion.robot_state import (
     cycloid_approach,
     expand_nav_start,
 )
-from services.planning.arm_path import JointPathConfig, plan_joint_path, time_parameterize
+from services.planning.arm_path import JointPathConfig, JointPathResult, plan_joint_path, time_parameterize
 from services.planning.base_candidates import (
     BaseCandidateConfig,
     base_candidates,
@@ -154,6 +154,9 @@ class PlannerConfig:
     symmetric_yaw_variants: int = 16
     collision: CollisionConfig = CollisionConfig()
     commit_tries: int = 8  # feasible candidates tried in cost order before the segment fails
+    # state checks an arm search gets on a candidate's first try; one that runs out is retried with
+    # joint_path.max_checks after the other feasible candidates failed (None: the full budget at once)
+    first_pass_arm_checks: int | None = 5000
     grid_resolution_m: float = 0.05
     cse: CSEConfig | None = None  # Corrective State Expansion (services/expansion); None: plain planning
 
@@ -249,10 +252,11 @@ class _State:
 
 
 class _Fail(Exception):
-    def __init__(self, cause: str, detail: str):
+    def __init__(self, cause: str, detail: str, budget_spent: bool = False):
         super().__init__(detail)
         self.cause = cause
         self.detail = detail
+        self.budget_spent = budget_spent  # an arm search ran out of a reduced first-pass budget
 
 
 class TrajectoryPlanner:
@@ -303,6 +307,7 @@ class TrajectoryPlanner:
         self._head_hfov_rad = math.radians(head.hfov_deg - 2.0 * cfg.fov_margin_deg)
         self.bottom = {n: float(o.mesh.vertices[:, 2].min()) for n, o in source.objects.items()}
         self.windows = [contact_window(c) for c in source.contacts]  # replayed frames per contact
+        self._arm_checks: int | None = None  # the arm searches' first-pass budget while it applies
         # per arm, the bound beyond which no posture reaches (None: the tree admits no bound)
         self._reach: dict[str, ArmReach | None] = {a: arm_reach(robot, a) for a in robot.spec.arms}
         self._cse: CSERun | None = None  # this plan() call's Corrective State Expansion (cfg.cse)
@@ -616,36 +621,57 @@ class TrajectoryPlanner:
                     yield full
 
         last: _Fail | None = None
+        # arm searches first get a reduced budget: a candidate whose approach (or retreat) needs more is
+        # retried with the full one only after every other feasible candidate failed
+        deferred: list[dict[str, Any]] = []
+
+        def commit(cand: dict[str, Any], expanded: dict[str, Any] | None) -> dict[str, Any] | None:
+            nonlocal last
+            mark = roll.n
+            saved = _copy_state(state)
+            try:
+                record = self._commit(k, c, cand, state, roll, timings)
+                if "moved" in cand:  # the object was static since frame 0: it was always there
+                    name, T_moved = cand["moved"]
+                    roll.objects[name][:mark] = [T_moved.copy() for _ in range(mark)]
+                if self._cse is not None:
+                    self._cse.applied(record["cse"])
+                return record
+            except _Fail as f:
+                last = f
+                _truncate(roll, mark)
+                state.base, state.joints, state.grippers = saved.base, saved.joints, saved.grippers
+                state.objects, state.carried = saved.objects, saved.carried
+                if cand is expanded and self._cse is not None:
+                    for e in expanded["cse_events"]:
+                        self._cse.reject(e["kind"], f"commit_{f.cause}")
+                if f.budget_spent:
+                    deferred.append(cand)
+                return None
+
         n_feasible = 0
-        for nominal in feasible_in_order():
-            n_feasible += 1
-            if n_feasible > cfg.commit_tries:
-                break
-            expanded = None
-            if self._cse is not None:
-                t = time.perf_counter()
-                expanded = self._expand_candidate(k, c, nominal, state, roll, replay_query)
-                timings["cse"] = timings.get("cse", 0.0) + time.perf_counter() - t
-            # a failed expanded commit falls back to the un-expanded candidate
-            for cand in [expanded, nominal] if expanded is not None else [nominal]:
-                mark = roll.n
-                saved = _copy_state(state)
-                try:
-                    record = self._commit(k, c, cand, state, roll, timings)
-                    if "moved" in cand:  # the object was static since frame 0: it was always there
-                        name, T_moved = cand["moved"]
-                        roll.objects[name][:mark] = [T_moved.copy() for _ in range(mark)]
-                    if self._cse is not None:
-                        self._cse.applied(record["cse"])
-                    return record
-                except _Fail as f:
-                    last = f
-                    _truncate(roll, mark)
-                    state.base, state.joints, state.grippers = saved.base, saved.joints, saved.grippers
-                    state.objects, state.carried = saved.objects, saved.carried
-                    if cand is expanded and self._cse is not None:
-                        for e in expanded["cse_events"]:
-                            self._cse.reject(e["kind"], f"commit_{f.cause}")
+        self._arm_checks = cfg.first_pass_arm_checks
+        try:
+            for nominal in feasible_in_order():
+                n_feasible += 1
+                if n_feasible > cfg.commit_tries:
+                    break
+                expanded = None
+                if self._cse is not None:
+                    t = time.perf_counter()
+                    expanded = self._expand_candidate(k, c, nominal, state, roll, replay_query)
+                    timings["cse"] = timings.get("cse", 0.0) + time.perf_counter() - t
+                # a failed expanded commit falls back to the un-expanded candidate
+                for cand in [expanded, nominal] if expanded is not None else [nominal]:
+                    record = commit(cand, expanded)
+                    if record is not None:
+                        return record
+        finally:
+            self._arm_checks = None
+        for cand in deferred:  # the hard searches, now with the full budget
+            record = commit(cand, None)
+            if record is not None:
+                return record
         if n_feasible == 0:
             cause = "no_base_pose" if n_cand == 0 else max(tried, key=lambda s: (s != "footprint", tried[s]))
             cause = {
@@ -809,7 +835,6 @@ class TrajectoryPlanner:
         roll: _Rollout,
         timings: dict[str, float],
     ) -> dict[str, Any]:
-        cfg = self.cfg
         t = time.perf_counter()
         events: list[dict[str, Any]] = list(cand.get("cse_events", []))
         if "moved" in cand:  # an expansion moved the (static) target object: it stands there from now on
@@ -902,7 +927,7 @@ class TrajectoryPlanner:
         tail = np.zeros((0, len(j0)))
         res = None
         if cycloid is not None:
-            res = plan_joint_path(j0[idx], cycloid.joints[0][idx], lo, hi, valid, cfg.joint_path, via)
+            res = plan_joint_path(j0[idx], cycloid.joints[0][idx], lo, hi, valid, self._joint_path_cfg, via)
             if res.path is None:
                 assert self._cse is not None
                 self._cse.reject(APPROACH_CYCLOID, "arm_plan")
@@ -911,9 +936,13 @@ class TrajectoryPlanner:
                 tail = cycloid.joints[1:]
                 events.append(cycloid.event(k))
         if res is None:
-            res = plan_joint_path(j0[idx], goal_j[idx], lo, hi, valid, cfg.joint_path, via)
+            res = plan_joint_path(j0[idx], goal_j[idx], lo, hi, valid, self._joint_path_cfg, via)
         if res.path is None:
-            raise _Fail("arm_plan", f"contact {k}: arm approach RRT-Connect failed ({res.reason})")
+            raise _Fail(
+                "arm_plan",
+                f"contact {k}: arm approach RRT-Connect failed ({res.reason}, {res.checks} checks)",
+                self._budget_spent(res),
+            )
         samples = time_parameterize(res.path, self.v_max[idx], self.a_max[idx], self.source.fps)
         seq = np.repeat(j0[None], len(samples), axis=0)
         seq[:, idx] = samples
@@ -967,6 +996,24 @@ class TrajectoryPlanner:
             record["cse"] = events
         return record
 
+    @property
+    def _joint_path_cfg(self) -> JointPathConfig:
+        """The arm searches' settings, with the first pass's reduced check budget while it runs."""
+        jp = self.cfg.joint_path
+        if self._arm_checks is None or (jp.max_checks is not None and jp.max_checks <= self._arm_checks):
+            return jp
+        return replace(jp, max_checks=self._arm_checks)
+
+    def _budget_spent(self, res: JointPathResult) -> bool:
+        """Whether a failed arm search stopped at a first-pass budget below the full one."""
+        cfg = self._joint_path_cfg
+        return (
+            res.reason == "no_path"
+            and cfg is not self.cfg.joint_path
+            and cfg.max_checks is not None
+            and res.checks >= cfg.max_checks
+        )
+
     def _retreat(self, k: int, c: SourceContact, state: _State, roll: _Rollout) -> int:
         """After the replayed window, the acting arms go back to their navigation posture (the registry's
         compact tuck, else the carried posture: what the demo's arms did through free space) by joint-space
@@ -995,12 +1042,15 @@ class TrajectoryPlanner:
             robot.lower_limits[idx],
             robot.upper_limits[idx],
             valid,
-            self.cfg.joint_path,
+            self._joint_path_cfg,
             via=[robot.carried_joints(j0)[idx]],  # up through the demo's free-space posture
         )
         if res.path is None:
             raise _Fail(
-                "arm_plan", f"contact {k}: arm retreat to the navigation posture failed ({res.reason})"
+                "arm_plan",
+                f"contact {k}: arm retreat to the navigation posture failed "
+                f"({res.reason}, {res.checks} checks)",
+                self._budget_spent(res),
             )
         samples = time_parameterize(res.path, self.v_max[idx], self.a_max[idx], self.source.fps)
         seq = np.repeat(j0[None], len(samples), axis=0)

@@ -86,6 +86,7 @@ def planner_config(p: PlanningSpec, cse: CSESpec | None = None) -> PlannerConfig
             time_limit_s=p.arm_rrt.time_limit_s,
             range_rad=p.arm_rrt.range_rad,
         ),
+        first_pass_arm_checks=p.arm_rrt.first_pass_checks,
         base_v_max=p.base_limits.linear_velocity_m_s,
         base_w_max=math.radians(p.base_limits.angular_velocity_deg_s),
         base_a_max=p.base_limits.linear_acceleration_m_s2,
