@@ -139,6 +139,7 @@ class CollisionWorld:
         self._self_margin = _self_margins(robot, checker)
         self._self: dict[frozenset[str] | None, _SelfPairs] = {}
         self._self_kin = robot.new_data()
+        self._varies: dict[frozenset[str] | None, NDArray[np.bool_]] = {}
         # pinocchio joints from each joint up to the root (the planar base's joint included)
         self._chain: list[frozenset[int]] = []
         for j in range(robot.model.njoints):
@@ -175,6 +176,16 @@ class CollisionWorld:
         if moving is None:
             return True
         return bool((self._chain[joint_a] ^ self._chain[joint_b]) & moving)
+
+    def varies_matrix(self, moving: frozenset[str] | None) -> NDArray[np.bool_]:
+        """:meth:`varies` for every pair of pinocchio joints (njoints x njoints), cached per ``moving``."""
+        hit = self._varies.get(moving)
+        if hit is None:
+            ids = self.joint_ids(moving)
+            nj = self.robot.model.njoints
+            hit = np.array([[self.varies(a, b, ids) for b in range(nj)] for a in range(nj)], dtype=bool)
+            self._varies[moving] = hit
+        return hit
 
     def joint_ids(self, moving: frozenset[str] | None) -> frozenset[int] | None:
         """Pinocchio joint ids of the robot joints named ``moving`` (None stays None)."""
@@ -268,8 +279,6 @@ class CollisionQuery:
         self.moving = moving
         gm = world._base.copy()
         bodies, tiles = world.bodies, world.tiles
-        self._object_pairs: dict[str, list[int]] = {}
-        pairs: list[tuple[int, int, float]] = [(i, t, cfg.scene_margin_m) for i in bodies for t in tiles]
         obj_ids: dict[str, int] = {}
         for name, (body, T) in placed.items():
             obj_ids[name] = gm.addGeometryObject(
@@ -277,36 +286,40 @@ class CollisionQuery:
                     f"object_{name}", 0, 0, pin.SE3(np.asarray(T, dtype=float)), world.padded(body)
                 )
             )
-            for i in bodies:
-                pairs.append((i, obj_ids[name], cfg.object_margin_m))
+        carried_ids: list[tuple[int, set[int]]] = []
         for name, (arm, body, T_ee_obj) in carried.items():
             fid = robot.frame_id(robot.spec.arms[arm].ee_frame)
             frame = robot.model.frames[fid]
             placement = frame.placement * pin.SE3(np.asarray(T_ee_obj, dtype=float))  # joint <- obj
-            gid = gm.addGeometryObject(
+            obj_ids[name] = gm.addGeometryObject(
                 pin.GeometryObject(f"carried_{name}", frame.parentJoint, fid, placement, world.padded(body))
             )
-            obj_ids[name] = gid
-            hand = _hand_joints(robot, arm)
-            pairs += [(gid, t, cfg.scene_margin_m) for t in tiles]
-            pairs += [(gid, obj_ids[o], cfg.object_margin_m) for o in placed]
-            pairs += [
-                (i, gid, cfg.object_margin_m)
-                for i in bodies
-                if world._body_joint[i - bodies.start] not in hand
-            ]
-        ids = world.joint_ids(moving)
-        geoms = gm.geometryObjects
-        pairs = [pr for pr in pairs if world.varies(geoms[pr[0]].parentJoint, geoms[pr[1]].parentJoint, ids)]
-        for a, b, _ in pairs:
-            gm.addCollisionPair(pin.CollisionPair(a, b))
+            carried_ids.append((obj_ids[name], _hand_joints(robot, arm)))
+        # the pairs as a (symmetric) margin matrix, NaN where unchecked: bodies x tiles, bodies x placed
+        # objects, each carried object x tiles, placed objects and the bodies outside its hand
+        n = len(gm.geometryObjects)
+        margin = np.full((n, n), np.nan)
+        b_sl, t_sl = slice(bodies.start, bodies.stop), slice(tiles.start, tiles.stop)
+        margin[b_sl, t_sl] = cfg.scene_margin_m
+        placed_ids = [obj_ids[o] for o in placed]
+        margin[b_sl, placed_ids] = cfg.object_margin_m
+        for gid, hand in carried_ids:
+            margin[gid, t_sl] = cfg.scene_margin_m
+            margin[gid, placed_ids] = cfg.object_margin_m
+            others = [i for i in bodies if world._body_joint[i - bodies.start] not in hand]
+            margin[others, gid] = cfg.object_margin_m
+        margin = np.where(np.isnan(margin), margin.T, margin)
+        joint = np.array([g.parentJoint for g in gm.geometryObjects])
+        checked = np.triu(~np.isnan(margin), 1) & world.varies_matrix(moving)[joint[:, None], joint[None, :]]
+        gm.setCollisionPairs(checked, True)
+        a_idx, b_idx = np.nonzero(checked)  # row-major: the order setCollisionPairs adds them in
         self.geom_model = gm
         self.geom_data = pin.GeometryData(gm)
-        for k, (a, b, margin) in enumerate(pairs):
-            self.geom_data.collisionRequests[k].security_margin = margin
-            for name, gid in obj_ids.items():
-                if gid in (a, b):
-                    self._object_pairs.setdefault(name, []).append(k)
+        self.geom_data.setSecurityMargins(gm, np.where(checked, margin, 0.0), True, False)
+        self._object_pairs: dict[str, list[int]] = {
+            name: np.flatnonzero((a_idx == gid) | (b_idx == gid)).tolist() for name, gid in obj_ids.items()
+        }
+        pairs = [(int(a), int(b), float(margin[a, b])) for a, b in zip(a_idx, b_idx, strict=True)]
         self.data = robot.new_data()
         self._manager = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(robot.model, gm, self.geom_data)
         self._disabled: frozenset[str] = frozenset()
