@@ -94,3 +94,26 @@ def test_end_zones_check_only_the_footprint() -> None:
     goal = np.array([4.5, 1.5])
     relaxed = plan_body_path(grid, BODY, start, 0.0, goal, None, BodyPathConfig(near_ends_m=0.5))
     assert relaxed.reason == "ok"
+
+
+def test_a_later_goal_reuses_an_earlier_answer_through_the_doorway() -> None:
+    # the first goal in the far room needs a search; a second goal near it is reached from the first
+    # answer's way through the door by one straight drive, with every retimed pose free for the body
+    grid = _two_rooms(door_m=0.8)
+    start, yaw0 = np.array([1.5, 0.9]), math.pi / 2
+    previous: list[np.ndarray] = []
+    first = plan_body_path(
+        grid, BODY, start, yaw0, np.array([4.5, 0.9]), 0.0, BodyPathConfig(seed=1), previous
+    )
+    assert first.waypoints is not None and len(previous) == 1  # a search's answer is kept
+    goal2 = np.array([4.8, 1.2])
+    cfg = BodyPathConfig(seed=1, max_iters=1)  # one iteration: only reuse can find the way through the door
+    assert plan_body_path(grid, BODY, start, yaw0, goal2, math.pi, cfg).waypoints is None
+    res = plan_body_path(grid, BODY, start, yaw0, goal2, math.pi, cfg, previous)
+    assert res.reason == "ok" and res.waypoints is not None and len(previous) == 1
+    np.testing.assert_array_equal(res.waypoints[0], start)
+    np.testing.assert_array_equal(res.waypoints[-1], goal2)
+    assert _poses_free(grid, res.waypoints, yaw0, math.pi).all()
+    # another start does not reuse it
+    other = plan_body_path(grid, BODY, np.array([1.6, 0.9]), yaw0, goal2, math.pi, cfg, previous)
+    assert other.waypoints is None

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from services.planning.base_path import BasePathResult
+from services.planning.base_path import BasePathResult, _densify
 from services.planning.occupancy import OccupancyGrid2D, PlanningInputError
 
 FloatArray = NDArray[np.float64]
@@ -265,10 +265,15 @@ def plan_body_path(
     goal_xy: NDArray[np.floating],
     goal_yaw: float | None,
     cfg: BodyPathConfig = BodyPathConfig(),
+    previous: list[FloatArray] | None = None,
 ) -> BasePathResult:
     """A polyline (world xy, start first, goal last) that the robot drives turn-drive-turn from
     ``(start_xy, start_yaw)`` to ``goal_xy`` (then turning to ``goal_yaw`` unless None) with every pose of
-    ``body`` free on ``grid`` (module docstring). ``reason`` as :func:`base_path.plan_base_path`'s."""
+    ``body`` free on ``grid`` (module docstring). ``reason`` as :func:`base_path.plan_base_path`'s.
+
+    ``previous``: earlier searches' answers for this body on this grid from this start and start yaw (the
+    planner's goals around one object share most of their way): a goal one straight drive away from one of
+    them reuses it (:func:`reuse_body_path`) instead of a new search; a new search's answer is appended."""
     t0 = time.perf_counter()
     start = np.asarray(start_xy, float).reshape(2)
     goal = np.asarray(goal_xy, float).reshape(2)
@@ -284,6 +289,11 @@ def plan_body_path(
     direct = [start, goal]
     if _polyline_valid(chk, direct, start_yaw, goal_yaw):
         return done(np.asarray(direct), "ok")
+    if previous:
+        same_start = [w for w in previous if np.array_equal(w[0], start)]
+        reused = reuse_body_path(chk, same_start, goal, start_yaw, goal_yaw, grid.resolution_m)
+        if reused is not None:
+            return done(reused, "ok")
     rng = np.random.default_rng(cfg.seed)
     xmin, ymin, xmax, ymax = grid.bounds
     # start tree: heading = how the robot arrived; goal tree: heading = how it leaves toward the goal
@@ -344,5 +354,37 @@ def plan_body_path(
         if path is not None:
             if not _polyline_valid(chk, path, start_yaw, goal_yaw):  # pragma: no cover - by construction
                 raise AssertionError("joined body path failed its own validity check")
-            return done(np.asarray(_shortcut(chk, path, start_yaw, goal_yaw)), "ok")
+            answer = np.asarray(_shortcut(chk, path, start_yaw, goal_yaw))
+            if previous is not None:
+                previous.append(answer)
+            return done(answer, "ok")
     return done(None, "no_path")
+
+
+def reuse_body_path(
+    chk: BodyChecker,
+    previous: list[FloatArray],
+    goal: FloatArray,
+    start_yaw: float,
+    goal_yaw: float | None,
+    cell_m: float,
+) -> FloatArray | None:
+    """A polyline to ``goal`` grown from earlier answers from the same start: the first whose points (one
+    every 2 cells) reach the goal by one free straight drive, from the point farthest along it, kept when
+    the whole polyline (its turns included) is valid for ``chk`` (built for this goal), shortcut greedily;
+    None if none does."""
+    for path in previous:
+        dense = _densify(np.asarray(path, dtype=float), 2.0 * cell_m)
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+        for i in range(len(dense) - 1, -1, -1):
+            if not chk.drive_free(dense[i], goal):
+                continue
+            # the earlier path's vertices up to this point, then the point, then the goal
+            kept = [np.asarray(v, dtype=float) for v in path[: int(np.searchsorted(cum, along[i] + 1e-9))]]
+            pts = [*kept, dense[i]] if np.linalg.norm(kept[-1] - dense[i]) > 1e-9 else kept
+            pts = [*pts, np.asarray(goal, dtype=float)]
+            if _polyline_valid(chk, pts, start_yaw, goal_yaw):
+                return np.asarray(_shortcut(chk, pts, start_yaw, goal_yaw))
+            break
+    return None

@@ -724,7 +724,14 @@ class TrajectoryPlanner:
                     pre, cand[:2]
                 ):
                     res = plan_body_path(
-                        grid, body, state.base[:2], float(state.base[2]), pre, float(cand[2]), cfg.body_path
+                        grid,
+                        body,
+                        state.base[:2],
+                        float(state.base[2]),
+                        pre,
+                        float(cand[2]),
+                        cfg.body_path,
+                        self._base_rrt_paths.setdefault(("body", 0.0), []),
                     )
                     if res.waypoints is not None:
                         yield np.vstack([res.waypoints, cand[None, :2]])
