@@ -181,7 +181,7 @@ def main() -> None:
                     index=i,
                     ok=False,
                     cause=cause,
-                    detail=str(rep.counts),
+                    detail="; ".join(rep.violations[:3]),
                     contact=None,
                     cpu_s=round(time.process_time() - t_one, 2),
                 )

@@ -19,6 +19,7 @@ from services.planning.planner import (
     PlanningWorld,
     TrajectoryPlanner,
     _Fail,
+    _Rollout,
     _State,
     build_planning_world,
 )
@@ -157,3 +158,42 @@ def test_a_search_that_runs_out_of_its_first_pass_budget_is_retried_last_with_th
 
     failed = AlwaysFailing(robot, world, source, cfg).plan({0: PLACEMENT}, START, SEED)
     assert not isinstance(failed, Trajectory) and failed.cause == "arm_plan"
+
+
+def test_the_arms_come_to_rest_after_a_replay_that_ends_moving() -> None:
+    # the replayed window may end with the arm still moving (the demo's hand leaving the contact); the
+    # retreat starts at rest. Stopping within one frame is an acceleration of |v| fps (at 30 fps three
+    # times the 10 fps one): the planner brakes first, every joint within its acceleration limit
+    robot = load_robot("tiago_dual")
+    source = make_source(robot)
+    world = build_planning_world("synthetic", make_scene(), robot)
+    planner = TrajectoryPlanner(robot, world, source, PlannerConfig())
+    c = source.contacts[0]
+    fps = source.fps
+    nav = robot.navigation_joints(robot.carried_joints())
+    state = _State(BASE_SRC.copy(), nav.copy(), {"right": 0.0, "left": 0.0}, {"box": c.T_world_obj[0]}, {})
+    roll = _Rollout(grippers={a: [] for a in robot.spec.arms}, objects={"box": []}, contact={"box": []})
+    arm = robot.arm_joint_indices("right")
+    v = np.zeros(robot.n_joints)
+    v[arm] = np.linspace(0.3, -0.6, len(arm))  # rad/s, the last replayed step
+    moving = np.stack([nav - v / fps, nav])
+    planner._emit_many(roll, state, np.repeat(BASE_SRC[None], 2, axis=0), moving)
+    state.joints = nav.copy()
+    planner._brake(0, state, roll)
+    joints = np.stack(roll.joints)
+    assert len(joints) > 3  # 0.6 rad/s at 10 fps: 6 rad/s^2 in one frame, so it brakes over several
+    np.testing.assert_array_equal(state.joints, joints[-1])
+    rest = np.vstack([joints, joints[-1:]])  # the retreat starts at rest there
+    acc = np.diff(rest, n=2, axis=0) * fps * fps
+    assert np.all(np.abs(acc) <= planner.a_max + 1e-9)
+    vel = np.diff(joints, axis=0) * fps
+    assert np.all(np.abs(vel[-1]) < np.abs(v).max() / 2)  # slowing to rest
+    # still in the direction it moved: no reversal
+    assert np.all(vel[:, arm] * np.sign(v[arm]) >= -1e-12)
+
+    # moving slowly enough to stop within a frame: nothing added
+    roll2 = _Rollout(grippers={a: [] for a in robot.spec.arms}, objects={"box": []}, contact={"box": []})
+    slow = np.stack([nav - 0.01 * v / fps, nav])
+    planner._emit_many(roll2, state, np.repeat(BASE_SRC[None], 2, axis=0), slow)
+    planner._brake(0, state, roll2)
+    assert roll2.n == 2

@@ -111,6 +111,7 @@ BACKOFF_M = (0.15, 0.3, 0.45, 0.6)
 BACKOFF_STEP_M = 0.025
 BACKOFF_TURN_SAMPLES = 36
 FINAL_APPROACH_M = 0.6
+BRAKE_ACCEL_FRACTION = 0.5  # of the acceleration limits: the stop after a replay (TrajectoryPlanner._brake)
 SWEEP_STRIDE = 3  # candidate paths are swept every 3rd frame; the committed one on every frame
 SWEEP_MARGIN_M = 0.005
 DRIVEN_FLOOR_MARGIN_M = 0.12  # the floor a little beyond the demo robot's footprint was driven over too
@@ -1027,13 +1028,24 @@ class TrajectoryPlanner:
         RRT-Connect, carried objects attached, every state collision-checked for penetration. Returns the
         path's waypoint count (0: already there)."""
         robot = self.robot
+        start = roll.n
         idx = robot.joint_indices([j for a in c.arms for j in robot.spec.arms[a].joints])
         goal = robot.navigation_joints(state.joints)
+        if self._query(state, 0.0).in_collision(self._q(state.base, state.joints)):
+            raise _Fail("arm_plan", f"contact {k}: the arm retreat starts in collision")
+        self._brake(k, state, roll)
+
+        def segment() -> TrajectorySegment:
+            label = f"retreat: {c.label}"
+            return TrajectorySegment(
+                "retreat", start, roll.n, label, arms=list(c.arms), object=c.object, contact=k
+            )
+
         if np.allclose(goal[idx], state.joints[idx], atol=1e-6):
+            if roll.n > start:
+                roll.segments.append(segment())
             return 0
         j0 = state.joints.copy()
-        if self._query(state, 0.0).in_collision(self._q(state.base, j0)):
-            raise _Fail("arm_plan", f"contact {k}: the arm retreat starts in collision")
         # only the acting arms move, the base parked: the pairs they do not move were checked just now
         arms = frozenset(j for a in c.arms for j in robot.spec.arms[a].joints)
         query = self._query(state, 0.0, moving=arms)
@@ -1062,15 +1074,37 @@ class TrajectoryPlanner:
         samples = time_parameterize(res.path, self.v_max[idx], self.a_max[idx], self.source.fps)
         seq = np.repeat(j0[None], len(samples), axis=0)
         seq[:, idx] = samples
-        start = roll.n
         self._emit_many(roll, state, np.repeat(state.base[None], len(seq) - 1, axis=0), seq[1:])
         state.joints = seq[-1].copy()
-        roll.segments.append(
-            TrajectorySegment(
-                "retreat", start, roll.n, f"retreat: {c.label}", arms=list(c.arms), object=c.object, contact=k
-            )
-        )
+        roll.segments.append(segment())
         return len(res.path)
+
+    def _brake(self, k: int, state: _State, roll: _Rollout) -> None:
+        """Bring the joints to rest after the replayed window, which may end with them moving (the demo's
+        hand already leaving the contact), before the retreat starts from rest: along their last velocity
+        ``v``, decelerating uniformly at no more than half the planner's acceleration limits (frames
+        ``q + v (t - t^2 / 2T)``), so the junctions stay within the limits at any frame rate (a stop within
+        one frame is a jump of ``|v| fps`` in acceleration: 3x larger at 30 fps than at 10). Every frame
+        collision-checked (penetration only, as the retreat); none when the stop fits in one frame."""
+        if roll.n < 2:
+            return
+        fps = float(self.source.fps)
+        q1 = np.asarray(roll.joints[-1], dtype=float)
+        v = (q1 - np.asarray(roll.joints[-2], dtype=float)) * fps
+        a = BRAKE_ACCEL_FRACTION * self.a_max
+        if np.all(np.abs(v) * fps <= a):
+            return
+        n = math.ceil(float(np.max(np.abs(v) / a)) * fps)
+        T = n / fps
+        t = np.arange(1, n + 1) / fps
+        frames = q1[None] + (t - t * t / (2.0 * T))[:, None] * v[None]
+        lo, hi = self.robot.lower_limits, self.robot.upper_limits
+        query = self._query(state, 0.0)
+        for q in frames:
+            if np.any(q < lo) or np.any(q > hi) or query.in_collision(self._q(state.base, q)):
+                raise _Fail("arm_plan", f"contact {k}: the arms cannot come to rest after the replay")
+        self._emit_many(roll, state, np.repeat(state.base[None], n, axis=0), frames)
+        state.joints = frames[-1].copy()
 
     def _backoff(self, c: SourceContact, state: _State, roll: _Rollout) -> float:
         """Back straight away from the furniture just worked at, when the robot (whole body, arms held,
