@@ -1025,8 +1025,8 @@ class TrajectoryPlanner:
     def _retreat(self, k: int, c: SourceContact, state: _State, roll: _Rollout) -> int:
         """After the replayed window, the acting arms go back to their navigation posture (the registry's
         compact tuck, else the carried posture: what the demo's arms did through free space) by joint-space
-        RRT-Connect, carried objects attached, every state collision-checked for penetration. Returns the
-        path's waypoint count (0: already there)."""
+        RRT-Connect, carried objects attached, every state collision-checked for penetration, once the joints
+        are at rest (:meth:`_brake`). Returns the path's waypoint count (0: already there)."""
         robot = self.robot
         start = roll.n
         idx = robot.joint_indices([j for a in c.arms for j in robot.spec.arms[a].joints])
