@@ -8,7 +8,7 @@ import pytest
 from services.robots.ik import IKConfig, solve_ik
 from services.robots.kinematics import ee_pose
 from services.robots.model import load_robot
-from services.robots.reach import arm_reach, out_of_reach
+from services.robots.reach import arm_reach, out_of_reach, shoulder_distance
 
 
 @pytest.mark.parametrize("robot_id", ["tiago_dual", "tiago"])
@@ -24,13 +24,7 @@ def test_every_posture_is_within_the_bound_and_the_bound_is_tight(robot_id: str)
             base = rng.uniform([-2.0, -2.0, -np.pi], [2.0, 2.0, np.pi])
             p = ee_pose(robot, data, robot.q(base, robot.random_joints(rng)), arm)[:3, 3]
             assert not out_of_reach(reach, base, p)
-            # distance from the shoulder segment, in the base frame
-            c, s = np.cos(base[2]), np.sin(base[2])
-            d = p - np.array([base[0], base[1], 0.0])
-            p_b = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
-            seg = reach.p_hi - reach.p_lo
-            u = np.clip((p_b - reach.p_lo) @ seg / (seg @ seg), 0.0, 1.0)
-            farthest = max(farthest, float(np.linalg.norm(p_b - reach.p_lo - u * seg)))
+            farthest = max(farthest, shoulder_distance(reach, base, p))
         assert reach.radius_m - 0.05 < farthest <= reach.radius_m  # random postures come within 5 cm
 
 

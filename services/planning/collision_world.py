@@ -196,14 +196,14 @@ class CollisionWorld:
     def _self_pairs(self, moving: frozenset[str] | None) -> _SelfPairs:
         hit = self._self.get(moving)
         if hit is None:
-            ids = self.joint_ids(moving)
+            varies = self.varies_matrix(moving)
             links = self._links
             gm = links.copy()
             gm.removeAllCollisionPairs()
             margins = []
             for pair, m in zip(links.collisionPairs, self._self_margin, strict=True):
                 a, b = links.geometryObjects[pair.first], links.geometryObjects[pair.second]
-                if self.varies(a.parentJoint, b.parentJoint, ids):
+                if varies[a.parentJoint, b.parentJoint]:
                     gm.addCollisionPair(pair)
                     margins.append(m)
             gd = pin.GeometryData(gm)
@@ -319,12 +319,10 @@ class CollisionQuery:
         self._object_pairs: dict[str, list[int]] = {
             name: np.flatnonzero((a_idx == gid) | (b_idx == gid)).tolist() for name, gid in obj_ids.items()
         }
-        pairs = [(int(a), int(b), float(margin[a, b])) for a, b in zip(a_idx, b_idx, strict=True)]
         self.data = robot.new_data()
         self._manager = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(robot.model, gm, self.geom_data)
         self._disabled: frozenset[str] = frozenset()
         self._names = [g.name for g in gm.geometryObjects]
-        self._pairs = pairs
 
     def _set_disabled(self, names: frozenset[str]) -> None:
         if names == self._disabled:

@@ -15,12 +15,12 @@ with the base pose ``(x, y, yaw)`` given.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
+from services.robots.kinematics import base_pose_matrix
 from services.robots.model import FloatArray, Robot
 
 
@@ -65,28 +65,30 @@ def arm_reach(robot: Robot, arm: str) -> ArmReach | None:
         j = int(model.parents[j])
     if len(above) > 1 or (above and (above[0] not in torso or not _is_prismatic(model, above[0]))):
         return None
-    joints = robot.neutral_joints()
     data = robot.new_data()
     ends = []
-    for t in [robot.lower_limits, robot.upper_limits] if above else [None]:
-        jj = joints.copy()
-        if t is not None:
-            k = robot.joint_index(robot.spec.torso[0]) if len(robot.spec.torso) == 1 else None
-            if k is None:
-                return None
-            jj[k] = t[k]
-        pin.forwardKinematics(model, data, robot.q((0.0, 0.0, 0.0), jj))
+    for limits in [robot.lower_limits, robot.upper_limits] if above else [None]:
+        joints = robot.neutral_joints()
+        if limits is not None:  # the torso joint at that limit
+            k = robot.joint_index(str(model.names[above[0]]))
+            joints[k] = limits[k]
+        pin.forwardKinematics(model, data, robot.q((0.0, 0.0, 0.0), joints))
         ends.append(np.array(data.oMi[first].translation, dtype=float))
     return ArmReach(ends[0], ends[-1], radius)
+
+
+def shoulder_distance(reach: ArmReach, base: FloatArray, p_world: FloatArray) -> float:
+    """Distance of ``p_world`` from the nearest point the arm's first joint can take with the base at
+    ``base`` (x, y, yaw): the segment ``p_lo`` .. ``p_hi`` in the base frame."""
+    T = base_pose_matrix(float(base[0]), float(base[1]), float(base[2]))
+    p = T[:3, :3].T @ (np.asarray(p_world, dtype=float) - T[:3, 3])  # in the base frame
+    seg = reach.p_hi - reach.p_lo
+    n2 = float(seg @ seg)
+    u = 0.0 if n2 == 0.0 else min(1.0, max(0.0, float((p - reach.p_lo) @ seg) / n2))
+    return float(np.linalg.norm(p - (reach.p_lo + u * seg)))
 
 
 def out_of_reach(reach: ArmReach, base: FloatArray, p_world: FloatArray, slack_m: float = 0.0) -> bool:
     """True if ``p_world`` lies farther than ``reach.radius_m + slack_m`` from every point the arm's first
     joint can take with the base at ``base`` (x, y, yaw): no posture puts the end effector there."""
-    c, s = math.cos(float(base[2])), math.sin(float(base[2]))
-    d = np.asarray(p_world, dtype=float) - np.array([base[0], base[1], 0.0])
-    p = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])  # in the base frame
-    seg = reach.p_hi - reach.p_lo
-    n2 = float(seg @ seg)
-    u = 0.0 if n2 == 0.0 else min(1.0, max(0.0, float((p - reach.p_lo) @ seg) / n2))
-    return float(np.linalg.norm(p - (reach.p_lo + u * seg))) > reach.radius_m + slack_m
+    return shoulder_distance(reach, base, p_world) > reach.radius_m + slack_m
