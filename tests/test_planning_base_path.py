@@ -260,10 +260,33 @@ def test_start_or_goal_in_collision_and_walled_off_goal() -> None:
     ]
     gp = _grid(*_room(), *pen)
     assert gp.free(np.array([[1.5, 1.5]]), RADIUS)[0]
-    cfg = BasePathConfig(time_limit_s=0.2)
+    assert not gp.connected(np.array([-1.5, -1.5]), np.array([1.5, 1.5]), RADIUS)
+    # the pen's inside is another component of the free cells: no search is started, so its time limit
+    # is not spent
+    cfg = BasePathConfig(time_limit_s=5.0)
     r = plan_base_path(gp, (-1.5, -1.5), (1.5, 1.5), RADIUS, cfg)
     assert r.reason == "no_path" and r.waypoints is None
-    assert 0.2 <= r.planning_time_s < 0.2 + 1.0
+    assert r.planning_time_s < cfg.time_limit_s
+
+
+def test_connected_components_are_eight_connected_and_per_radius() -> None:
+    # two free cells touching only at a corner: half-cell samples can pass from one to the other
+    free = np.zeros((5, 5), dtype=bool)
+    free[1, 1] = free[2, 2] = True
+    free[4, 0:5] = True
+    clearance = np.where(free, 1.0, 0.0)
+    g = OccupancyGrid2D((0.0, 0.0), 1.0, ~free, np.ones_like(free), clearance)
+    assert g.connected(np.array([1.5, 1.5]), np.array([2.5, 2.5]), 0.5)
+    assert not g.connected(np.array([1.5, 1.5]), np.array([0.5, 4.5]), 0.5)  # the bottom row is apart
+    assert g.connected(np.array([0.5, 4.5]), np.array([4.9, 4.1]), 0.5)
+    assert not g.connected(np.array([1.5, 1.5]), np.array([1.5, 1.5]), 1.5)  # not free at that radius
+    assert not g.connected(np.array([1.5, 1.5]), np.array([-0.5, 1.5]), 0.5)  # off the grid
+    # the corridor's two halves join through the gap for the base, not for a disc wider than the gap
+    c = _corridor()
+    a, b = np.array([-1.5, -1.5]), np.array([-1.5, 1.5])
+    assert c.connected(a, b, RADIUS)
+    assert not c.connected(a, b, 0.6)
+    assert plan_base_path(c, a, b, 0.6).reason == "no_path"
 
 
 def test_same_seed_gives_identical_waypoints() -> None:

@@ -226,6 +226,8 @@ def plan_base_path(
         if reused is not None:
             return done(reused, "ok")
 
+    if not grid.connected(start, goal, radius_m):  # no search could join them: skip its time limit
+        return done(None, "no_path")
     solved = _ompl_solve(grid, start, goal, radius_m, cfg)
     if solved is None:
         return done(None, "no_path")

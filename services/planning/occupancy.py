@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,6 +51,8 @@ class OccupancyGrid2D:
     occupied: BoolArray
     known_floor: BoolArray
     clearance_m: FloatArray
+    # per radius: the 8-connected components of the cells free at that radius (see :meth:`connected`)
+    _components: dict[float, IntArray] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -104,6 +106,21 @@ class OccupancyGrid2D:
     def free(self, xy: NDArray[np.floating], radius_m: float) -> BoolArray:
         """(N,) whether a disc of ``radius_m`` centred at each world point ``xy`` (N, 2) is clear."""
         return self.clearance_at(xy) >= radius_m
+
+    def connected(self, a_xy: NDArray[np.floating], b_xy: NDArray[np.floating], radius_m: float) -> bool:
+        """Whether world points a and b lie in one 8-connected component of the cells :meth:`free` at
+        ``radius_m``. Points sampled at most half a cell apart lie in the same or 8-neighbouring cells, so
+        no path checked that densely (:meth:`segment_free`, the base planner's motion checks) joins two
+        components: False rules every such path out. Components are labelled once per radius."""
+        labels = self._components.get(radius_m)
+        if labels is None:
+            labels, _ = ndimage.label(self.clearance_m >= radius_m, structure=np.ones((3, 3), dtype=bool))
+            self._components[radius_m] = labels
+        rc = self.cell_of(np.stack([np.asarray(a_xy, dtype=np.float64), np.asarray(b_xy, dtype=np.float64)]))
+        if not self.contains(rc).all():
+            return False
+        la, lb = labels[rc[:, 0], rc[:, 1]]
+        return bool(la != 0 and la == lb)
 
     def segment_free(self, a_xy: NDArray[np.floating], b_xy: NDArray[np.floating], radius_m: float) -> bool:
         """Whether the straight world-xy segment a -> b is :meth:`free`, sampled every resolution / 2."""
