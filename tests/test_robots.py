@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
+import math
+
 import numpy as np
 import pybullet as p
 import pytest
@@ -214,6 +217,42 @@ def test_look_at_points_the_head_camera() -> None:
             np.delete(q, robot.joint_indices(robot.spec.head) + np.array(4)),
             np.delete(q0, robot.joint_indices(robot.spec.head) + np.array(4)),
         )
+
+
+def test_look_at_beyond_the_head_range_rests_at_the_nearest_limit_posture() -> None:
+    from services.robots.ik import look_at
+
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    head = robot.joint_indices(robot.spec.head)
+    lo, hi = robot.lower_limits[head], robot.upper_limits[head]
+    q0 = robot.q((0.5, 0.2, 0.7), robot.carried_joints())
+
+    def angle_deg(q: np.ndarray, target: np.ndarray) -> float:
+        T = camera_pose(robot, data, q, "head")
+        d = target - T[:3, 3]
+        return float(np.degrees(np.arccos(np.clip(T[:3, 2] @ d / np.linalg.norm(d), -1.0, 1.0))))
+
+    # behind the robot's left shoulder (pan range +-75 deg), and far below the head: beyond the ranges
+    behind = 0.7 + 2.6
+    for target in (
+        np.array([0.5 + 1.5 * math.cos(behind), 0.2 + 1.5 * math.sin(behind), 1.0]),
+        np.array([0.75, 0.4, -3.0]),
+    ):
+        q = look_at(robot, data, q0, "head", target)
+        assert robot.within_limits(q[4:])
+        # brute force over the head's joint box: nothing there points nearer the target
+        grid = [np.linspace(lo[k], hi[k], 41) for k in range(len(head))]
+        best = math.inf
+        for values in itertools.product(*grid):
+            qb = q0.copy()
+            qb[4 + np.asarray(head)] = values
+            best = min(best, angle_deg(qb, target))
+        assert best > 5.0, target  # out of the head's range
+        # within half a degree: the steps model the optical axis turning, not the camera moving with the head
+        assert angle_deg(q, target) <= best + 0.5, target
+        at_limit = np.isclose(q[4 + np.asarray(head)], lo) | np.isclose(q[4 + np.asarray(head)], hi)
+        assert at_limit.any()
 
 
 def test_null_space_lift_raises_elbows_and_keeps_the_target() -> None:
