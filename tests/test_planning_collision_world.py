@@ -187,3 +187,29 @@ def test_a_moving_joints_query_answers_like_the_full_one_around_a_free_posture(
         assert part.in_collision(q) == hit
         hits.append(hit)
     assert 0.1 < np.mean(hits) < 0.9
+
+
+def test_self_pairs_screened_on_hulls_answer_like_the_meshes() -> None:
+    robot = load_robot("tiago_dual")
+    world = CollisionWorld(robot, _scene())
+    pairs = world._self_pairs(None)
+    gm, gd = pairs.model, pairs.data  # the meshes, the planner's per-pair margins
+    hull_gm, hull_gd = pairs.hull_model, pairs.hull_data
+    assert len(hull_gm.collisionPairs) == len(gm.collisionPairs)
+    n_convex = sum(isinstance(g.geometry, coal.Convex) for g in hull_gm.geometryObjects)
+    n_meshes = sum(isinstance(g.geometry, coal.BVHModelBase) for g in gm.geometryObjects)
+    assert n_convex == n_meshes > 0
+    data = robot.new_data()
+    rng = np.random.default_rng(11)
+    mesh_hits, hull_only = [], 0
+    for _ in range(200):
+        q = robot.q((0.0, 0.0, 0.0), robot.random_joints(rng))
+        mesh = bool(pin.computeCollisions(robot.model, data, gm, gd, q, False))
+        hull = bool(pin.computeCollisions(robot.model, data, hull_gm, hull_gd, q, False))
+        assert hull or not mesh  # a hull contains its mesh
+        hull_only += int(hull and not mesh)
+        assert world.self_collides(q) == mesh
+        assert bool(world.self_colliding_pairs(q)) == mesh
+        mesh_hits.append(mesh)
+    assert hull_only >= 5  # the meshes decided where the hulls alone would have refused
+    assert 0.1 < np.mean(mesh_hits) < 0.9
