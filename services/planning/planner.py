@@ -112,7 +112,9 @@ BACKOFF_STEP_M = 0.025
 BACKOFF_TURN_SAMPLES = 36
 FINAL_APPROACH_M = 0.6
 BRAKE_ACCEL_FRACTION = 0.5  # of the acceleration limits: the stop after a replay (TrajectoryPlanner._brake)
-SWEEP_STRIDE = 3  # candidate paths are swept every 3rd frame; the committed one on every frame
+# candidate paths are swept every 0.3 s of their retimed motion (every 3rd frame at 10 fps, every 9th at
+# 30 fps: the same poses whatever the demo's rate); the committed one on every frame
+SWEEP_PERIOD_S = 0.3
 SWEEP_MARGIN_M = 0.005
 DRIVEN_FLOOR_MARGIN_M = 0.12  # the floor a little beyond the demo robot's footprint was driven over too
 HEAD_LIMIT_MARGIN_RAD = 0.05
@@ -529,6 +531,7 @@ class TrajectoryPlanner:
         # plus a cell's diagonal (the grid measures between cell centres; the disc's centre and an
         # obstacle's point lie anywhere in their cells)
         clear_slack = SWEEP_MARGIN_M + math.sqrt(2.0) * grid.resolution_m
+        sweep_stride = max(1, round(SWEEP_PERIOD_S * float(self.source.fps)))
 
         def drivable(cand: FloatArray) -> dict[str, Any] | None:
             """The cheap gates: the robot as it drives (arms held) fits at the goal and along a retimed path,
@@ -540,7 +543,7 @@ class TrajectoryPlanner:
             for wp in self._base_paths(state, cand):
                 n_paths += 1
                 retimed = self._retime(wp, float(state.base[2]), float(cand[2]))
-                swept = retimed[:: max(1, SWEEP_STRIDE)]
+                swept = retimed[::sweep_stride]
                 near = ~poses_clear(grid, drive_discs, swept, clear_slack)
                 if not any(drive.in_collision(self._q(b, state.joints)) for b in swept[near]):
                     waypoints, base = wp, retimed
