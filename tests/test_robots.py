@@ -47,10 +47,12 @@ def test_reduced_model_locks_hands_and_wheels(robot_id: str) -> None:
         assert all(j in robot.joint_names for j in arm.joints)
 
 
-def _pybullet_link_poses(robot: Robot, base_xyyaw, joints) -> dict[str, np.ndarray]:
+def _pybullet_link_poses(
+    robot: Robot, base_xyyaw, joints, planar_base: bool = False
+) -> dict[str, np.ndarray]:
     cid = p.connect(p.DIRECT)
     try:
-        body, index = load_pybullet_robot(cid, robot)
+        body, index = load_pybullet_robot(cid, robot, planar_base)
         set_pybullet_state(cid, body, index, base_xyyaw, dict(zip(robot.joint_names, joints, strict=True)))
         out = {}
         for j in range(p.getNumJoints(body, physicsClientId=cid)):
@@ -65,15 +67,17 @@ def _pybullet_link_poses(robot: Robot, base_xyyaw, joints) -> dict[str, np.ndarr
         p.disconnect(cid)
 
 
+@pytest.mark.parametrize("planar_base", [False, True])
 @pytest.mark.parametrize("robot_id", ROBOTS)
-def test_fk_matches_pybullet(robot_id: str) -> None:
+def test_fk_matches_pybullet(robot_id: str, planar_base: bool) -> None:
     robot = load_robot(robot_id)
     data = robot.new_data()
     rng = np.random.default_rng(3)
     for _ in range(3):
-        base = (rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-np.pi, np.pi))
+        # yaw beyond +-pi: the checker's trajectories carry it unwrapped
+        base = (rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-3 * np.pi, 3 * np.pi))
         joints = robot.random_joints(rng)
-        ref = _pybullet_link_poses(robot, base, joints)
+        ref = _pybullet_link_poses(robot, base, joints, planar_base)
         q = robot.q(base, joints)
         checked = 0
         for link, T_ref in ref.items():

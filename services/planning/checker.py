@@ -45,7 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from services.planning.source_task import SourceTask
 from services.planning.trajectory import Trajectory, TrajectorySegment
 from services.robots.model import Robot
-from services.robots.pybullet_urdf import pybullet_urdf
+from services.robots.pybullet_urdf import PLANAR_BASE_JOINTS, pybullet_urdf
 from services.robots.spec import CameraMount
 
 FloatArray = NDArray[np.float64]
@@ -376,8 +376,9 @@ class TrajectoryChecker:
         # URDF_USE_SELF_COLLISION alone: pybullet then skips only parent/child link pairs; the rest of the
         # exclusions (rigid groups, adjacent bodies, structural contacts) are set pair by pair below. Not
         # ..._EXCLUDE_ALL_PARENTS: it would hide the hands vs the torso (an ancestor of every arm link).
+        # The base stands on planar x / y / yaw joints from a fixed world link: one joint reset per state
         self.body = p.loadURDF(
-            str(pybullet_urdf(self.robot.spec)),
+            str(pybullet_urdf(self.robot.spec, planar_base=True)),
             useFixedBase=True,
             flags=p.URDF_USE_SELF_COLLISION,
             physicsClientId=c,
@@ -400,11 +401,10 @@ class TrajectoryChecker:
         for name, value in self.robot.locked_values.items():
             if name in self.joint_index:
                 p.resetJointState(self.body, self.joint_index[name], value, physicsClientId=c)
-        # resetBasePositionAndOrientation places the base's inertial frame: compose with its offset
-        dyn = p.getDynamicsInfo(self.body, -1, physicsClientId=c)
-        self._base_inertial = (list(dyn[3]), list(dyn[4]))
-        self._joint_values: dict[int, float] = {}  # what the robot's joints were last reset to
-        self._base_pose: tuple[float, float, float] | None = None  # and its base
+        self._planar = [self.joint_index[j] for j in PLANAR_BASE_JOINTS]
+        self._joint_values: dict[
+            int, float
+        ] = {}  # what the robot's joints (the planar ones too) were reset to
         self._gripper_joints = {
             arm: [j for j in spec.gripper.joints if j in self.joint_index]
             for arm, spec in self.robot.spec.arms.items()
@@ -486,17 +486,6 @@ class TrajectoryChecker:
         self.structural_self_pairs = {(self.link_name[a], self.link_name[b]) for a, b in sorted(structural)}
 
     # ---- state --------------------------------------------------------------------------------------
-    def _set_base(self, base: FloatArray) -> None:
-        """Planar base pose ``(x, y, yaw)`` (world); pybullet places the base's inertial frame."""
-        x, y, yaw = (float(v) for v in base)
-        if self._base_pose == (x, y, yaw):
-            return  # parked (approach, replay, retreat): pybullet has it there
-        self._base_pose = (x, y, yaw)
-        pos, orn = p.multiplyTransforms(
-            (x, y, 0.0), (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)), *self._base_inertial
-        )
-        p.resetBasePositionAndOrientation(self.body, pos, orn, physicsClientId=self.client)
-
     def _set_joints(self, idx: list[int], values: list[float]) -> None:
         """Reset the joints at pybullet indices ``idx`` whose value changed since they were last set."""
         last = self._joint_values
@@ -508,9 +497,9 @@ class TrajectoryChecker:
             last.update(changed)
 
     def _set_robot(self, base: FloatArray, joints: FloatArray, idx: list[int]) -> None:
-        """Base pose and the joints at pybullet joint indices ``idx``."""
-        self._set_base(base)
-        self._set_joints(idx, [float(v) for v in joints])
+        """Planar base pose ``(x, y, yaw)`` (world; the URDF root link's frame) and the joints at pybullet
+        joint indices ``idx``, in one reset of what changed."""
+        self._set_joints([*self._planar, *idx], [*(float(v) for v in base), *(float(v) for v in joints)])
 
     def _reset_posture(self) -> None:
         """Neutral joints and open hands: nothing a trajectory leaves out keeps a previous check's value."""
@@ -627,6 +616,8 @@ class TrajectoryChecker:
         objects = list(traj.objects)
         checked = 0
         grip_last: dict[str, float] = {}
+        # per object: the pose its scene penetration was last measured at, and that depth
+        scene_depth: dict[str, tuple[bytes, float]] = {}
         for i in range(n):
             self._set_robot(base[i], joints[i], idx)
             grip = {a: float(g[i]) for a, g in traj.grippers.items()}
@@ -657,9 +648,16 @@ class TrajectoryChecker:
                         f"frame {i}: robot link {self.link_name[lo]} penetrates object {name} by {_cm(do)}",
                         frame=i,
                     )
-                dsc = math.inf
-                for sid in (*self.scene_bodies, *self.floor_bodies):
-                    dsc = min(dsc, self._deepest(p.getClosestPoints(ob, sid, 0.0, physicsClientId=c), 3)[0])
+                pose = traj.objects[name][i].tobytes()
+                hit = scene_depth.get(name)
+                if hit is not None and hit[0] == pose:  # standing where it was last checked: same answer
+                    dsc = hit[1]
+                else:
+                    dsc = math.inf
+                    for sid in (*self.scene_bodies, *self.floor_bodies):
+                        found = self._deepest(p.getClosestPoints(ob, sid, 0.0, physicsClientId=c), 3)
+                        dsc = min(dsc, found[0])
+                    scene_depth[name] = (pose, dsc)
                 if dsc < -tol:
                     msgs.add(
                         "object_scene",

@@ -112,9 +112,10 @@ BACKOFF_STEP_M = 0.025
 BACKOFF_TURN_SAMPLES = 36
 FINAL_APPROACH_M = 0.6
 BRAKE_ACCEL_FRACTION = 0.5  # of the acceleration limits: the stop after a replay (TrajectoryPlanner._brake)
-# candidate paths are swept every 0.3 s of their retimed motion (every 3rd frame at 10 fps, every 9th at
-# 30 fps: the same poses whatever the demo's rate); the committed one on every frame
-SWEEP_PERIOD_S = 0.3
+# candidate paths are swept every 0.1 s of their retimed motion (every 3rd frame at 30 fps, every frame at
+# 10 fps), the committed one on every frame. Sparser sweeps miss a hand's pass through furniture that the
+# committed path's check then finds, failing the commit (0.2-0.3 s did, at 30 fps)
+SWEEP_PERIOD_S = 0.1
 SWEEP_MARGIN_M = 0.005
 DRIVEN_FLOOR_MARGIN_M = 0.12  # the floor a little beyond the demo robot's footprint was driven over too
 HEAD_LIMIT_MARGIN_RAD = 0.05

@@ -94,12 +94,58 @@ def _scaled(path: Path, scale: tuple[float, float, float]) -> Path:
     return out
 
 
-def pybullet_urdf(spec: RobotSpec) -> Path:
-    """Path of a pybullet-loadable URDF for ``spec`` (absolute mesh paths, dropped links removed)."""
+# the joints a planar-base copy (``pybullet_urdf(..., planar_base=True)``) adds above the URDF's root link:
+# world x, world y (prismatic) and yaw about z (continuous), in this order
+PLANAR_BASE_JOINTS = ("wanda_base_x", "wanda_base_y", "wanda_base_yaw")
+_PLANAR_LINKS = ("wanda_world", "wanda_base_x_link", "wanda_base_y_link")
+# massless links are fixed in pybullet's eyes, and a link without inertial data gets a warning: a token one
+_TOKEN_INERTIAL = (
+    '<inertial><mass value="0.001"/>'
+    '<inertia ixx="1e-6" ixy="0" ixz="0" iyy="1e-6" iyz="0" izz="1e-6"/></inertial>'
+)
+
+
+def _add_planar_base(root: ET.Element) -> None:
+    """Put the URDF's root link on x, y and yaw joints from a new fixed world link (``PLANAR_BASE_JOINTS``).
+    The root link's frame is then exactly ``(x, y, 0, yaw)``: one joint reset poses base and arms together,
+    where a base reset followed by a joint reset updates every link twice."""
+    children = {_joint_link(j, "child") for j in root.findall("joint")}
+    (base,) = [link.get("name", "") for link in root.findall("link") if link.get("name") not in children]
+    for name in _PLANAR_LINKS:
+        root.insert(0, ET.fromstring(f'<link name="{name}">{_TOKEN_INERTIAL}</link>'))
+    chain = [*_PLANAR_LINKS, base]
+    for (joint, kind, axis), parent, child in zip(
+        (
+            (PLANAR_BASE_JOINTS[0], "prismatic", "1 0 0"),
+            (PLANAR_BASE_JOINTS[1], "prismatic", "0 1 0"),
+            (PLANAR_BASE_JOINTS[2], "continuous", "0 0 1"),
+        ),
+        chain[:-1],
+        chain[1:],
+        strict=True,
+    ):
+        limit = '<limit lower="-1000" upper="1000" effort="0" velocity="0"/>' if kind == "prismatic" else ""
+        root.append(
+            ET.fromstring(
+                f'<joint name="{joint}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
+                f'<origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="{axis}"/>{limit}</joint>'
+            )
+        )
+
+
+def pybullet_urdf(spec: RobotSpec, planar_base: bool = False) -> Path:
+    """Path of a pybullet-loadable URDF for ``spec`` (absolute mesh paths, dropped links removed); with
+    ``planar_base`` its root link on the ``PLANAR_BASE_JOINTS`` (load it with a fixed base)."""
     share = str(example_robot_data_share())
     text = urdf_path(spec).read_text().replace("package://", share + "/")
     key = hashlib.sha256(
-        (text + repr(spec.pybullet_drop_links) + repr(spec.pybullet_visual_max_faces) + "scaled-v1").encode()
+        (
+            text
+            + repr(spec.pybullet_drop_links)
+            + repr(spec.pybullet_visual_max_faces)
+            + "scaled-v1"
+            + ("planar-v1" if planar_base else "")
+        ).encode()
     ).hexdigest()[:16]
     out = _cache_dir() / f"{spec.id}-{key}.urdf"
     if out.is_file():
@@ -138,19 +184,22 @@ def pybullet_urdf(spec: RobotSpec) -> Path:
             mesh.attrib.pop("scale", None)
             path = scaled
         mesh.set("filename", str(path))
+    if planar_base:
+        _add_planar_base(root)
     tmp = out.with_suffix(f".tmp{os.getpid()}")
     tmp.write_text(ET.tostring(root, encoding="unicode"))
     tmp.replace(out)
     return out
 
 
-def load_pybullet_robot(client: int, robot: Robot) -> tuple[int, dict[str, int]]:
+def load_pybullet_robot(client: int, robot: Robot, planar_base: bool = False) -> tuple[int, dict[str, int]]:
     """Load ``robot`` into pybullet client ``client`` with a fixed base, locked joints at their values.
 
     Returns the body id and the joint-name -> pybullet joint index map. The base link is the
-    URDF root (``base_footprint``): pose it with ``resetBasePositionAndOrientation``.
+    URDF root (``base_footprint``), posed with ``resetBasePositionAndOrientation``; with ``planar_base``
+    the root stands on the ``PLANAR_BASE_JOINTS`` instead (see :func:`set_pybullet_state`).
     """
-    body = p.loadURDF(str(pybullet_urdf(robot.spec)), useFixedBase=True, physicsClientId=client)
+    body = p.loadURDF(str(pybullet_urdf(robot.spec, planar_base)), useFixedBase=True, physicsClientId=client)
     index = {
         p.getJointInfo(body, j, physicsClientId=client)[1].decode(): j
         for j in range(p.getNumJoints(body, physicsClientId=client))
@@ -164,11 +213,16 @@ def load_pybullet_robot(client: int, robot: Robot) -> tuple[int, dict[str, int]]
 def set_pybullet_state(
     client: int, body: int, index: dict[str, int], base_xyyaw: FloatArray, joint_values: dict[str, float]
 ) -> None:
-    """Pose the robot body: planar base ``(x, y, yaw)`` in the world frame and the named joints."""
+    """Pose the robot body: planar base ``(x, y, yaw)`` in the world frame (on its planar joints when
+    loaded with them) and the named joints."""
     x, y, yaw = (float(v) for v in base_xyyaw)
-    p.resetBasePositionAndOrientation(
-        body, [x, y, 0.0], p.getQuaternionFromEuler([0.0, 0.0, yaw]), physicsClientId=client
-    )
+    if PLANAR_BASE_JOINTS[0] in index:
+        for name, value in zip(PLANAR_BASE_JOINTS, (x, y, yaw), strict=True):
+            p.resetJointState(body, index[name], value, physicsClientId=client)
+    else:
+        p.resetBasePositionAndOrientation(
+            body, [x, y, 0.0], p.getQuaternionFromEuler([0.0, 0.0, yaw]), physicsClientId=client
+        )
     for name, value in joint_values.items():
         if name in index:
             p.resetJointState(body, index[name], float(value), physicsClientId=client)
