@@ -10,8 +10,10 @@ angle of ``R_ee^T R_target`` in radians.
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -79,6 +81,28 @@ def active_tangent_columns(robot: Robot, arms: list[str], use_torso: bool, use_b
         joints = [*robot.spec.torso, *joints]
     cols += [BASE_NV + robot.joint_index(j) for j in joints]
     return np.asarray(sorted(set(cols)), dtype=int)
+
+
+_COLUMNS: weakref.WeakKeyDictionary[Robot, dict[tuple[Any, ...], tuple[np.ndarray, np.ndarray]]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _columns(
+    robot: Robot, arms: tuple[str, ...], use_torso: bool, use_base: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`active_tangent_columns` and the mask of its arm columns, kept per robot and IK setting (a
+    per-frame tracking calls the solver thousands of times with the same ones). Read-only arrays."""
+    per_robot = _COLUMNS.setdefault(robot, {})
+    key = (arms, use_torso, use_base)
+    hit = per_robot.get(key)
+    if hit is None:
+        active = active_tangent_columns(robot, list(arms), use_torso, use_base)
+        mask = np.isin(active, active_tangent_columns(robot, list(arms), False, False)).astype(float)
+        active.flags.writeable = False
+        mask.flags.writeable = False
+        hit = per_robot[key] = (active, mask)
+    return hit
 
 
 def _errors(
@@ -186,12 +210,13 @@ def solve_ik(
     (other arm, head) stay at their seed values.
     """
     arms = list(targets)
+    active, arm_mask = _columns(robot, tuple(arms), cfg.use_torso, cfg.use_base)
     prob = _Problem(
         frame_ids=[robot.frame_id(robot.spec.arms[a].ee_frame) for a in arms],
         arms=arms,
         targets=[pin.SE3(np.asarray(targets[a], dtype=float)) for a in arms],
-        active_v=(active := active_tangent_columns(robot, arms, cfg.use_torso, cfg.use_base)),
-        arm_column_mask=np.isin(active, active_tangent_columns(robot, arms, False, False)).astype(float),
+        active_v=active,
+        arm_column_mask=arm_mask,
     )
     q0 = q_seed.copy()
     q0[BASE_NQ:] = np.clip(q0[BASE_NQ:], robot.lower_limits, robot.upper_limits)

@@ -56,6 +56,7 @@ class Robot:
     joint_names: tuple[str, ...]
     locked_values: dict[str, float]
     _joint_q_index: dict[str, int] = field(repr=False)
+    _frame_ids: dict[str, int] = field(default_factory=dict, repr=False, compare=False)  # looked up once
 
     # ---- construction -------------------------------------------------
     @staticmethod
@@ -118,9 +119,12 @@ class Robot:
         return len(self.joint_names)
 
     def frame_id(self, frame: str) -> int:
-        if not self.model.existFrame(frame):
-            raise UnknownFrameError(self.spec.id, frame)
-        return int(self.model.getFrameId(frame))
+        hit = self._frame_ids.get(frame)
+        if hit is None:
+            if not self.model.existFrame(frame):
+                raise UnknownFrameError(self.spec.id, frame)
+            hit = self._frame_ids[frame] = int(self.model.getFrameId(frame))
+        return hit
 
     def has_frame(self, frame: str) -> bool:
         return bool(self.model.existFrame(frame))
