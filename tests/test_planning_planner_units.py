@@ -197,3 +197,37 @@ def test_the_arms_come_to_rest_after_a_replay_that_ends_moving() -> None:
     planner._emit_many(roll2, state, np.repeat(BASE_SRC[None], 2, axis=0), slow)
     planner._brake(0, state, roll2)
     assert roll2.n == 2
+
+
+def test_a_retreat_whose_tuck_meets_furniture_ends_in_the_carried_posture() -> None:
+    # parked close to furniture, the tucked arm (the navigation posture) would stand in it: the retreat
+    # goes to the carried posture, the demo's own way through free space, instead of failing the contact
+    from services.robots.kinematics import frame_pose
+
+    robot = load_robot("tiago_dual")
+    source = make_source(robot)
+    arm = robot.arm_joint_indices("right")
+    carried = robot.carried_joints()
+    nav = robot.navigation_joints(carried)
+    wrist = robot.spec.arms["right"].wrist_link
+    p_nav = frame_pose(robot, robot.new_data(), robot.q(BASE_SRC, nav), wrist)[:3, 3]
+    p_car = frame_pose(robot, robot.new_data(), robot.q(BASE_SRC, carried), wrist)[:3, 3]
+    assert np.linalg.norm(p_nav - p_car) > 0.2
+    post = trimesh.creation.box(extents=(0.08, 0.08, 0.08))
+    post.apply_translation(p_nav)
+    scene = trimesh.util.concatenate([make_scene(), post])
+    assert isinstance(scene, trimesh.Trimesh)
+    world = build_planning_world("synthetic", scene, robot)
+    planner = TrajectoryPlanner(robot, world, source, PlannerConfig())
+    c = source.contacts[0]
+    start = carried.copy()
+    start[arm] += 0.1  # the replay ends near the carried posture, not in it
+    state = _State(BASE_SRC.copy(), start.copy(), {"right": 0.0, "left": 0.0}, {"box": c.T_world_obj[0]}, {})
+    query = planner._query(state, 0.0)
+    assert not query.in_collision(robot.q(BASE_SRC, start))
+    assert query.in_collision(robot.q(BASE_SRC, nav))  # the tuck meets the post
+    roll = _Rollout(grippers={a: [] for a in robot.spec.arms}, objects={"box": []}, contact={"box": []})
+    planner._emit_many(roll, state, BASE_SRC[None], start[None])
+    planner._retreat(0, c, state, roll)
+    np.testing.assert_allclose(state.joints[arm], carried[arm], atol=1e-9)
+    assert all(not query.in_collision(robot.q(BASE_SRC, j)) for j in roll.joints)

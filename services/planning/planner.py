@@ -1059,6 +1059,11 @@ class TrajectoryPlanner:
             jj[idx] = x
             return not query.in_collision(self._q(state.base, jj))
 
+        carried = robot.carried_joints(j0)
+        if not valid(goal[idx]) and valid(carried[idx]):
+            # parked close to furniture, the tucked arms (or what they hold) meet it: the carried posture
+            # is the demo's own way through free space; the next navigation drives with it
+            goal = carried
         res = plan_joint_path(
             j0[idx],
             goal[idx],
