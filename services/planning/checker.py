@@ -402,9 +402,8 @@ class TrajectoryChecker:
             if name in self.joint_index:
                 p.resetJointState(self.body, self.joint_index[name], value, physicsClientId=c)
         self._planar = [self.joint_index[j] for j in PLANAR_BASE_JOINTS]
-        self._joint_values: dict[
-            int, float
-        ] = {}  # what the robot's joints (the planar ones too) were reset to
+        # what the robot's joints (the planar ones too) were last reset to
+        self._joint_values: dict[int, float] = {}
         self._gripper_joints = {
             arm: [j for j in spec.gripper.joints if j in self.joint_index]
             for arm, spec in self.robot.spec.arms.items()

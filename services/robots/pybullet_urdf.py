@@ -98,7 +98,7 @@ def _scaled(path: Path, scale: tuple[float, float, float]) -> Path:
 # world x, world y (prismatic) and yaw about z (continuous), in this order
 PLANAR_BASE_JOINTS = ("wanda_base_x", "wanda_base_y", "wanda_base_yaw")
 _PLANAR_LINKS = ("wanda_world", "wanda_base_x_link", "wanda_base_y_link")
-# massless links are fixed in pybullet's eyes, and a link without inertial data gets a warning: a token one
+# pybullet warns about a link without inertial data (and gives it 1 kg): these get a token one
 _TOKEN_INERTIAL = (
     '<inertial><mass value="0.001"/>'
     '<inertia ixx="1e-6" ixy="0" ixz="0" iyy="1e-6" iyz="0" izz="1e-6"/></inertial>'
