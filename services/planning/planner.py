@@ -1030,7 +1030,8 @@ class TrajectoryPlanner:
         """After the replayed window, the acting arms go back to their navigation posture (the registry's
         compact tuck, else the carried posture: what the demo's arms did through free space) by joint-space
         RRT-Connect, carried objects attached, every state collision-checked for penetration, once the joints
-        are at rest (:meth:`_brake`). Returns the path's waypoint count (0: already there)."""
+        are at rest (:meth:`_brake`); to the carried posture where the navigation one collides here. Returns
+        the path's waypoint count (0: already there)."""
         robot = self.robot
         start = roll.n
         idx = robot.joint_indices([j for a in c.arms for j in robot.spec.arms[a].joints])
@@ -1071,7 +1072,7 @@ class TrajectoryPlanner:
             robot.upper_limits[idx],
             valid,
             self._joint_path_cfg,
-            via=[robot.carried_joints(j0)[idx]],  # up through the demo's free-space posture
+            via=[carried[idx]],  # up through the demo's free-space posture
         )
         if res.path is None:
             raise _Fail(
