@@ -259,6 +259,50 @@ def test_look_at_beyond_the_head_range_rests_at_the_nearest_limit_posture() -> N
         assert at_limit.any()
 
 
+def test_look_at_below_the_tilt_range_converges_to_one_pan_from_any_start() -> None:
+    """The floor right before the robot lies below the tilt limit: the tilt holds there and the pan turns
+    to the one heading that points nearest. Started from other pans it ends at the same one, and a target
+    sliding along the floor moves it smoothly (a per-frame replay's head, whose jitter broke the
+    acceleration limit at 30 fps)."""
+    from services.robots.ik import look_at
+
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    head = 4 + np.asarray(robot.joint_indices(robot.spec.head))
+    pan, tilt = head
+    q0 = robot.q((0.5, 0.2, 0.7), robot.carried_joints())
+    target = np.array([0.5 + 0.45 * math.cos(0.2), 0.2 + 0.45 * math.sin(0.2), 0.05])
+    pans = []
+    for start in (-1.0, -0.3, 0.4, 1.2):
+        qs = q0.copy()
+        qs[pan] = start
+        q = look_at(robot, data, qs, "head", target)
+        assert q[tilt] == pytest.approx(robot.lower_limits[tilt - 4])  # below the range: at the limit
+        pans.append(q[pan])
+    assert np.ptp(pans) < 1e-4, pans
+    # brute force over the pan with the tilt at its limit: no heading points nearer by more than half a
+    # degree (the target sits on the image's centre column; the camera moving with the pan is not modelled)
+
+    def angle(p_: float) -> float:
+        qb = q0.copy()
+        qb[pan], qb[tilt] = p_, robot.lower_limits[tilt - 4]
+        Tc = camera_pose(robot, data, qb, "head")
+        d = target - Tc[:3, 3]
+        return float(np.arccos(np.clip(Tc[:3, 2] @ d / np.linalg.norm(d), -1.0, 1.0)))
+
+    sweep = np.linspace(robot.lower_limits[pan - 4], robot.upper_limits[pan - 4], 2001)
+    assert angle(pans[0]) <= min(angle(v) for v in sweep) + math.radians(0.5)
+    # tracked frame by frame along the floor (30 fps): second differences stay at the motion's own
+    q, track = q0.copy(), []
+    for i in range(30):
+        a = 0.2 + 0.01 * i
+        q = look_at(
+            robot, data, q, "head", np.array([0.5 + 0.45 * math.cos(a), 0.2 + 0.45 * math.sin(a), 0.05])
+        )
+        track.append(q[pan])
+    assert np.abs(np.diff(track, 2)).max() < 1e-4
+
+
 def test_null_space_lift_raises_elbows_and_keeps_the_target() -> None:
     robot = load_robot("tiago_dual")
     data = robot.new_data()

@@ -268,6 +268,34 @@ def solve_ik_multiseed(
     return best
 
 
+LOOK_AT_STEP_TOL_RAD = 1e-6  # look_at at a joint limit: a remaining step this small has converged
+
+
+def _turn_ray_through(
+    axis: FloatArray, origin: FloatArray, p_ray: FloatArray, u_ray: FloatArray, target: FloatArray
+) -> float:
+    """Angle (rad, right-handed about the unit ``axis`` through ``origin``) that turns the ray from
+    ``p_ray`` along ``u_ray`` so that, projected onto the plane normal to the axis, it passes through
+    ``target``; where no turn reaches it (the target nearer the axis than the ray passes), the turn that
+    brings the ray's nearest point to the axis in line with it. 0 for a ray along the axis. World frame.
+
+    Turning the ray by theta is turning the target by -theta: the ray must meet the circle about the axis
+    through the target, at ``m``; theta turns ``m`` onto the target."""
+
+    def flat(v: FloatArray) -> FloatArray:
+        return v - float(v @ axis) * axis
+
+    c, u, t = flat(p_ray - origin), flat(u_ray), flat(target - origin)
+    n_u = math.sqrt(float(u @ u))
+    if n_u < 1e-9:
+        return 0.0
+    u = u / n_u
+    b = float(c @ u)
+    disc = b * b - float(c @ c) + float(t @ t)
+    m = c + (-b + math.sqrt(disc) if disc > 0.0 else -b) * u
+    return math.atan2(float(axis @ np.cross(m, t)), float(m @ t))
+
+
 def look_at(
     robot: Robot,
     data: pin.Data,
@@ -282,6 +310,13 @@ def look_at(
     Gauss-Newton on the angle between the camera's z axis (OpenCV optical frame) and
     the direction to the point, over ``joints`` (the registry's head joints by default),
     within joint limits. Other coordinates of ``q`` are unchanged.
+
+    A point beyond the head's range (the floor right before the robot, below the tilt limit) leaves joints
+    at a limit their step pushes past. They hold there and the others turn alone: one remaining joint by
+    the exact turn that lays the optical axis through the point in the plane normal to the joint's axis
+    (:func:`_turn_ray_through`; Gauss-Newton's step there shrinks with the cosines of both elevations and
+    crawls), several by Gauss-Newton on their columns. It stops when that step vanishes, so neighbouring
+    frames converge to neighbouring postures instead of wherever ``iters`` ran out.
     """
     names = joints if joints is not None else robot.spec.head
     idx_j = np.asarray(robot.joint_indices(names))
@@ -289,6 +324,7 @@ def look_at(
     qi = BASE_NQ + idx_j
     lo, hi = robot.lower_limits[idx_j], robot.upper_limits[idx_j]
     fid = robot.frame_id(robot.camera(camera).frame)
+    jids = [robot.model.getJointId(n) for n in names]
     T_frame_cam = robot.T_frame_cam(camera)
     target = np.asarray(p_world, dtype=float)
     q = q.copy()
@@ -306,6 +342,19 @@ def look_at(
             break
         if facing < 0:  # pointing away: rotate by a big step about any perpendicular axis
             err = err / max(n_err, 1e-9)
-        dq = np.linalg.lstsq(J_full[3:, cols], err, rcond=None)[0]
+        J = J_full[3:, cols]
+        dq = np.linalg.lstsq(J, err, rcond=None)[0]
+        held = ((q[qi] <= lo) & (dq < 0.0)) | ((q[qi] >= hi) & (dq > 0.0))
+        if facing > 0 and held.any():
+            free = np.flatnonzero(~held)
+            dq = np.zeros_like(dq)
+            if len(free) == 1:
+                j = int(free[0])
+                a = J[:, j] / max(float(np.linalg.norm(J[:, j])), 1e-12)
+                dq[j] = _turn_ray_through(a, data.oMi[jids[j]].translation, T[:3, 3], z, target)
+            elif len(free) > 1:
+                dq[free] = np.linalg.lstsq(J[:, free], err, rcond=None)[0]
+            if float(np.abs(dq).max()) < LOOK_AT_STEP_TOL_RAD:
+                break  # at the nearest posture the limits allow
         q[qi] = np.clip(q[qi] + np.clip(dq, -0.5, 0.5), lo, hi)
     return q
