@@ -25,9 +25,18 @@ from services.planning.planner import (
 )
 from services.planning.source_task import SourceObject, contact_window
 from services.planning.trajectory import Trajectory
+from services.planning.transforms import rot_z
 from services.robots.model import BASE_NQ, load_robot
 from services.scenes.mesh_collision import MeshBody
-from tests.test_expansion_planner import BASE_SRC, PLACEMENT, SEED, START, make_scene, make_source
+from tests.test_expansion_planner import (
+    BASE_SRC,
+    PLACEMENT,
+    SEED,
+    START,
+    T_BOX_SRC,
+    make_scene,
+    make_source,
+)
 
 
 def test_every_seed_keeps_the_idle_arm_where_navigation_left_it() -> None:
@@ -231,3 +240,89 @@ def test_a_retreat_whose_tuck_meets_furniture_ends_in_the_carried_posture() -> N
     planner._retreat(0, c, state, roll)
     np.testing.assert_allclose(state.joints[arm], carried[arm], atol=1e-9)
     assert all(not query.in_collision(robot.q(BASE_SRC, j)) for j in roll.joints)
+
+
+def test_the_replayed_head_looks_at_the_smoothed_track_not_its_jitter() -> None:
+    # a reconstruction tracks a standing object to a millimetre or so per frame; pointing the head at each
+    # raw estimate turns it frame by frame for nothing (2-3 rad/s^2 at 30 fps past the acceleration limit,
+    # seen as replay_limits failures). The replay looks at the track smoothed over GAZE_SMOOTHING_S.
+    from services.planning.planner import GAZE_SMOOTHING_S
+    from services.robots.ik import look_at
+
+    robot = load_robot("tiago_dual")
+    source = make_source(robot)
+    c = source.contacts[0]
+    rng = np.random.default_rng(3)
+    c.T_world_obj[:, :3, 3] += rng.normal(0.0, 0.003, (len(c.T_world_obj), 3))  # the box stands still
+    world = build_planning_world("synthetic", make_scene(), robot)
+    planner = TrajectoryPlanner(robot, world, source, PlannerConfig())
+    s0, s1 = contact_window(c)
+    delta = np.eye(4)
+    gaze = planner._gaze(0, delta)
+    assert gaze.shape == (s1 - s0, 3)
+    # smoothed: the jitter's second differences shrink several times; still centred on the box
+    raw = c.T_world_obj[s0:s1, :3, 3]
+    assert np.abs(np.diff(gaze, 2, axis=0)).max() < 0.3 * np.abs(np.diff(raw, 2, axis=0)).max()
+    assert np.abs(gaze - T_BOX_SRC[:3, 3]).max() < 0.008
+    # and relocated rigidly with the contact
+    moved = np.eye(4)
+    moved[:3, :3] = rot_z(0.7)
+    moved[:3, 3] = (0.4, -0.2, 0.05)
+    np.testing.assert_allclose(planner._gaze(0, moved), gaze @ moved[:3, :3].T + moved[:3, 3], atol=1e-12)
+
+    nav = robot.navigation_joints(robot.carried_joints())
+    state = _State(BASE_SRC.copy(), nav.copy(), {"right": 0.0, "left": 0.0}, {"box": c.T_world_obj[0]}, {})
+    q_goal = look_at(robot, planner.data, robot.q(BASE_SRC, c.joints[s0]), robot.spec.head_camera, gaze[0])
+    joints, _, _ = planner._replay_joints(0, c, delta, BASE_SRC, q_goal, planner._query(state, 0.0))
+    head = robot.joint_indices(robot.spec.head)
+    # the same postures with the head on every raw estimate instead
+    raw_head = np.array(
+        [
+            look_at(robot, planner.data, robot.q(BASE_SRC, j), robot.spec.head_camera, p)[BASE_NQ:][head]
+            for j, p in zip(joints, raw, strict=True)
+        ]
+    )
+    acc = np.abs(np.diff(joints[:, head], 2, axis=0)).max()
+    acc_raw = np.abs(np.diff(raw_head, 2, axis=0)).max()
+    assert acc < 0.35 * acc_raw, (acc, acc_raw)
+    assert GAZE_SMOOTHING_S > 0.0
+
+
+def test_min_cost_sweeps_candidates_lazily_in_cost_order(monkeypatch: Any) -> None:
+    # every drivable candidate's first path is planned and costed, but only the ones that come first in
+    # line are swept: with every commit failing (injected), the candidates reach the commit in
+    # non-decreasing cost, and fewer paths are swept than were costed
+    import services.planning.planner as planner_module
+
+    robot = load_robot("tiago_dual")
+    source = make_source(robot)
+    world = build_planning_world("synthetic", make_scene(), robot)
+    cfg = PlannerConfig(commit_tries=3)
+    sweeps = 0
+    real_poses_clear = planner_module.poses_clear
+
+    def counted(*args: Any) -> Any:
+        nonlocal sweeps
+        sweeps += 1
+        return real_poses_clear(*args)
+
+    monkeypatch.setattr(planner_module, "poses_clear", counted)
+    costs: list[float] = []
+    costed = 0
+
+    class Failing(TrajectoryPlanner):
+        def _head_model(self, *args: Any) -> Any:
+            nonlocal costed
+            costed += 1
+            return super()._head_model(*args)
+
+        def _commit(self, k: int, c: Any, cand: dict[str, Any], *args: Any) -> dict[str, Any]:
+            costs.append(float(cand["vis"].cost))
+            raise _Fail("arm_plan", "injected: no path")
+
+    res = Failing(robot, world, source, cfg).plan({0: PLACEMENT}, START, SEED)
+    assert not isinstance(res, Trajectory) and res.cause == "arm_plan"
+    assert len(costs) == cfg.commit_tries
+    assert costs == sorted(costs)
+    assert costed >= 8, costed
+    assert sweeps < costed, (sweeps, costed)  # sweeping every candidate first: one per costed path

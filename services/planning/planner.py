@@ -39,6 +39,7 @@ candidate that got furthest.
 
 from __future__ import annotations
 
+import heapq
 import math
 import time
 from collections import OrderedDict
@@ -48,6 +49,7 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from scipy.ndimage import gaussian_filter1d
 
 from services.demo.sim.motion import trapezoid_duration, trapezoid_progress
 from services.expansion.config import (
@@ -117,6 +119,10 @@ BRAKE_ACCEL_FRACTION = 0.5  # of the acceleration limits: the stop after a repla
 # committed path's check then finds, failing the commit (0.2-0.3 s did, at 30 fps)
 SWEEP_PERIOD_S = 0.1
 SWEEP_MARGIN_M = 0.005
+# during a replay the head looks at the target's tracked centre smoothed over this (Gaussian sigma, s): the
+# reconstruction tracks it to a millimetre or so per frame, and half a metre from the camera that turns the
+# head by a millirad a frame, 2-3 rad/s^2 at 30 fps (past the acceleration limit) for nothing seen
+GAZE_SMOOTHING_S = 0.1
 DRIVEN_FLOOR_MARGIN_M = 0.12  # the floor a little beyond the demo robot's footprint was driven over too
 HEAD_LIMIT_MARGIN_RAD = 0.05
 
@@ -311,6 +317,13 @@ class TrajectoryPlanner:
         self._head_hfov_rad = math.radians(head.hfov_deg - 2.0 * cfg.fov_margin_deg)
         self.bottom = {n: float(o.mesh.vertices[:, 2].min()) for n, o in source.objects.items()}
         self.windows = [contact_window(c) for c in source.contacts]  # replayed frames per contact
+        sigma = GAZE_SMOOTHING_S * float(source.fps)
+        # per contact: the source world's target centre per frame, smoothed (GAZE_SMOOTHING_S); a linear
+        # filter commutes with the rigid relocation, so one smoothing serves every candidate
+        self._gaze_src = [
+            gaussian_filter1d(np.asarray(c.T_world_obj, float)[:, :3, 3], sigma, axis=0, mode="nearest")
+            for c in source.contacts
+        ]
         self._arm_checks: int | None = None  # the arm searches' first-pass budget while it applies
         # per arm, the bound beyond which no posture reaches (None: the tree admits no bound)
         self._reach: dict[str, ArmReach | None] = {a: arm_reach(robot, a) for a in robot.spec.arms}
@@ -534,30 +547,51 @@ class TrajectoryPlanner:
         clear_slack = SWEEP_MARGIN_M + math.sqrt(2.0) * grid.resolution_m
         sweep_stride = max(1, round(SWEEP_PERIOD_S * float(self.source.fps)))
 
-        def drivable(cand: FloatArray) -> dict[str, Any] | None:
-            """The cheap gates: the robot as it drives (arms held) fits at the goal and along a retimed path,
-            and the path's visibility cost (and gate)."""
+        def parks(cand: FloatArray) -> bool:
+            """The robot as it drives (arms held) fits at the goal."""
             if sweep.in_collision(self._q(cand, state.joints)):
                 tried["goal_collision"] += 1
-                return None
-            waypoints, base, n_paths = None, None, 0
+                return False
+            return True
+
+        def routes(cand: FloatArray) -> Iterator[dict[str, Any]]:
+            """Each base path to ``cand`` (:meth:`_base_paths`' order), retimed, not yet swept."""
             for wp in self._base_paths(state, cand):
-                n_paths += 1
                 retimed = self._retime(wp, float(state.base[2]), float(cand[2]))
-                swept = retimed[::sweep_stride]
-                near = ~poses_clear(grid, drive_discs, swept, clear_slack)
-                if not any(drive.in_collision(self._q(b, state.joints)) for b in swept[near]):
-                    waypoints, base = wp, retimed
-                    break
-            if base is None or waypoints is None:
-                tried["nav_plan" if n_paths == 0 else "path_collision"] += 1
-                return None
+                yield {"base_goal": cand, "base_path": retimed, "waypoints": wp}
+
+        def costed(info: dict[str, Any]) -> dict[str, Any]:
+            base = info["base_path"]
             p_head, d_head = self._head_model(base, state.joints, p_obj)
             vc = visibility_cost(base, p_head, d_head, p_obj, self.vis_cfg, self.world.raycaster)
-            if cfg.visibility_gate and vc.rho_vis < 1.0:
+            return {**info, "vis": vc}
+
+        def swept_free(info: dict[str, Any]) -> bool:
+            """The whole driving robot misses everything along the retimed path, every ``sweep_stride``-th
+            pose, where the grid alone does not already clear it."""
+            swept = info["base_path"][::sweep_stride]
+            near = ~poses_clear(grid, drive_discs, swept, clear_slack)
+            return not any(drive.in_collision(self._q(b, state.joints)) for b in swept[near])
+
+        def gated(info: dict[str, Any]) -> bool:
+            if cfg.visibility_gate and info["vis"].rho_vis < 1.0:
                 tried["visibility"] += 1
+                return False
+            return True
+
+        def drivable(cand: FloatArray) -> dict[str, Any] | None:
+            """The cheap gates: the robot fits at the goal and along the first retimed path whose sweep is
+            free, and that path's visibility cost (and gate)."""
+            if not parks(cand):
                 return None
-            return {"base_goal": cand, "base_path": base, "waypoints": waypoints, "vis": vc}
+            n_paths = 0
+            for info in routes(cand):
+                n_paths += 1
+                if swept_free(info):
+                    full = costed(info)
+                    return full if gated(full) else None
+            tried["nav_plan" if n_paths == 0 else "path_collision"] += 1
+            return None
 
         def reaches(vi: int, dv: FloatArray, info: dict[str, Any]) -> dict[str, Any] | None:
             """The expensive gates: whole-body IK to the segment's first targets, then the whole contact
@@ -578,7 +612,7 @@ class TrajectoryPlanner:
             if not self._segment_reachable(ik, dv, c, self.windows[k]):
                 tried["reach"] += 1
                 return None
-            q_goal = look_at(self.robot, self.data, ik, self.robot.spec.head_camera, p_obj)
+            q_goal = look_at(self.robot, self.data, ik, self.robot.spec.head_camera, self._gaze(k, dv)[0])
             try:
                 replayed = self._replay_joints(k, c, dv, cand, q_goal, replay_query)
             except _Fail as f:
@@ -587,13 +621,14 @@ class TrajectoryPlanner:
             return {**info, "variant": vi, "delta": dv, "q_ik": q_goal, "replayed": replayed}
 
         # Candidates passing the cheap gates, then the expensive ones lazily in commit order: by cost for
-        # min_cost (the first to pass them all is the argmin over the feasible set, eq. b*), in generation
-        # order for first_feasible. Same choice as evaluating every candidate fully (select_candidate), at a
-        # fraction of the IK. A candidate whose commit fails (its arm approach, say) gives way to the next
-        # feasible one in the same order, under either policy.
+        # min_cost (the first to pass them all is the argmin over the feasible set, eq. b*; by_cost), in
+        # generation order for first_feasible. Same choice as evaluating every candidate fully
+        # (select_candidate), at a fraction of the IK and sweeps. A candidate whose commit fails (its arm
+        # approach, say) gives way to the next feasible one in the same order, under either policy.
         n_cand = 0
 
-        def drivable_in_generation_order() -> Iterator[tuple[int, FloatArray, dict[str, Any]]]:
+        def in_generation_order() -> Iterator[tuple[int, FloatArray, FloatArray]]:
+            """Base candidates (variant, its Delta, base pose) past the footprint and reach tests."""
             nonlocal n_cand
             for vi, dv in enumerate(variants):
                 p_targets = [(self._reach[a], (dv @ c.T_world_ee[a][s0])[:3, 3]) for a in c.arms]
@@ -611,14 +646,48 @@ class TrajectoryPlanner:
                     if any(r is not None and out_of_reach(r, cand, p, REACH_SLACK_M) for r, p in p_targets):
                         tried["reach"] += 1
                         continue
-                    info = drivable(cand)
-                    if info is not None:
-                        yield vi, dv, info
+                    yield vi, dv, cand
+
+        def by_cost() -> Iterator[tuple[int, FloatArray, dict[str, Any]]]:
+            """Drivable candidates by the cost of their path (ties in generation order, as select_candidate
+            breaks them). Every candidate's first path is planned and costed up front; a path is swept only
+            when it comes first in line, and one whose sweep fails gives way to its candidate's next path,
+            back in line at that path's cost. The sweep is most of a candidate's price, and the min-cost
+            order reaches a feasible candidate after a few of them. The one difference from sweeping every
+            candidate first: a candidate whose first path fails its sweep while a later one costs less (a
+            detour that sees more) is queued at the first path's cost until that path is swept."""
+            line: list[tuple[float, int, int]] = []
+            held: dict[int, tuple[int, FloatArray, Iterator[dict[str, Any]], dict[str, Any], int]] = {}
+
+            def enqueue(order: int, vi: int, dv: FloatArray, paths: Iterator[dict[str, Any]], n: int) -> None:
+                info = next(paths, None)
+                if info is None:
+                    tried["nav_plan" if n == 0 else "path_collision"] += 1
+                    return
+                info = costed(info)
+                held[order] = (vi, dv, paths, info, n + 1)
+                heapq.heappush(line, (float(info["vis"].cost), order, n))
+
+            for order, (vi, dv, cand) in enumerate(in_generation_order()):
+                if parks(cand):
+                    enqueue(order, vi, dv, routes(cand), 0)
+            while line:
+                _, order, _ = heapq.heappop(line)
+                vi, dv, paths, info, n = held.pop(order)
+                if not swept_free(info):
+                    enqueue(order, vi, dv, paths, n)
+                elif gated(info):
+                    yield vi, dv, info
 
         def feasible_in_order() -> Iterator[dict[str, Any]]:
-            source = drivable_in_generation_order()
-            if cfg.policy != "first_feasible":  # stable sort: ties keep generation order (select_candidate)
-                source = iter(sorted(source, key=lambda d: float(d[2]["vis"].cost)))
+            if cfg.policy == "first_feasible":
+                source: Iterator[tuple[int, FloatArray, dict[str, Any]]] = (
+                    (vi, dv, info)
+                    for vi, dv, cand in in_generation_order()
+                    if (info := drivable(cand)) is not None
+                )
+            else:
+                source = by_cost()
             timings[f"contact{k}_candidates"] = time.perf_counter() - t
             for vi, dv, info in source:
                 full = reaches(vi, dv, info)
@@ -780,9 +849,11 @@ class TrajectoryPlanner:
     ) -> FloatArray | None:
         """Whole-body IK to the contact's first targets at base ``cand`` (the first converged solution
         ``accept`` takes), refined to the replay's tolerance; None when no seed gets there."""
-        # the current posture (the navigation tuck), the carried one (the demo's free-space arms: near the
-        # manipulation postures, where the tuck is far from them), the source's own posture at the replayed
-        # window's first frame (where the targets are). IK moves only the torso and the contact's arms, and
+        # the source's own posture at the replayed window's first frame (where the targets are; first: the
+        # demo's arm branch replays the demo's motion at joint accelerations like the demo's, where another
+        # branch can amplify a kink of the demo's hand past the limits), the current posture (the
+        # navigation tuck), the carried one (the demo's free-space arms: near the manipulation postures,
+        # where the tuck is far from them). IK moves only the torso and the contact's arms, and
         # so does the approach: every seed keeps the other joints where they are (a seed's other arm would
         # stand in the replay's first frame, a jump from where the approach left it)
         moved = self.robot.joint_indices(
@@ -796,7 +867,7 @@ class TrajectoryPlanner:
 
         seeds = [self._q(cand, state.joints), seed(self.robot.carried_joints(state.joints))]
         if self.same_robot:
-            seeds.append(seed(c.joints[contact_window(c)[0]]))  # the demo at the targets' frame
+            seeds.insert(0, seed(c.joints[contact_window(c)[0]]))
         res = solve_ik_multiseed(self.robot, self.data, targets, seeds, self.cfg.ik, rng, accept)
         if not res.success:
             return None
@@ -1235,12 +1306,12 @@ class TrajectoryPlanner:
         query: CollisionQuery,
     ) -> tuple[FloatArray, float, float]:
         """Per-frame IK tracking of ``Delta T_W^E,src(i)`` from ``q_start`` (base fixed), the head on the
-        object, every frame collision-checked (the segment's objects excepted). Returns the joints (N, J)
-        and the worst position (m) and rotation (rad) errors; raises :class:`_Fail` on an IK miss or a
-        collision."""
+        object (:meth:`_gaze`), every frame collision-checked (the segment's objects excepted). Returns the
+        joints (N, J) and the worst position (m) and rotation (rad) errors; raises :class:`_Fail` on an IK
+        miss or a collision."""
         robot = self.robot
         ik_cfg = self._replay_ik_config(c)
-        obj_track = delta @ c.T_world_obj
+        gaze = self._gaze(k, delta)
         ignore = frozenset({c.object, *c.carried_in})
         q = self._q(base, q_start[BASE_NQ:])
         worst_p = worst_r = 0.0
@@ -1267,7 +1338,7 @@ class TrajectoryPlanner:
                 raise _Fail(
                     "replay_ik", f"contact {k} frame {i}: replay IK error {res.worst_pos_err_m * 1000:.1f} mm"
                 )
-            q = look_at(robot, self.data, res.q, head, obj_track[i, :3, 3])
+            q = look_at(robot, self.data, res.q, head, gaze[i - s0])
             if query.in_collision(q, ignore=ignore):
                 raise _Fail(
                     "collision",
@@ -1280,6 +1351,13 @@ class TrajectoryPlanner:
             out[i - s0] = q[BASE_NQ:]
         self._check_replay_limits(k, s0, out)
         return out, worst_p, worst_r
+
+    def _gaze(self, k: int, delta: FloatArray) -> FloatArray:
+        """(N, 3) world points the head looks at over contact ``k``'s replayed frames, its target relocated
+        by ``delta``: the tracked centre smoothed over ``GAZE_SMOOTHING_S``."""
+        s0, s1 = self.windows[k]
+        g = self._gaze_src[k][s0:s1]
+        return np.asarray(g @ delta[:3, :3].T + delta[:3, 3])
 
     def _check_replay_limits(self, k: int, s0: int, joints: FloatArray) -> None:
         """The replayed joints (N, J) must keep the limits the independent checker holds every trajectory to
@@ -1577,12 +1655,14 @@ class TrajectoryPlanner:
         (IK and collision on every frame) and the moved object checked against what was emitted before.
         Returns the candidate, or None and the cause."""
         delta = Delta @ cand["delta"]
-        s0 = self.windows[k][0]
         T_rest = delta @ c.T_world_obj[0]
-        p_obj = (delta @ c.T_world_obj[s0])[:3, 3]
         contact_ignore = frozenset({c.object, *c.carried_in})
         q_goal = look_at(
-            self.robot, self.data, self._q(base_goal, q_seed[BASE_NQ:]), self.robot.spec.head_camera, p_obj
+            self.robot,
+            self.data,
+            self._q(base_goal, q_seed[BASE_NQ:]),
+            self.robot.spec.head_camera,
+            self._gaze(k, delta)[0],
         )
         if replay_query.in_collision(q_goal, ignore=contact_ignore):
             return None, "collision"
