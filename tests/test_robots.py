@@ -186,6 +186,32 @@ def test_ik_respects_joint_limits_for_unreachable_target() -> None:
     assert robot.within_limits(res_base.q[4:])
 
 
+def test_random_seeds_run_only_when_a_given_seed_came_near() -> None:
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    q0 = robot.q((0.0, 0.0, 0.0), robot.neutral_joints())
+    cfg = IKConfig(n_random_seeds=5)
+    far = ee_pose(robot, data, q0, "right")
+    far[:3, 3] += [3.0, 0.0, 0.0]  # out of reach: every seed stops metres off
+    res = solve_ik_multiseed(robot, data, {"right": far}, [q0], cfg, np.random.default_rng(0), None, 0.01)
+    assert not res.success and res.seeds_tried == 1
+    res = solve_ik_multiseed(robot, data, {"right": far}, [q0], cfg, np.random.default_rng(0))
+    assert not res.success and res.seeds_tried == 6  # without the bound: all of them
+    # a reachable target whose given seed converges into a rejected solution: the random seeds run
+    near = ee_pose(robot, data, q0, "right")
+    near[:3, 3] += [0.05, 0.0, 0.02]
+    first: list[np.ndarray] = []
+
+    def reject_first(q: np.ndarray) -> bool:
+        first.append(q)
+        return len(first) > 1
+
+    res = solve_ik_multiseed(
+        robot, data, {"right": near}, [q0], cfg, np.random.default_rng(0), reject_first, 0.01
+    )
+    assert res.success and res.seed_index >= 1 and len(first) >= 2
+
+
 def test_self_collision_detects_arm_through_torso() -> None:
     robot = load_robot("tiago_dual")
     checker = SelfCollisionChecker(robot)

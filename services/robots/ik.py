@@ -231,6 +231,7 @@ def solve_ik_multiseed(
     cfg: IKConfig = IKConfig(),
     rng: np.random.Generator | None = None,
     accept: Callable[[FloatArray], bool] | None = None,
+    random_within_m: float | None = None,
 ) -> IKResult:
     """IK from each given seed (e.g. current, then source posture), then random seeds.
 
@@ -238,7 +239,9 @@ def solve_ik_multiseed(
     draw active joints uniformly within limits. Returns the first converged
     solution that ``accept`` (e.g. a collision test) takes, else the one with the
     smallest worst-arm position error (``success`` False when it converged but was
-    not accepted).
+    not accepted). With ``random_within_m``, the random seeds run only when a given
+    seed ended that close to its targets (converged but not accepted, or nearly
+    converged): when every given seed stops far off, the targets are out of reach.
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     candidates = list(seeds)
@@ -252,6 +255,10 @@ def solve_ik_multiseed(
         if k < len(candidates):
             q0 = candidates[k]
         else:
+            if k == len(candidates) and random_within_m is not None:
+                if best is not None and best.worst_pos_err_m > random_within_m:
+                    n_total = k
+                    break
             q0 = seeds[0].copy()
             rand = robot.random_joints(rng)
             q0[BASE_NQ + np.asarray(active_joint_idx)] = rand[active_joint_idx]
