@@ -117,3 +117,34 @@ def test_a_later_goal_reuses_an_earlier_answer_through_the_doorway() -> None:
     # another start does not reuse it
     other = plan_body_path(grid, BODY, np.array([1.6, 0.9]), yaw0, goal2, math.pi, cfg, previous)
     assert other.waypoints is None
+
+
+def test_turning_joints_discs_hold_the_head_at_any_pan_and_tilt() -> None:
+    # the navigation's grid shortcut bounds the robot while its head tracks the target: every geometry
+    # disc at any head posture lies inside one of the discs built with the head joints turning
+    from services.planning.body_path import body_discs
+    from services.robots.model import load_robot
+
+    robot = load_robot("tiago_dual")
+    data = robot.new_data()
+    joints = robot.navigation_joints(robot.carried_joints())
+    head = robot.joint_indices(robot.spec.head)
+    held = body_discs(robot, data, joints, 0.27, margin_m=0.0, turning=tuple(robot.spec.head))
+    plain = body_discs(robot, data, joints, 0.27, margin_m=0.0)
+    rng = np.random.default_rng(0)
+    lo, hi = robot.lower_limits[head], robot.upper_limits[head]
+    for _ in range(60):
+        j = joints.copy()
+        j[head] = rng.uniform(lo, hi)
+        at = body_discs(robot, data, j, 0.27, margin_m=0.0)
+        for c, r in zip(at.centres, at.radii, strict=True):
+            inside = np.linalg.norm(held.centres - c, axis=1) + r <= held.radii + 1e-9
+            assert inside.any(), (j[head], c, r)
+    # and the head does move its geometry: a disc fixed at one head posture would not do
+    with pytest.raises(AssertionError):
+        for _ in range(60):
+            j = joints.copy()
+            j[head] = rng.uniform(lo, hi)
+            at = body_discs(robot, data, j, 0.27, margin_m=0.0)
+            for c, r in zip(at.centres, at.radii, strict=True):
+                assert (np.linalg.norm(plain.centres - c, axis=1) + r <= plain.radii + 1e-9).any()

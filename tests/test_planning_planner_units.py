@@ -326,3 +326,37 @@ def test_min_cost_sweeps_candidates_lazily_in_cost_order(monkeypatch: Any) -> No
     assert costs == sorted(costs)
     assert costed >= 8, costed
     assert sweeps < costed, (sweeps, costed)  # sweeping every candidate first: one per costed path
+
+
+def test_navigation_frames_the_grid_clears_never_touch_the_world() -> None:
+    # navigation skips the exact whole-body test where every disc of the driving body (the head's at any
+    # pan and tilt) clears the grid's obstacle band by the sweep margin plus a cell's diagonal: at such base
+    # poses, with the head anywhere, the exact test must agree
+    import math
+
+    from services.planning.body_path import poses_clear
+    from services.planning.planner import SWEEP_MARGIN_M
+
+    robot = load_robot("tiago_dual")
+    source = make_source(robot)
+    world = build_planning_world("synthetic", make_scene(), robot)
+    planner = TrajectoryPlanner(robot, world, source, PlannerConfig())
+    nav = robot.navigation_joints(robot.carried_joints())
+    c = source.contacts[0]
+    state = _State(START.copy(), nav.copy(), {"right": 0.0, "left": 0.0}, {"box": c.T_world_obj[0]}, {})
+    grid = planner._grid_with_objects(state)
+    discs = planner._drive_discs(state, turning=tuple(robot.spec.head))
+    world_only = planner._query(state, SWEEP_MARGIN_M, self_collision=False)
+    rng = np.random.default_rng(1)
+    lo, hi = grid.origin_xy, grid.origin_xy + grid.resolution_m * np.array(grid.shape[::-1])
+    poses = np.column_stack([rng.uniform(lo[0], hi[0], 3000), rng.uniform(lo[1], hi[1], 3000)])
+    poses = np.column_stack([poses, rng.uniform(-math.pi, math.pi, len(poses))])
+    clear = poses_clear(grid, discs, poses, SWEEP_MARGIN_M + math.sqrt(2.0) * grid.resolution_m)
+    head = robot.joint_indices(robot.spec.head)
+    n_near = 0
+    for b in poses[clear]:
+        j = nav.copy()
+        j[head] = rng.uniform(robot.lower_limits[head], robot.upper_limits[head])
+        assert not world_only.in_collision(robot.q(b, j)), b
+        n_near += int(grid.clearance_at(b[None, :2])[0] < discs.turning_radius_m + 0.15)
+    assert clear.sum() > 100 and n_near > 20, (clear.sum(), n_near)

@@ -75,21 +75,40 @@ class BodyDiscs:
 
 
 def body_discs(
-    robot: Any, data: Any, joints: FloatArray, footprint_m: float, margin_m: float = 0.02
+    robot: Any,
+    data: Any,
+    joints: FloatArray,
+    footprint_m: float,
+    margin_m: float = 0.02,
+    turning: tuple[str, ...] = (),
 ) -> BodyDiscs:
     """:class:`BodyDiscs` of ``robot`` (a :class:`services.robots.model.Robot`) with ``joints`` held: one
     disc per collision geometry (its bounding sphere's centre projected to the floor, radius + ``margin_m``),
-    dropping discs inside another one; ``footprint_m`` the base's disc radius."""
+    dropping discs inside another one; ``footprint_m`` the base's disc radius.
+
+    ``turning``: revolute joints left free (the head while it tracks a target). A geometry they move gets
+    the disc that holds it at any of their angles: about the first such joint's origin, its radius the
+    distances from joint origin to joint origin to the sphere's centre, summed, plus the sphere's radius
+    (a rotation keeps every distance to a point on its axis, and a joint's origin lies on its axis)."""
     import pinocchio as pin
 
+    model = robot.model
     gm = robot.collision_model
     gd = pin.GeometryData(gm)
-    pin.updateGeometryPlacements(robot.model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints))
+    pin.updateGeometryPlacements(model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints))
+    turn_ids = {model.getJointId(n) for n in turning}
     centres, radii = [], []
     for g, M in zip(gm.geometryObjects, gd.oMg, strict=True):
         geom = g.geometry
         geom.computeLocalAABB()
         c = M.act(np.asarray(geom.aabb_center, dtype=float))
+        chain = [j for j in model.supports[g.parentJoint] if j in turn_ids]  # root first
+        if chain:
+            points = [np.asarray(data.oMi[j].translation, float) for j in chain] + [c]
+            reach = sum(float(np.linalg.norm(b - a)) for a, b in zip(points[:-1], points[1:], strict=True))
+            centres.append(points[0][:2])
+            radii.append(reach + float(geom.aabb_radius) + margin_m)
+            continue
         centres.append(c[:2])
         radii.append(float(geom.aabb_radius) + margin_m)
     C, R = np.asarray(centres), np.asarray(radii)

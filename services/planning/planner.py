@@ -123,11 +123,17 @@ SWEEP_MARGIN_M = 0.005
 # reconstruction tracks it to a millimetre or so per frame, and half a metre from the camera that turns the
 # head by a millirad a frame, 2-3 rad/s^2 at 30 fps (past the acceleration limit) for nothing seen
 GAZE_SMOOTHING_S = 0.1
+# a contact's start IK tries its random seeds only when one of its given seeds (the demo's posture, the tuck,
+# the carried posture) ended this near the targets. In 407 start IKs over 30 placements (30 fps) the random
+# seeds found 23 solutions, each where a given seed had converged into a collision; where every given seed
+# stopped farther off (median 19 cm) they found none
+START_IK_RANDOM_WITHIN_M = 0.01
 DRIVEN_FLOOR_MARGIN_M = 0.12  # the floor a little beyond the demo robot's footprint was driven over too
 HEAD_LIMIT_MARGIN_RAD = 0.05
 
 
 QUERY_CACHE = 16  # collision queries kept per planner (TrajectoryPlanner._query)
+GRID_CACHE = 8  # occupancy grids with objects marked kept per planner (TrajectoryPlanner._grid_with_objects)
 REPLAY_POS_TOL_M = 1e-4  # per-frame replay IK tolerances (see TrajectoryPlanner._replay_ik_config)
 REPLAY_ROT_TOL_RAD = 1e-3
 
@@ -295,6 +301,7 @@ class TrajectoryPlanner:
         # collision queries by world configuration (object poses, carried objects, margins): building one
         # copies the geometry model and its broadphase (~45 ms); a contact asks for the same few repeatedly
         self._queries: OrderedDict[tuple[Any, ...], CollisionQuery] = OrderedDict()
+        self._grids: OrderedDict[tuple[Any, ...], OccupancyGrid2D] = OrderedDict()
         head = robot.camera(robot.spec.head_camera)
         self.vis_cfg = VisibilityConfig.from_camera(
             head.hfov_deg, cfg.fov_margin_deg, cfg.facing_cos_min, cfg.occlusion, cfg.weights
@@ -419,11 +426,14 @@ class TrajectoryPlanner:
             self._swept[key] = swept_radius(self.robot, self.data, joints)
         return self._swept[key]
 
-    def _drive_discs(self, state: _State) -> BodyDiscs:
+    def _drive_discs(self, state: _State, turning: tuple[str, ...] = ()) -> BodyDiscs:
         """Floor discs (base frame) bounding the driving robot as ``state`` holds it: one per collision
-        geometry (unpadded) and one per carried object (its vertices' planar extent about their xy box
+        geometry (unpadded; a geometry the revolute joints ``turning`` move, at any of their angles:
+        :func:`body_discs`) and one per carried object (its vertices' planar extent about their xy box
         centre)."""
-        robot_discs = body_discs(self.robot, self.data, state.joints, self.radius, margin_m=0.0)
+        robot_discs = body_discs(
+            self.robot, self.data, state.joints, self.radius, margin_m=0.0, turning=turning
+        )
         centres, radii = [robot_discs.centres], [robot_discs.radii]
         q0 = self._q((0.0, 0.0, 0.0), state.joints)
         for name, (arm, T_ee_obj) in state.carried.items():
@@ -437,14 +447,20 @@ class TrajectoryPlanner:
 
     def _grid_with_objects(self, state: _State, exclude: str | None = None) -> OccupancyGrid2D:
         """The world's occupancy grid with every task object (a contact's target) not in a hand, other than
-        ``exclude``, marked at its current pose."""
+        ``exclude``, marked at its current pose (the last :data:`GRID_CACHE` distinct ones are kept)."""
         targets = {c.object for c in self.source.contacts} - {exclude}
-        footprints = [
-            self.bodies[n].mesh.vertices @ T[:3, :3].T + T[:3, 3]
-            for n, T in state.objects.items()
-            if n in targets and n not in state.carried
-        ]
-        return with_obstacles(self.world.grid, footprints) if footprints else self.world.grid
+        marked = sorted((n, T) for n, T in state.objects.items() if n in targets and n not in state.carried)
+        key = tuple((n, np.asarray(T, float).tobytes()) for n, T in marked)
+        grid = self._grids.get(key)
+        if grid is None:
+            footprints = [self.bodies[n].mesh.vertices @ T[:3, :3].T + T[:3, 3] for n, T in marked]
+            grid = with_obstacles(self.world.grid, footprints) if footprints else self.world.grid
+            self._grids[key] = grid
+            while len(self._grids) > GRID_CACHE:
+                self._grids.popitem(last=False)
+        else:
+            self._grids.move_to_end(key)
+        return grid
 
     def _query(
         self,
@@ -868,7 +884,9 @@ class TrajectoryPlanner:
         seeds = [self._q(cand, state.joints), seed(self.robot.carried_joints(state.joints))]
         if self.same_robot:
             seeds.insert(0, seed(c.joints[contact_window(c)[0]]))
-        res = solve_ik_multiseed(self.robot, self.data, targets, seeds, self.cfg.ik, rng, accept)
+        res = solve_ik_multiseed(
+            self.robot, self.data, targets, seeds, self.cfg.ik, rng, accept, START_IK_RANDOM_WITHIN_M
+        )
         if not res.success:
             return None
         # converge to the replay's tolerance here, where the approach will end: otherwise the first replayed
@@ -1498,15 +1516,23 @@ class TrajectoryPlanner:
         joints = joints0.copy()
         head = self.robot.spec.head_camera
         # arms held, only the head turns: of the self pairs only the head's can change (all are checked on
-        # the first frame); the robot against the world is checked in full on every frame
+        # the first frame); the robot against the world is checked in full on every frame where the grid
+        # does not clear it: every disc of the driving body, the head's at any pan and tilt, clears the
+        # obstacle band by the sweep's margin plus a cell's diagonal (as the candidate sweeps do)
         world_only = self._query(state, SWEEP_MARGIN_M, self_collision=False)
         head_joints = frozenset(self.robot.spec.head)
+        if offsets is None:
+            grid = self._grid_with_objects(state)  # where they stand now (an expansion may move one)
+            discs = self._drive_discs(state, turning=tuple(self.robot.spec.head))
+            clear = poses_clear(grid, discs, base, SWEEP_MARGIN_M + math.sqrt(2.0) * grid.resolution_m)
 
         def collides(q: FloatArray, i: int) -> bool:
             if offsets is not None:
                 return sweep.in_collision(q)
             moving = head_joints if i > 0 else None
-            return world_only.in_collision(q) or self.world.collision.self_collides(q, moving)
+            return (not clear[i] and world_only.in_collision(q)) or self.world.collision.self_collides(
+                q, moving
+            )
 
         for i, b in enumerate(base):
             if offsets is None:
