@@ -638,9 +638,10 @@ class TrajectoryPlanner:
 
         # Candidates passing the cheap gates, then the expensive ones lazily in commit order: by cost for
         # min_cost (the first to pass them all is the argmin over the feasible set, eq. b*; by_cost), in
-        # generation order for first_feasible. Same choice as evaluating every candidate fully
-        # (select_candidate), at a fraction of the IK and sweeps. A candidate whose commit fails (its arm
-        # approach, say) gives way to the next feasible one in the same order, under either policy.
+        # generation order for first_feasible. The same choice as evaluating every candidate fully
+        # (select_candidate; under min_cost but for by_cost's one difference), at a fraction of the IK and
+        # sweeps. A candidate whose commit fails (its arm approach, say) gives way to the next feasible one
+        # in the same order, under either policy.
         n_cand = 0
 
         def in_generation_order() -> Iterator[tuple[int, FloatArray, FloatArray]]:

@@ -255,10 +255,14 @@ def solve_ik_multiseed(
         if k < len(candidates):
             q0 = candidates[k]
         else:
-            if k == len(candidates) and random_within_m is not None:
-                if best is not None and best.worst_pos_err_m > random_within_m:
-                    n_total = k
-                    break
+            if (
+                k == len(candidates)
+                and random_within_m is not None
+                and best is not None
+                and best.worst_pos_err_m > random_within_m
+            ):
+                n_total = k
+                break
             q0 = seeds[0].copy()
             rand = robot.random_joints(rng)
             q0[BASE_NQ + np.asarray(active_joint_idx)] = rand[active_joint_idx]
