@@ -866,11 +866,12 @@ class TrajectoryPlanner:
     ) -> FloatArray | None:
         """Whole-body IK to the contact's first targets at base ``cand`` (the first converged solution
         ``accept`` takes), refined to the replay's tolerance; None when no seed gets there."""
-        # the source's own posture at the replayed window's first frame (where the targets are; first: the
-        # demo's arm branch replays the demo's motion at joint accelerations like the demo's, where another
-        # branch can amplify a kink of the demo's hand past the limits), the current posture (the
-        # navigation tuck), the carried one (the demo's free-space arms: near the manipulation postures,
-        # where the tuck is far from them). IK moves only the torso and the contact's arms, and
+        # the current posture (the navigation tuck), the carried one (the demo's free-space arms: near the
+        # manipulation postures, where the tuck is far from them), the source's own posture at the replayed
+        # window's first frame (where the targets are). Seeded from the source's posture first, the
+        # solutions replayed more often but lay farther from the posture the robot arrives in: at 30 fps
+        # the arm approaches took up to 12 s where 2.6 s did, 6 % more data for the same CPU and yield.
+        # IK moves only the torso and the contact's arms, and
         # so does the approach: every seed keeps the other joints where they are (a seed's other arm would
         # stand in the replay's first frame, a jump from where the approach left it)
         moved = self.robot.joint_indices(
@@ -884,7 +885,7 @@ class TrajectoryPlanner:
 
         seeds = [self._q(cand, state.joints), seed(self.robot.carried_joints(state.joints))]
         if self.same_robot:
-            seeds.insert(0, seed(c.joints[contact_window(c)[0]]))
+            seeds.append(seed(c.joints[contact_window(c)[0]]))  # the demo at the targets' frame
         res = solve_ik_multiseed(
             self.robot, self.data, targets, seeds, self.cfg.ik, rng, accept, START_IK_RANDOM_WITHIN_M
         )
