@@ -6,7 +6,9 @@ with ``DIR/bundle`` a recorded demo; its reconstruction is made into ``DIR/recon
 configuration (one attempt, so yield = valid trajectories / placements), re-verifies each with the independent
 checker, then plans the same configurations with the visibility cost off (first-feasible policy, zero
 weights, no re-spin) to compare the visible fraction of navigation. Last line: one JSON object with keys
-``yield``, ``failures``, ``collisions``, ``data_s_per_core_s``, ``visibility_on``, ``visibility_off``.
+``yield``, ``failures``, ``collisions``, ``data_s_per_core_s``, ``visibility_on``, ``visibility_off``, and
+``reference_ms``: the machine's speed on a fixed workload (:func:`reference_ms`), for comparing runs made
+on different days.
 """
 
 from __future__ import annotations
@@ -35,6 +37,29 @@ def _reconstruct(root: Path) -> None:
 
     with open_bundle(root / "bundle") as b:
         reconstruct_source_world(b, load_robot(b.manifest.robot_id), ReconstructionSpec(), 0, root / "recon")
+
+
+def reference_ms(robot: Any, n: int = 20000, repeats: int = 5) -> float:
+    """CPU milliseconds, best of ``repeats``, of a fixed workload made like the planner's inner loops:
+    pinocchio forward kinematics and frame placements of ``n`` seeded random postures, a small numpy
+    product each, in a Python loop. The 2-core machines this runs on have moved by 3x between days;
+    throughput figures from different runs compare only through this (or when run at the same time)."""
+    import pinocchio as pin
+
+    data = robot.new_data()
+    rng = np.random.default_rng(0)
+    qs = [robot.q((0.0, 0.0, 0.0), robot.random_joints(rng)) for _ in range(n)]
+    fid = robot.model.nframes - 1
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.process_time()
+        for q in qs:
+            pin.forwardKinematics(robot.model, data, q)
+            pin.updateFramePlacements(robot.model, data)
+            M = data.oMf[fid].homogeneous
+            _ = M[:3, :3].T @ M[:3, 3]
+        best = min(best, time.process_time() - t)
+    return 1000.0 * best
 
 
 def nav_visible_fraction(traj: Any, planner: Any) -> float:
@@ -220,6 +245,7 @@ def main() -> None:
         details.close()
     out["visibility_on"] = round(float(np.mean(vis["on"])), 4) if vis["on"] else None
     out["visibility_off"] = round(float(np.mean(vis["off"])), 4) if vis["off"] else None
+    out["reference_ms"] = round(reference_ms(robot), 1)
     print(json.dumps(out))
 
 
