@@ -10,7 +10,7 @@ import pytest
 
 from services.planning.base_path import plan_base_path, retime_base_path
 from services.planning.body_path import BodyChecker, BodyDiscs, BodyPathConfig, plan_body_path
-from services.planning.occupancy import OccupancyGrid2D, _clearance
+from services.planning.occupancy import OccupancyGrid2D, PlanningInputError, _clearance
 
 RES = 0.05
 # a 0.28 m base, 0.08 m "hands" 0.3 m out to the sides and a 0.1 m held object 0.35 m ahead: 0.76 m wide,
@@ -140,6 +140,10 @@ def test_turning_joints_discs_hold_the_head_at_any_pan_and_tilt() -> None:
         for c, r in zip(at.centres, at.radii, strict=True):
             inside = np.linalg.norm(held.centres - c, axis=1) + r <= held.radii + 1e-9
             assert inside.any(), (j[head], c, r)
+    with pytest.raises(PlanningInputError, match="revolute"):  # the bound holds for rotations only
+        body_discs(robot, data, joints, 0.27, turning=("torso_lift_joint",))
+    with pytest.raises(PlanningInputError, match="revolute"):
+        body_discs(robot, data, joints, 0.27, turning=("no_such_joint",))
     # and the head does move its geometry: a disc fixed at one head posture would not do
     with pytest.raises(AssertionError):
         for _ in range(60):

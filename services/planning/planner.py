@@ -688,6 +688,7 @@ class TrajectoryPlanner:
             for order, (vi, dv, cand) in enumerate(in_generation_order()):
                 if parks(cand):
                     enqueue(order, vi, dv, routes(cand), 0)
+            timings[f"contact{k}_candidates"] = time.perf_counter() - t  # every first path costed
             while line:
                 _, order, _ = heapq.heappop(line)
                 vi, dv, paths, info, n = held.pop(order)
@@ -703,9 +704,9 @@ class TrajectoryPlanner:
                     for vi, dv, cand in in_generation_order()
                     if (info := drivable(cand)) is not None
                 )
+                timings[f"contact{k}_candidates"] = time.perf_counter() - t
             else:
                 source = by_cost()
-            timings[f"contact{k}_candidates"] = time.perf_counter() - t
             for vi, dv, info in source:
                 full = reaches(vi, dv, info)
                 if full is not None:
