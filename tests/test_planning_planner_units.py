@@ -335,7 +335,7 @@ def test_navigation_frames_the_grid_clears_never_touch_the_world() -> None:
     import math
 
     from services.planning.body_path import poses_clear
-    from services.planning.planner import SWEEP_MARGIN_M
+    from services.planning.planner import SWEEP_MARGIN_M, sweep_clear_slack
 
     robot = load_robot("tiago_dual")
     source = make_source(robot)
@@ -351,7 +351,7 @@ def test_navigation_frames_the_grid_clears_never_touch_the_world() -> None:
     lo, hi = grid.origin_xy, grid.origin_xy + grid.resolution_m * np.array(grid.shape[::-1])
     poses = np.column_stack([rng.uniform(lo[0], hi[0], 3000), rng.uniform(lo[1], hi[1], 3000)])
     poses = np.column_stack([poses, rng.uniform(-math.pi, math.pi, len(poses))])
-    clear = poses_clear(grid, discs, poses, SWEEP_MARGIN_M + math.sqrt(2.0) * grid.resolution_m)
+    clear = poses_clear(grid, discs, poses, sweep_clear_slack(grid))
     head = robot.joint_indices(robot.spec.head)
     n_near = 0
     for b in poses[clear]:

@@ -96,11 +96,12 @@ def body_discs(
     gm = robot.collision_model
     gd = pin.GeometryData(gm)
     pin.updateGeometryPlacements(model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints))
-    turn_ids = {model.getJointId(n) for n in turning}
+    turn_ids: set[int] = set()
     for n in turning:
         j = model.getJointId(n)
         if j >= model.njoints or not model.joints[j].shortname().startswith("JointModelR"):
             raise PlanningInputError(f"body_discs turning: {n!r} is not a revolute joint of {robot.id}")
+        turn_ids.add(j)
     centres, radii = [], []
     for g, M in zip(gm.geometryObjects, gd.oMg, strict=True):
         geom = g.geometry

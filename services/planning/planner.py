@@ -229,6 +229,25 @@ def build_planning_world(
     )
 
 
+def sweep_clear_slack(grid: OccupancyGrid2D) -> float:
+    """Slack (m) by which a floor disc's grid clearance must exceed its radius for the disc to miss the grid's
+    obstacle band by the sweep's margin: that margin plus a cell's diagonal (the grid measures between cell
+    centres; the disc's centre and an obstacle's point lie anywhere in their cells)."""
+    return SWEEP_MARGIN_M + math.sqrt(2.0) * grid.resolution_m
+
+
+def _cached(cache: OrderedDict[Any, Any], key: Any, build: Callable[[], Any], size: int) -> Any:
+    """``cache[key]``, built by ``build()`` when missing; the ``size`` most recently used entries are kept."""
+    value = cache.get(key)
+    if value is not None:
+        cache.move_to_end(key)
+        return value
+    value = cache[key] = build()
+    while len(cache) > size:
+        cache.popitem(last=False)
+    return value
+
+
 def base_radius(robot: Robot) -> float:
     return float(np.max(np.linalg.norm(np.asarray(robot.spec.base.footprint), axis=1)))
 
@@ -451,15 +470,12 @@ class TrajectoryPlanner:
         targets = {c.object for c in self.source.contacts} - {exclude}
         marked = sorted((n, T) for n, T in state.objects.items() if n in targets and n not in state.carried)
         key = tuple((n, np.asarray(T, float).tobytes()) for n, T in marked)
-        grid = self._grids.get(key)
-        if grid is None:
+
+        def build() -> OccupancyGrid2D:
             footprints = [self.bodies[n].mesh.vertices @ T[:3, :3].T + T[:3, 3] for n, T in marked]
-            grid = with_obstacles(self.world.grid, footprints) if footprints else self.world.grid
-            self._grids[key] = grid
-            while len(self._grids) > GRID_CACHE:
-                self._grids.popitem(last=False)
-        else:
-            self._grids.move_to_end(key)
+            return with_obstacles(self.world.grid, footprints) if footprints else self.world.grid
+
+        grid: OccupancyGrid2D = _cached(self._grids, key, build, GRID_CACHE)
         return grid
 
     def _query(
@@ -482,20 +498,18 @@ class TrajectoryPlanner:
             self_collision,
             moving,
         )
-        query = self._queries.get(key)
-        if query is not None:
-            self._queries.move_to_end(key)
-            return query
-        query = self.world.collision.query(
-            {n: (self.solids[n], T) for n, T in placed.items()},
-            {n: (arm, self.solids[n], T) for n, (arm, T) in state.carried.items()},
-            margins=None if margin_m is None else (margin_m, margin_m),
-            self_collision=self_collision,
-            moving=moving,
+        query: CollisionQuery = _cached(
+            self._queries,
+            key,
+            lambda: self.world.collision.query(
+                {n: (self.solids[n], T) for n, T in placed.items()},
+                {n: (arm, self.solids[n], T) for n, (arm, T) in state.carried.items()},
+                margins=None if margin_m is None else (margin_m, margin_m),
+                self_collision=self_collision,
+                moving=moving,
+            ),
+            QUERY_CACHE,
         )
-        self._queries[key] = query
-        if len(self._queries) > QUERY_CACHE:
-            self._queries.popitem(last=False)
         return query
 
     # ---- one contact segment ------------------------------------------------------------------------
@@ -557,10 +571,7 @@ class TrajectoryPlanner:
         goal_grid = self._grid_goal = self._grid_with_objects(state, exclude=c.object)
         self._base_rrt_paths = {}
         drive_discs = self._drive_discs(state)
-        # a disc clears the grid's obstacle band when its clearance exceeds its radius by the sweep's margin
-        # plus a cell's diagonal (the grid measures between cell centres; the disc's centre and an
-        # obstacle's point lie anywhere in their cells)
-        clear_slack = SWEEP_MARGIN_M + math.sqrt(2.0) * grid.resolution_m
+        clear_slack = sweep_clear_slack(grid)
         sweep_stride = max(1, round(SWEEP_PERIOD_S * float(self.source.fps)))
 
         def parks(cand: FloatArray) -> bool:
@@ -1527,7 +1538,7 @@ class TrajectoryPlanner:
         if offsets is None:
             grid = self._grid_with_objects(state)  # where they stand now (an expansion may move one)
             discs = self._drive_discs(state, turning=tuple(self.robot.spec.head))
-            clear = poses_clear(grid, discs, base, SWEEP_MARGIN_M + math.sqrt(2.0) * grid.resolution_m)
+            clear = poses_clear(grid, discs, base, sweep_clear_slack(grid))
 
         def collides(q: FloatArray, i: int) -> bool:
             if offsets is not None:
