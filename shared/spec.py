@@ -763,6 +763,24 @@ class ReconstructionSpec(_Spec):
         default=True,
         description="Correct odometry drift by frame-to-model ICP of the head-camera depth (planar).",
     )
+    fuse_cameras: Literal["all", "head"] = Field(
+        default="all",
+        description="Cameras fused into the scene: every camera of the bundle (head and wrists, each with "
+        "its self-mask, object masks and the head's drift correction) or the head alone.",
+    )
+    complete_footprints: bool = Field(
+        default=True,
+        description="Complete the support surface beneath where the demo's objects stood (they hid it).",
+    )
+    complete_structure: bool = Field(
+        default=True,
+        description="Complete floor, walls and ceiling no camera saw, within the room's observed bounds.",
+    )
+    completion_inpainter: Literal["telea", "exemplar"] = Field(
+        default="telea",
+        description="Colour of completed surfaces: OpenCV's Telea inpainting or exemplar synthesis from the "
+        "observed part of the same plane.",
+    )
     splat_spacing_m: float = Field(
         default=0.01,
         ge=0.002,

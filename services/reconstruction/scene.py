@@ -3,8 +3,10 @@ head-camera views.
 
 Chain: :func:`services.reconstruction.background.fuse_background` (FK + odometry poses, drift-corrected,
 robot and objects masked out, TSDF, mesh) -> :func:`services.reconstruction.splats.seed_splats` (disc
-Gaussians on the mesh, coloured from the fused views) -> render the splats at head-camera frames that
-were *not* fused and compare with the recorded RGB (PSNR over scene pixels).
+Gaussians on the mesh, coloured from the fused views) -> :func:`services.reconstruction.completion.
+complete_scene` (object footprints, floor, walls and ceiling no camera saw; splats and mesh cells with
+their provenance) -> render the splats at head-camera frames that were *not* fused and compare with the
+recorded RGB (PSNR over scene pixels).
 
 Frames: everything is in the demo's odometry frame ``odom`` (z up, metres, the robot's start pose),
 which is the source scene's world frame. Cameras are OpenCV optical.
@@ -22,14 +24,25 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 import torch
+import trimesh
 from numpy.typing import NDArray
 
 from services.demo.reader import Bundle
 from services.reconstruction.background import BackgroundConfig, BackgroundResult, fuse_background
 from services.reconstruction.camera_poses import camera_trajectories
 from services.reconstruction.compare import ComparisonRow, comparison_sheet, psnr
+from services.reconstruction.completion import (
+    OBSERVED,
+    PROVENANCE_NAMES,
+    Completion,
+    CompletionConfig,
+    StandingPlace,
+    complete_scene,
+    erode,
+    standing_places,
+)
 from services.reconstruction.splat_refine import PhotometricRefineConfig, refine_splats, render_view
-from services.reconstruction.splats import SeededSplats, SplatSeedConfig, seed_splats
+from services.reconstruction.splats import SeededSplats, SplatSeedConfig, disc_scales, seed_splats
 from services.reconstruction.views import head_views, scene_pixels
 from services.rendering.splat_ply import write_splats_ply
 from services.rendering.splats import GaussianScene
@@ -42,6 +55,7 @@ SCENE_MESH = "scene_mesh.ply"
 SPLATS = "splats.ply"
 CAMERA_POSES = "camera_poses.npz"
 COMPARISON = "comparison.png"
+COMPLETION = "completion.png"
 REPORT = "report.json"
 
 
@@ -50,6 +64,7 @@ class SceneConfig:
     background: BackgroundConfig = field(default_factory=BackgroundConfig)
     splats: SplatSeedConfig = field(default_factory=SplatSeedConfig)
     refine: PhotometricRefineConfig = field(default_factory=PhotometricRefineConfig)  # off by default
+    completion: CompletionConfig = field(default_factory=CompletionConfig)
     held_out_views: int = 10  # head views left out of fusion, rendered and compared (PSNR)
     render_backend: Literal["auto", "torch", "gsplat"] = "auto"
 
@@ -71,6 +86,8 @@ class SceneResult:
     T_odom_cam_odometry: FloatArray  # fused frames' poses before drift correction
     drift: DriftCorrection
     report: dict[str, Any]
+    completion: Completion | None = None
+    mesh_provenance: NDArray[np.uint8] | None = None  # per vertex of background.mesh (0 = observed)
 
 
 def held_out_frames(bundle: Bundle, fused: Sequence[int], n: int, segments: Sequence[str]) -> list[int]:
@@ -144,7 +161,71 @@ def splats_from_scene(scene: GaussianScene, like: SeededSplats) -> SeededSplats:
         scales=np.exp(log_scales),
         quat_wxyz=quats / np.linalg.norm(quats, axis=1, keepdims=True),
         seen=like.seen,
+        provenance=like.provenance,
     )
+
+
+def navigation_standing_places(
+    bundle: Bundle, frames: Sequence[int], T_odom_cam: FloatArray, erode_px: int = 3, stride: int = 2
+) -> list[StandingPlace]:
+    """Where the annotated objects stood in the fused head frames: each object's mask (eroded by
+    ``erode_px``: edge pixels mix object and background depth) back-projected with the recorded depth at
+    the frame's pose ``T_odom_cam``, every ``stride``-th pixel, grouped by segment (an object stands still
+    within a navigation segment)."""
+    from services.reconstruction.self_mask import intrinsics_matrix
+
+    m = bundle.manifest
+    cam = m.head_camera
+    K = intrinsics_matrix(m.cameras[cam])
+    seg_of = {k: i for i, sg in enumerate(m.segments) for k in range(sg.start, sg.end)}
+    points: dict[tuple[str, int], list[FloatArray]] = {}
+    for k, T in zip(frames, T_odom_cam, strict=True):
+        depth = None
+        for obj in m.object_names():
+            mask = bundle.mask(cam, obj, k)
+            if mask is None or not mask.any():
+                continue
+            if depth is None:
+                depth = np.nan_to_num(bundle.depth_m(cam, k), nan=0.0)
+            sel = erode(mask, erode_px)[::stride, ::stride] & (depth[::stride, ::stride] > 0)
+            v, u = np.nonzero(sel)
+            z = depth[::stride, ::stride][v, u].astype(np.float64)
+            p = np.stack([(u * stride - K[0, 2]) / K[0, 0] * z, (v * stride - K[1, 2]) / K[1, 1] * z, z], 1)
+            points.setdefault((obj, seg_of.get(int(k), -1)), []).append(p @ T[:3, :3].T + T[:3, 3])
+    return standing_places({key: np.concatenate(p) for key, p in points.items()})
+
+
+def add_completion(
+    splats: SeededSplats, mesh: trimesh.Trimesh, completion: Completion, cfg: SplatSeedConfig, cell_m: float
+) -> tuple[SeededSplats, trimesh.Trimesh, NDArray[np.uint8]]:
+    """``splats`` and ``mesh`` with the completed surfaces appended, and the mesh's per-vertex provenance."""
+    xyz, normals, rgb, quat, prov = completion.splat_arrays()
+    n = len(xyz)
+    out = SeededSplats(
+        xyz=np.concatenate([splats.xyz, xyz]),
+        normals=np.concatenate([splats.normals, normals]),
+        rgb=np.concatenate([splats.rgb, rgb]),
+        opacity=np.concatenate([splats.opacity, np.full(n, cfg.opacity)]),
+        scales=np.concatenate([splats.scales, disc_scales(n, cell_m, cfg.sigma_per_spacing, cfg.thin_ratio)]),
+        quat_wxyz=np.concatenate([splats.quat_wxyz, quat]),
+        seen=np.concatenate([splats.seen, np.zeros(n, dtype=np.int32)]),
+        provenance=np.concatenate([splats.provenance_or_observed(), prov]),
+    )
+    extra, extra_prov = completion.mesh()
+    mesh_prov = np.full(len(mesh.vertices), OBSERVED, dtype=np.uint8)
+    if len(extra.faces):
+        colours = np.concatenate(
+            [np.asarray(mesh.visual.vertex_colors), np.asarray(extra.visual.vertex_colors)]  # type: ignore[union-attr]
+        )
+        merged = trimesh.Trimesh(
+            np.concatenate([mesh.vertices, extra.vertices]),
+            np.concatenate([mesh.faces, extra.faces + len(mesh.vertices)]),
+            vertex_colors=colours,
+            process=False,
+        )
+        merged.metadata.update(mesh.metadata)
+        mesh, mesh_prov = merged, np.concatenate([mesh_prov, extra_prov])
+    return out, mesh, mesh_prov
 
 
 def reconstruct_scene(
@@ -172,6 +253,19 @@ def reconstruct_scene(
         refined, refine_report = refine_splats(splat_scene(splats), views, cfg.refine, say)
         splats = splats_from_scene(refined, splats)
     del views
+    completion: Completion | None = None
+    mesh_prov: NDArray[np.uint8] | None = None
+    cc = cfg.completion
+    t_completion = time.perf_counter()
+    if cc.footprints or cc.structure:
+        say("completing what no camera saw")
+        places = navigation_standing_places(bundle, bg.frames, bg.T_odom_cam) if cc.footprints else []
+        far_rgb = bg.far_rgb.astype(np.float64) / 255.0
+        completion = complete_scene(
+            bg.mesh, splats.xyz, splats.normals, splats.rgb, places, cc, bg.far_points, far_rgb
+        )
+        splats, bg.mesh, mesh_prov = add_completion(splats, bg.mesh, completion, cfg.splats, cc.cell_m)
+    t_completion = time.perf_counter() - t_completion
     t2 = time.perf_counter()
     held = held_out_frames(bundle, bg.frames, cfg.held_out_views, cfg.background.segments)
     held_out: list[HeldOutView] = []
@@ -196,7 +290,12 @@ def reconstruct_scene(
             "coloured_from_views": round(float((splats.seen > 0).mean()), 3) if len(splats) else 0.0,
             "config": asdict(cfg.splats),
             "photometric_refinement": refine_report,
+            "provenance": {
+                name: int((splats.provenance_or_observed() == code).sum())
+                for code, name in PROVENANCE_NAMES.items()
+            },
         },
+        "completion": None if completion is None else completion.report,
         "held_out": {
             "frames": [h.frame for h in held_out],
             "psnr_db": [round(v, 2) for v in values],
@@ -207,28 +306,47 @@ def reconstruct_scene(
             "background": round(t1 - t0, 2),
             "splats": round(t2 - t1, 2),
             "held_out": round(t3 - t2, 2),
+            "completion": round(t_completion, 2),
             "total": round(t3 - t0, 2),
         },
     }
-    return SceneResult(bg, splats, held_out, T_fused_raw, drift, report)
+    return SceneResult(bg, splats, held_out, T_fused_raw, drift, report, completion, mesh_prov)
 
 
 def write_scene(result: SceneResult, out: Path, comparison_rows: int = 4) -> dict[str, Path]:
     """Write the scene's files into ``out`` and return them by name: the mesh (PLY with vertex colours,
     odom frame), the splats (3DGS PLY), the fused camera poses (npz: ``frames``, ``T_odom_cam``
-    drift-corrected, ``T_odom_cam_odometry`` raw), a comparison sheet of held-out views and the report."""
+    drift-corrected, ``T_odom_cam_odometry`` raw, both of the head, and ``T_odom_cam/<camera>`` of every
+    other fused camera at the same frames), a comparison sheet of held-out views and the report."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = {name: out / name for name in (SCENE_MESH, SPLATS, CAMERA_POSES, REPORT)}
-    result.background.mesh.export(files[SCENE_MESH])
+    mesh = result.background.mesh
+    if result.mesh_provenance is not None:
+        mesh = mesh.copy()
+        mesh.vertex_attributes["provenance"] = result.mesh_provenance
+    mesh.export(files[SCENE_MESH])
     s = result.splats
-    write_splats_ply(files[SPLATS], s.xyz, s.normals, s.rgb, s.opacity, s.scales, s.quat_wxyz)
-    np.savez_compressed(
-        files[CAMERA_POSES],
-        frames=np.asarray(result.background.frames),
-        T_odom_cam=result.background.T_odom_cam,
-        T_odom_cam_odometry=result.T_odom_cam_odometry,
+    write_splats_ply(
+        files[SPLATS],
+        s.xyz,
+        s.normals,
+        s.rgb,
+        s.opacity,
+        s.scales,
+        s.quat_wxyz,
+        extra={"provenance": s.provenance_or_observed().astype(np.float32)},
     )
+    if s.provenance is not None and (s.provenance != OBSERVED).any():
+        files[COMPLETION] = out / COMPLETION
+        cv2.imwrite(str(files[COMPLETION]), provenance_image(s)[..., ::-1])
+    poses: dict[str, NDArray[Any]] = {
+        "frames": np.asarray(result.background.frames),
+        "T_odom_cam": result.background.T_odom_cam,
+        "T_odom_cam_odometry": result.T_odom_cam_odometry,
+    }
+    poses.update({f"T_odom_cam/{c}": T for c, T in result.background.other_cameras.items()})
+    np.savez_compressed(files[CAMERA_POSES], **poses)  # type: ignore[arg-type]
     if result.held_out and comparison_rows > 0:
         picks = np.linspace(0, len(result.held_out) - 1, min(comparison_rows, len(result.held_out)))
         rows = [
@@ -239,3 +357,32 @@ def write_scene(result: SceneResult, out: Path, comparison_rows: int = 4) -> dic
         cv2.imwrite(str(files[COMPARISON]), comparison_sheet(rows)[..., ::-1])
     files[REPORT].write_text(json.dumps(result.report, indent=2) + "\n")
     return files
+
+
+PROVENANCE_TINT = {1: (60, 110, 255), 2: (255, 60, 60)}  # completed structure blue, footprints red
+
+
+def provenance_image(splats: SeededSplats, px_m: float = 0.02, max_z_m: float = 1.9) -> NDArray[np.uint8]:
+    """Debug image of what was completed: two top-down views (world x right, y up) of the splats, the
+    left in their colours, the right with completed splats tinted (structure blue, footprints red).
+    Splats above ``max_z_m`` (the ceiling) are left out so the floor shows; the highest splat below it
+    wins a pixel."""
+    prov = splats.provenance_or_observed()
+    keep = splats.xyz[:, 2] < max_z_m
+    xyz, rgb, prov = splats.xyz[keep], splats.rgb[keep], prov[keep]
+    if not len(xyz):
+        return np.zeros((8, 16, 3), dtype=np.uint8)
+    lo = xyz[:, :2].min(axis=0)
+    ij = np.floor((xyz[:, :2] - lo) / px_m).astype(np.int64)
+    w, h = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+    order = np.argsort(xyz[:, 2])  # later (higher) splats overwrite lower ones
+    col, row = ij[order, 0], h - 1 - ij[order, 1]
+    colour = np.zeros((h, w, 3), dtype=np.uint8)
+    colour[row, col] = np.clip(rgb[order] * 255, 0, 255).astype(np.uint8)
+    tinted = colour.copy()
+    for code, tint in PROVENANCE_TINT.items():
+        sel = prov[order] == code
+        base = np.clip(rgb[order][sel] * 255, 0, 255)
+        tinted[row[sel], col[sel]] = (0.35 * base + 0.65 * np.array(tint)).astype(np.uint8)
+    gap = np.full((h, 4, 3), 255, dtype=np.uint8)
+    return np.concatenate([colour, gap, tinted], axis=1)

@@ -131,9 +131,15 @@ class SeededSplats:
     scales: FloatArray  # standard deviations, metres
     quat_wxyz: FloatArray
     seen: NDArray[np.int32]  # views that coloured each Gaussian (0: mesh vertex colour)
+    # per Gaussian: 0 observed, else how it was completed (services.reconstruction.completion); None = all
+    # observed
+    provenance: NDArray[np.uint8] | None = None
 
     def __len__(self) -> int:
         return len(self.xyz)
+
+    def provenance_or_observed(self) -> NDArray[np.uint8]:
+        return np.zeros(len(self.xyz), dtype=np.uint8) if self.provenance is None else self.provenance
 
 
 def seed_splats(

@@ -38,20 +38,37 @@ def head_views(
     """The head camera's recorded RGB-D at ``frames`` posed at ``T_odom_cam`` (N, 4, 4; world = odom),
     with ``ignore`` = the robot's self-mask (rendered at the recorded joints, grown by
     ``self_mask_dilate_px``) or any annotated object's mask."""
+    cam = bundle.manifest.head_camera
+    return camera_views(bundle, robot, cam, frames, T_odom_cam, renderer, self_mask_dilate_px)
+
+
+def camera_views(
+    bundle: Bundle,
+    robot: Robot,
+    camera: str,
+    frames: Sequence[int],
+    T_odom_cam: FloatArray,
+    renderer: Literal["auto", "egl", "tiny"] = "auto",
+    self_mask_dilate_px: int = 2,
+) -> list[View]:
+    """Recorded RGB-D of any ``camera`` of the bundle (head or wrist) at ``frames``, as :func:`head_views`
+    makes them: posed at ``T_odom_cam``, robot and annotated objects marked ``ignore``. A wrist camera
+    sees its own fingers up close: the self-mask covers them as it covers the arm in the head's view."""
     m = bundle.manifest
-    cam = m.head_camera
-    info = m.cameras[cam]
+    info = m.cameras[camera]
     K = intrinsics_matrix(info)
     views = []
-    with SelfMasker(robot, {cam: info}, renderer=renderer) as masker:
+    with SelfMasker(robot, {camera: info}, renderer=renderer) as masker:
         for state, k, T in zip(frame_states(bundle, robot, list(frames)), frames, T_odom_cam, strict=True):
-            ignore = masker.masks(state, cam, dilate_px=self_mask_dilate_px).mask.copy()
+            ignore = masker.masks(state, camera, dilate_px=self_mask_dilate_px).mask.copy()
             for obj in m.object_names():
-                mask = bundle.mask(cam, obj, k)
+                mask = bundle.mask(camera, obj, k)
                 if mask is not None:
                     ignore |= mask
             views.append(
-                View(bundle.rgb(cam, k), bundle.depth_m(cam, k), ignore, K, np.array(T, dtype=np.float64))
+                View(
+                    bundle.rgb(camera, k), bundle.depth_m(camera, k), ignore, K, np.array(T, dtype=np.float64)
+                )
             )
     return views
 

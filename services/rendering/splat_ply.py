@@ -65,11 +65,13 @@ def write_splats_ply(
     opacity: np.ndarray,
     scales: np.ndarray,
     quat_wxyz: np.ndarray,
+    extra: dict[str, np.ndarray] | None = None,
 ) -> int:
     """Write Gaussians as a 3DGS PLY: positions/normals (N, 3) in the world frame, colours (N, 3) in
     [0, 1], opacity (N,) in (0, 1), standard deviations ``scales`` (N, 3) in metres, rotations (N, 4)
-    as (w, x, y, z). Stores logit opacity and log scales as 3DGS does; returns N."""
-    props: dict[str, np.ndarray] = {}
+    as (w, x, y, z). Stores logit opacity and log scales as 3DGS does; ``extra`` per-Gaussian values
+    (e.g. ``provenance``) follow the 3DGS properties; returns N."""
+    props: dict[str, np.ndarray] = dict(extra or {})
     for i, axis in enumerate("xyz"):
         props[axis] = xyz[:, i]
         props[f"n{axis}"] = normals[:, i]
@@ -87,10 +89,13 @@ def write_splats_ply(
 def write_splat_properties(path: Path, props: dict[str, np.ndarray]) -> int:
     """Write a splat property dict in the layout :func:`read_splats_ply` returns (raw 3DGS values:
     ``f_dc``/``f_rest`` SH, logit opacity, log scales, wxyz) as a 3DGS PLY with every property of
-    :data:`SPLAT_PROPERTIES`; missing normals and ``f_rest`` are written as 0. Returns N."""
+    :data:`SPLAT_PROPERTIES`; missing normals and ``f_rest`` are written as 0. Other properties (e.g.
+    ``provenance``) follow them as float32, so 3DGS readers that look properties up by name ignore them.
+    Returns N."""
     n = len(props["x"])
-    data = np.zeros(n, dtype=np.dtype([(name, "<f4") for name in SPLAT_PROPERTIES]))
-    for name in SPLAT_PROPERTIES:
+    names = SPLAT_PROPERTIES + tuple(sorted(k for k in props if k not in SPLAT_PROPERTIES))
+    data = np.zeros(n, dtype=np.dtype([(name, "<f4") for name in names]))
+    for name in names:
         if name in props:
             data[name] = props[name]
     header = [
@@ -99,7 +104,7 @@ def write_splat_properties(path: Path, props: dict[str, np.ndarray]) -> int:
         "comment wanda splats",
         f"element vertex {n}",
     ]
-    header += [f"property float {name}" for name in SPLAT_PROPERTIES]
+    header += [f"property float {name}" for name in names]
     header.append("end_header")
     with open(path, "wb") as f:
         f.write(("\n".join(header) + "\n").encode("ascii"))

@@ -13,6 +13,7 @@ Per-part wall times accumulate in :attr:`TrajectoryRenderer.timings_ms` (``bg``,
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -42,12 +43,29 @@ PostProcess = Callable[[NDArray[np.uint8]], NDArray[np.uint8]]
 @dataclass(frozen=True)
 class CameraFrame:
     """One camera at one step: ``rgb`` (H, W, 3) uint8, ``depth_mm`` (H, W) uint16 (0 = nothing),
-    ``labels`` (H, W) uint8 foreground labels (see :class:`ForegroundRenderer.labels`), the pose used."""
+    ``labels`` (H, W) uint8 foreground labels (see :class:`ForegroundRenderer.labels`), the pose used,
+    and what covers each pixel: ``bg_alpha`` (H, W) the splats' accumulated opacity and ``fg_coverage``
+    (H, W) the fraction of foreground samples in front of them (both in [0, 1]; a pixel where both are
+    low shows the empty background colour: a hole, see :func:`holes`)."""
 
     rgb: NDArray[np.uint8]
     depth_mm: NDArray[np.uint16]
     labels: NDArray[np.uint8]
     T_world_cam: NDArray[np.float64]
+    bg_alpha: NDArray[np.float32] | None = None
+    fg_coverage: NDArray[np.float32] | None = None
+
+
+HOLE_ALPHA = 0.5  # a pixel less than half covered by splats and foreground shows mostly the empty colour
+
+
+def holes(frame: CameraFrame) -> NDArray[np.bool_]:
+    """(H, W) pixels of ``frame`` that neither the background splats nor the foreground cover (accumulated
+    splat opacity and foreground coverage both below :data:`HOLE_ALPHA`): measured from the render alone,
+    so it works on worlds without ground truth."""
+    if frame.bg_alpha is None or frame.fg_coverage is None:
+        raise ValueError("this frame was made without coverage (bg_alpha, fg_coverage)")
+    return np.asarray((frame.bg_alpha < HOLE_ALPHA) & (frame.fg_coverage < HOLE_ALPHA), dtype=bool)
 
 
 ForegroundBackend = Literal["pybullet", "numba"]
@@ -177,6 +195,7 @@ class TrajectoryRenderer:
             )
         bg_rgb = bg.rgb.detach().cpu().numpy()
         bg_depth = bg.depth.detach().cpu().numpy()
+        bg_alpha = bg.alpha.detach().cpu().numpy()
         t1 = time.perf_counter()
         s = max(1, int(self.config.fg_supersample))
         fg = self.foreground.render(
@@ -190,7 +209,14 @@ class TrajectoryRenderer:
         self.timings_ms["fg"] += (t2 - t1) * 1e3
         self.timings_ms["composite"] += (t3 - t2) * 1e3
         self.n_views += 1
-        return CameraFrame(comp.rgb, depth_mm, comp.labels, np.asarray(T_world_cam))
+        return CameraFrame(
+            comp.rgb,
+            depth_mm,
+            comp.labels,
+            np.asarray(T_world_cam),
+            bg_alpha.astype(np.float32),
+            comp.coverage,
+        )
 
     def render_step(
         self, traj: Trajectory, k: int, light: Light = DEFAULT_LIGHT, post: PostProcess | None = None
@@ -202,7 +228,7 @@ class TrajectoryRenderer:
             f = self.render_view(name, poses[name], light)
             if post is not None:
                 t0 = time.perf_counter()
-                f = CameraFrame(post(f.rgb), f.depth_mm, f.labels, f.T_world_cam)
+                f = dataclasses.replace(f, rgb=post(f.rgb))
                 self.timings_ms["composite"] += (time.perf_counter() - t0) * 1e3
             out[name] = f
         return out

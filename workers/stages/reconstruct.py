@@ -42,17 +42,26 @@ CONTENT_TYPES = {
 
 def scene_config(spec: ReconstructionSpec, seed: int) -> SceneConfig:
     from services.reconstruction.background import BackgroundConfig
+    from services.reconstruction.completion import CompletionConfig
     from services.reconstruction.scene import SceneConfig
     from services.reconstruction.splat_refine import PhotometricRefineConfig
     from services.reconstruction.splats import SplatSeedConfig
 
     return SceneConfig(
         background=BackgroundConfig(
-            voxel_m=spec.voxel_m, frame_stride=spec.frame_stride, refine_poses=spec.refine_poses
+            voxel_m=spec.voxel_m,
+            frame_stride=spec.frame_stride,
+            refine_poses=spec.refine_poses,
+            fuse_cameras=spec.fuse_cameras,
         ),
         splats=SplatSeedConfig(spacing_m=spec.splat_spacing_m, seed=seed),
         refine=PhotometricRefineConfig(iters=spec.refine_splat_iters, seed=seed),
         held_out_views=spec.held_out_views,
+        completion=CompletionConfig(
+            footprints=spec.complete_footprints,
+            structure=spec.complete_structure,
+            inpainter=spec.completion_inpainter,
+        ),
     )
 
 

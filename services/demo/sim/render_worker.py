@@ -100,10 +100,12 @@ class RobotScene:
                 self.world.set_object_pose(name, T)
 
     def render_camera(
-        self, cam: CameraSetup, T_world_cam: NDArray[np.float64]
+        self, cam: CameraSetup, T_world_cam: NDArray[np.float64], K: NDArray[np.float64] | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """RGB, z-depth (metres) and segmentation of ``cam`` at ``T_world_cam``; ``K`` overrides the mount's
+        intrinsics (a ground truth for the render stage's cameras, whose pixels need not be square)."""
         m = cam.mount
-        K = camera_intrinsics(m)
+        K = camera_intrinsics(m) if K is None else np.asarray(K, dtype=np.float64)
         view = to_pybullet(view_matrix_gl(T_world_cam))
         proj = to_pybullet(projection_matrix_gl(K, m.width, m.height, m.near_m, m.far_m))
         kwargs = render_kwargs(renderer(self.client))
