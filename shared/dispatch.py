@@ -16,7 +16,7 @@ from sqlalchemy import exists, or_, select, update
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from shared.db import transaction
-from shared.models import Job, Outbox, Shard, Stage, utcnow
+from shared.models import Event, Job, Outbox, Shard, ShardExecution, Stage, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -64,10 +64,12 @@ def sweep(
 ) -> dict[str, int]:
     """Heal lost messages: re-send outbox rows unsent for ``outbox_age_s``; shards ``queued`` for longer
     than ``stale_queued_s`` (the broker lost the message, e.g. Redis restarted without persistence); and
-    shards ``running`` whose heartbeat is older than ``stale_running_s`` (their worker died).
+    shards ``running`` whose heartbeat is older than ``stale_running_s`` (their worker died), which go
+    back to ``queued`` first.
 
     A re-sent shard's ``queued_at`` is reset, so a long but healthy backlog gets at most one duplicate
-    message per ``stale_queued_s`` — and duplicates are no-ops."""
+    message per ``stale_queued_s``, and a lost shard waiting behind others is not re-sent again; duplicates
+    are refused at the claim. A worker that was only frozen finds its lease gone at its next heartbeat."""
     now = utcnow()
     with factory() as s:
         old = list(
@@ -81,22 +83,47 @@ def sweep(
     queued_cutoff = now - timedelta(seconds=stale_queued_s)
     running_cutoff = now - timedelta(seconds=stale_running_s)
     with transaction(factory) as s:
-        stale = s.execute(
-            select(Shard.id, Shard.queue).where(
-                or_(
-                    (Shard.status == "queued") & (Shard.queued_at < queued_cutoff),
-                    (Shard.status == "running") & (Shard.heartbeat_at < running_cutoff),
-                )
-            )
+        # queued too long (the broker lost the message): stamp and re-send, once per stale period
+        waiting = s.execute(
+            update(Shard)
+            .where(Shard.status == "queued", Shard.queued_at < queued_cutoff)
+            .values(queued_at=now)
+            .returning(Shard.id, Shard.queue)
         ).all()
-        boxes = [Outbox(kind="shard", ref_id=r.id, queue=r.queue) for r in stale]
-        s.add_all(boxes)
-        if stale:  # stamp them, so each is re-sent once per stale period, not on every pass
-            s.execute(
-                update(Shard)
-                .where(Shard.id.in_([r.id for r in stale]))
-                .values(queued_at=now, heartbeat_at=now)
+        # running with a dead lease (the worker died or froze): queued again with a fresh deadline, so
+        # it is re-sent once and not again while it waits in the queue; its execution is closed as lost
+        lost = s.execute(
+            update(Shard)
+            .where(
+                Shard.status == "running",
+                or_(Shard.heartbeat_at.is_(None), Shard.heartbeat_at < running_cutoff),
             )
+            .values(status="queued", queued_at=now)
+            .returning(Shard.id, Shard.queue, Shard.job_id, Shard.stage_name, Shard.position)
+        ).all()
+        if lost:
+            s.execute(
+                update(ShardExecution)
+                .where(
+                    ShardExecution.shard_id.in_([r.id for r in lost]), ShardExecution.finished_at.is_(None)
+                )
+                .values(outcome="lost", finished_at=now)
+            )
+            for r in lost:
+                s.add(
+                    Event(
+                        job_id=r.job_id,
+                        kind="shard",
+                        data={
+                            "stage": r.stage_name,
+                            "shard": r.position,
+                            "status": "queued",
+                            "reason": "lost",
+                        },
+                    )
+                )
+        boxes = [Outbox(kind="shard", ref_id=r.id, queue=r.queue) for r in (*waiting, *lost)]
+        s.add_all(boxes)
         s.flush()
         box_ids = [b.id for b in boxes]
     requeued = flush_outbox(factory, dispatcher, box_ids)

@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from shared import states
 from shared.db import transaction
 from shared.dispatch import Dispatcher, flush_outbox
-from shared.models import Artifact, Event, Job, Outbox, Shard, Stage, utcnow
+from shared.models import Artifact, Event, Job, Outbox, Shard, ShardExecution, Stage, utcnow
 from shared.pipeline import stages_of
 
 
@@ -395,3 +395,72 @@ def failed_shards(s: Connection | Session, job_id: str) -> list[dict[str, Any]]:
     return [
         {"stage": r.stage_name, "shard": r.position, "error": r.error, "attempts": r.attempts} for r in rows
     ]
+
+
+def list_shards(
+    s: Session,
+    job_id: str,
+    *,
+    stage: str | None = None,
+    status: str | None = None,
+    limit: int = 100,
+    offset: int = 0,
+) -> tuple[list[dict[str, Any]], int]:
+    """One page of a job's shards in (stage position, shard position) order, each with its executions
+    (worker, fencing token, outcome) oldest first; returns the page and the number of matching shards."""
+    where = [Shard.job_id == job_id]
+    if stage is not None:
+        where.append(Shard.stage_name == stage)
+    if status is not None:
+        where.append(Shard.status == status)
+    total = int(s.scalar(select(func.count()).select_from(Shard).where(*where)) or 0)
+    rows = list(
+        s.scalars(
+            select(Shard)
+            .join(Stage, Stage.id == Shard.stage_id)
+            .where(*where)
+            .order_by(Stage.position, Shard.position)
+            .limit(limit)
+            .offset(offset)
+        )
+    )
+    history: dict[str, list[dict[str, Any]]] = {r.id: [] for r in rows}
+    if rows:
+        for e in s.scalars(
+            select(ShardExecution)
+            .where(ShardExecution.shard_id.in_(list(history)))
+            .order_by(ShardExecution.shard_id, ShardExecution.token)
+        ):
+            history[e.shard_id].append(
+                {
+                    "token": e.token,
+                    "worker": e.worker,
+                    "started_at": _iso(e.started_at),
+                    "finished_at": _iso(e.finished_at),
+                    "outcome": e.outcome,
+                    "error": e.error,
+                }
+            )
+    items = [
+        {
+            "stage": r.stage_name,
+            "position": r.position,
+            "queue": r.queue,
+            "status": r.status,
+            "attempts": r.attempts,
+            "executions": r.executions,
+            # the worker whose result was accepted once the shard ended, else the current claimant
+            "worker": r.worker_host,
+            "device": r.device,
+            "error": r.error,
+            "wall_s": r.wall_s,
+            "cpu_s": r.cpu_s,
+            "queued_at": _iso(r.queued_at),
+            "started_at": _iso(r.started_at),
+            "heartbeat_at": _iso(r.heartbeat_at),
+            "finished_at": _iso(r.finished_at),
+            "history": history[r.id],
+        }
+        for r in rows
+    ]
+    return items, total

@@ -1,4 +1,5 @@
-"""Database models: tenants, API keys, demos, jobs, stages, shards, artifacts, events, outbox.
+"""Database models: tenants, API keys, demos, jobs, stages, shards (and their executions), artifacts,
+events, outbox.
 
 Portable between PostgreSQL (distributed) and SQLite (embedded): string ids,
 ``JSON`` columns, timezone-aware timestamps stored in UTC.
@@ -173,6 +174,29 @@ class Shard(Base):
     started_at: Mapped[datetime | None] = mapped_column(default=None)
     heartbeat_at: Mapped[datetime | None] = mapped_column(default=None)
     finished_at: Mapped[datetime | None] = mapped_column(default=None)
+
+
+class ShardExecution(Base):
+    """One claim of a shard: the worker that ran it under which fencing token, and how it ended.
+
+    ``token`` is the shard's ``executions`` counter at the claim; only the current token may heartbeat,
+    commit a result or promote outputs. ``outcome``: succeeded | failed | cancelled | retry (transient
+    error, re-queued) | lost (heartbeat timed out, shard re-queued) | superseded (a newer token holds the
+    shard); null while it runs."""
+
+    __tablename__ = "shard_executions"
+    __table_args__ = (UniqueConstraint("shard_id", "token", name="uq_shard_executions_shard_token"),)
+    id: Mapped[int] = mapped_column(
+        BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True
+    )
+    shard_id: Mapped[str] = mapped_column(ForeignKey("shards.id", ondelete="CASCADE"))
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    token: Mapped[int] = mapped_column(Integer)
+    worker: Mapped[str] = mapped_column(String(255))
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(default=None)
+    outcome: Mapped[str | None] = mapped_column(String(16), default=None)
+    error: Mapped[str | None] = mapped_column(Text, default=None)
 
 
 class Artifact(Base):

@@ -179,6 +179,13 @@ class Storage(ABC):
         """Delete every object whose key starts with ``prefix`` (must be non-empty); return how many."""
 
     @abstractmethod
+    def move(self, src: str, dst: str) -> None:
+        """Put the object at ``src`` under ``dst`` (replacing it atomically) and remove ``src``.
+
+        Readers of ``dst`` see the old object or the new one, never a part. ``ObjectNotFound`` if ``src``
+        is missing. Used to promote a shard's staged outputs once its result is accepted."""
+
+    @abstractmethod
     def presigned_url(self, key: str, expires_s: int = 3600) -> str:
         """A URL that downloads ``key`` without credentials for ``expires_s`` seconds."""
 
@@ -356,6 +363,16 @@ class LocalStorage(Storage):
                 continue
             self._prune(path.parent)
         return n
+
+    def move(self, src: str, dst: str) -> None:
+        """``os.replace`` within the root (atomic on one filesystem)."""
+        source, dest = self._path(src), self._path(dst)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.replace(source, dest)
+        except FileNotFoundError:
+            raise ObjectNotFound(f"no object {src!r} in {self.root}") from None
+        self._prune(source.parent)
 
     def presigned_url(self, key: str, expires_s: int = 3600) -> str:
         """``{public_base_url}/v1/blobs/{key}?expires=<unix>&sig=<hex>`` (relative when no base URL)."""
@@ -776,6 +793,19 @@ class S3Storage(Storage):
             Bucket=self.bucket, Delete={"Objects": [{"Key": k} for k in keys], "Quiet": True}
         )
         return resp
+
+    def move(self, src: str, dst: str) -> None:
+        """Server-side copy (multipart above the transfer threshold; metadata kept), then DELETE ``src``.
+        S3 has no rename: a reader of ``dst`` sees the old object until the copy completes."""
+        validate_key(src)
+        validate_key(dst)
+        self._call(
+            f"copy {src!r} to {dst!r}",
+            lambda: self._client.copy(
+                {"Bucket": self.bucket, "Key": src}, self.bucket, dst, Config=self._transfer
+            ),
+        )
+        self.delete(src)
 
     # -- misc --------------------------------------------------------------------------------------------
 

@@ -6,6 +6,7 @@ all) so faults can be injected at known moments; one test runs the real ``ingest
 
 from __future__ import annotations
 
+import hashlib
 import os
 import signal
 import tarfile
@@ -22,7 +23,7 @@ from shared.celery_dispatch import CeleryDispatcher
 from shared.context import AppContext
 from shared.demos import register_demo
 from shared.jobs import cancel_job, create_job, retry_job
-from shared.models import Artifact, Event, Job, Shard, Tenant
+from shared.models import Artifact, Event, Job, Shard, ShardExecution, Tenant
 from tests.distributed import Cluster, wait_for
 from tests.s3server import SeaweedServer
 from tests.tcp_proxy import TcpProxy
@@ -323,3 +324,118 @@ def test_real_ingest_through_celery(cluster: Cluster, tmp_path: Path) -> None:
         shard = s.scalars(select(Shard).where(Shard.job_id == job_id)).one()
     assert shard.wall_s is not None and shard.wall_s > 0 and shard.cpu_s is not None and shard.cpu_s > 0
     assert shard.worker_host and shard.device == "cpu"
+
+
+# ------------------------------------------------------------------------------ leases and fencing
+
+
+def _executions(ctx: AppContext, job_id: str) -> dict[int, list[ShardExecution]]:
+    """Each work shard's executions (oldest first), by shard position."""
+    with ctx.factory() as s:
+        rows = s.execute(
+            select(Shard.position, ShardExecution)
+            .join(ShardExecution, ShardExecution.shard_id == Shard.id)
+            .where(Shard.job_id == job_id, Shard.stage_name == "synthetic_work")
+            .order_by(Shard.position, ShardExecution.token)
+        ).all()
+    out: dict[int, list[ShardExecution]] = {}
+    for position, e in rows:
+        out.setdefault(position, []).append(e)
+    return out
+
+
+def _object_hashes(ctx: AppContext, prefix: str) -> dict[str, str]:
+    return {o.key: hashlib.sha256(ctx.storage.get_bytes(o.key)).hexdigest() for o in ctx.storage.list(prefix)}
+
+
+def _assert_storage_matches_rows(ctx: AppContext, job_id: str) -> None:
+    """Every object under the job has an artifact row of its exact size, and every row has its object."""
+    with ctx.factory() as s:
+        rows = {a.key: a.size_bytes for a in s.scalars(select(Artifact).where(Artifact.job_id == job_id))}
+    objects = {o.key: o.size for o in ctx.storage.list(f"jobs/{job_id}/")}
+    assert objects == rows
+
+
+def test_killed_worker_shard_is_resent_once_and_runs_once_more(cluster: Cluster) -> None:
+    """The whole worker dies mid-shard; a replacement starts; the lost shard then waits in the queue
+    behind five others, far longer than the sweep interval (1 s) and the heartbeat timeout (5 s). It is
+    re-sent once and executed exactly once more, never beside another execution, and after the job
+    succeeded nothing under it changes (the broker's own redelivery after the 8 s visibility timeout
+    included)."""
+    ctx = cluster.context()
+    first = cluster.start_worker(concurrency=1)
+    cluster.wait_ready()
+    n = 6
+    job_id = _synthetic_job(ctx, shards=n, work_ms=2500)
+    wait_for(lambda: any(s.status == "running" for s in _shards(ctx, job_id)), 60, "a running shard")
+    time.sleep(0.5)
+    victim = next(s for s in _shards(ctx, job_id) if s.status == "running")
+    first.kill()
+    time.sleep(2.0)
+    cluster.start_worker(concurrency=1)
+    job = _wait_finished(ctx, job_id, 180, cluster)
+    assert job.status == "succeeded", job.error
+    at_success = _object_hashes(ctx, f"jobs/{job_id}/")
+    time.sleep(12.0)  # > visibility timeout, many sweeps and heartbeat timeouts
+    assert _object_hashes(ctx, f"jobs/{job_id}/") == at_success
+    _assert_exactly_once(ctx, job_id, n)
+    _assert_storage_matches_rows(ctx, job_id)
+    assert not ctx.storage.list(f"staging/{job_id}/")
+
+    by_pos = {s.position: s for s in _shards(ctx, job_id)}
+    assert by_pos[victim.position].executions == 2
+    assert all(s.executions == 1 for p, s in by_pos.items() if p != victim.position)
+    history = _executions(ctx, job_id)
+    lost, rerun = history[victim.position]
+    assert (lost.token, lost.outcome) == (1, "lost")
+    assert (rerun.token, rerun.outcome) == (2, "succeeded")
+    assert lost.worker != rerun.worker and by_pos[victim.position].worker_host == rerun.worker
+    assert lost.finished_at is not None and lost.finished_at <= rerun.started_at  # never side by side
+    with ctx.factory() as s:
+        requeues = s.scalar(
+            select(func.count())
+            .select_from(Event)
+            .where(
+                Event.job_id == job_id,
+                Event.kind == "shard",
+                Event.data["reason"].as_string() == "lost",
+            )
+        )
+    assert requeues == 1
+
+
+def test_frozen_worker_resumed_after_its_lease_was_taken_writes_nothing(cluster: Cluster) -> None:
+    """SIGSTOP a worker mid-shard: its lease expires, the other worker's sweeper re-queues the shard and
+    it runs there; the job succeeds. SIGCONT: the stale execution finds its token superseded at its next
+    heartbeat, stops well before its work would end, and nothing under the job (or in staging) changes."""
+    ctx = cluster.context()
+    frozen = cluster.start_worker(concurrency=1)
+    cluster.wait_ready()
+    job_id = _synthetic_job(ctx, shards=2, work_ms=6000)
+    wait_for(lambda: any(s.status == "running" for s in _shards(ctx, job_id)), 60, "a running shard")
+    time.sleep(1.0)
+    victim = next(s for s in _shards(ctx, job_id) if s.status == "running")
+    os.killpg(frozen.process.pid, signal.SIGSTOP)
+    try:
+        cluster.start_worker(concurrency=1)
+        job = _wait_finished(ctx, job_id, 120, cluster)
+        assert job.status == "succeeded", job.error
+        at_success = _object_hashes(ctx, f"jobs/{job_id}/")
+    finally:
+        os.killpg(frozen.process.pid, signal.SIGCONT)
+    resumed = time.monotonic()
+    wait_for(
+        lambda: _executions(ctx, job_id)[victim.position][0].outcome == "superseded",
+        30,
+        "the resumed execution to find itself superseded",
+    )
+    stopped_after = time.monotonic() - resumed
+    time.sleep(3.0)
+    assert _object_hashes(ctx, f"jobs/{job_id}/") == at_success
+    _assert_storage_matches_rows(ctx, job_id)
+    assert not ctx.storage.list(f"staging/{job_id}/")
+    stale, current = _executions(ctx, job_id)[victim.position]
+    assert (stale.token, current.token, current.outcome) == (1, 2, "succeeded")
+    assert stopped_after < 4.0, stopped_after  # at its next heartbeat (1 s), not after its 5 s of work left
+    assert {s.position: s.executions for s in _shards(ctx, job_id)}[victim.position] == 2
+    _assert_exactly_once(ctx, job_id, 2)

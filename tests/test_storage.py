@@ -285,6 +285,26 @@ def test_list_prefix_delete_and_delete_prefix(storage: Storage, ns: str) -> None
         assert not (storage.root / ns.rstrip("/")).exists()  # emptied folders are pruned
 
 
+def test_move_replaces_the_destination_and_removes_the_source(storage: Storage, ns: str) -> None:
+    """How a shard's staged outputs are promoted: the destination holds the new bytes (and content type
+    on S3), the source is gone, and a missing source is an error rather than a silent no-op."""
+    storage.put_bytes(f"{ns}final/out.json", b"old")
+    storage.put_bytes(f"{ns}staging/7/out.json", b"new bytes", content_type="application/json")
+    storage.move(f"{ns}staging/7/out.json", f"{ns}final/out.json")
+    assert storage.get_bytes(f"{ns}final/out.json") == b"new bytes"
+    assert not storage.exists(f"{ns}staging/7/out.json")
+    assert storage.list(f"{ns}staging/") == []
+    storage.move(f"{ns}final/out.json", f"{ns}elsewhere/deep/out.json")  # into a new "folder"
+    assert storage.get_bytes(f"{ns}elsewhere/deep/out.json") == b"new bytes"
+    if isinstance(storage, S3Storage):
+        head = storage._client.head_object(Bucket=storage.bucket, Key=f"{ns}elsewhere/deep/out.json")
+        assert head["ContentType"] == "application/json"
+    else:
+        assert not (storage.root / ns / "staging").exists()  # the emptied folder is pruned
+    with pytest.raises(ObjectNotFound):
+        storage.move(f"{ns}staging/7/out.json", f"{ns}final/out.json")
+
+
 def test_missing_object(storage: Storage, ns: str) -> None:
     key = f"{ns}missing/thing.bin"
     assert not storage.exists(key)

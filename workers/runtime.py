@@ -3,6 +3,15 @@
 ``advance_job`` plans the next stage of a job (fan-out); ``execute_shard`` claims one shard, runs its
 stage function, records the result and — when it was the last shard of its stage — advances the job
 (fan-in). Both are idempotent: a duplicate message finds the work done and does nothing.
+
+Leases and fencing. A claim takes a shard that is ``queued``, or ``running`` with a heartbeat older than
+``heartbeat_timeout_s`` (its worker is presumed dead); a ``running`` shard whose lease is alive is refused,
+so two executions never run one shard at once. The claim bumps ``executions``, which is the execution's
+fencing token: heartbeats, the re-queue after a transient error and the result commit all match on it,
+and an execution whose token is no longer current stops at its next heartbeat and writes nothing. Its
+outputs went to a staging prefix (``workers.stages.base``) that only the accepting transaction promotes,
+under the job's row lock, so nothing under a settled stage changes afterwards. Every claim is a
+``ShardExecution`` row (worker, token, outcome): the shard's visible history.
 """
 
 from __future__ import annotations
@@ -15,6 +24,7 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass
+from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import Float, Integer, bindparam, delete, exists, func, insert, or_, select, update
@@ -25,14 +35,21 @@ from shared import states
 from shared.db import transaction
 from shared.dispatch import Dispatcher, flush_outbox
 from shared.jobs import _recount, emit, finish_cancelled, set_status
-from shared.models import Artifact, Demo, Event, Job, Outbox, Shard, Stage, new_id, utcnow
+from shared.models import Artifact, Demo, Event, Job, Outbox, Shard, ShardExecution, Stage, new_id, utcnow
 from shared.settings import Settings
 from shared.storage import Storage, StorageUnavailable
 from workers.stages import get_stage
-from workers.stages.base import DemoRef, PlanContext, ShardCancelled, ShardContext, TransientError
+from workers.stages.base import (
+    DemoRef,
+    PlanContext,
+    ShardCancelled,
+    ShardContext,
+    ShardLeaseLost,
+    TransientError,
+    staging_prefix,
+)
 
 log = logging.getLogger("wanda.runtime")
-RUNNABLE = tuple(k for k, to in states.SHARD.items() if "running" in to)  # queued, running (redelivery)
 TRANSIENT = (TransientError, StorageUnavailable, ConnectionError, TimeoutError, OperationalError)
 
 
@@ -42,9 +59,15 @@ _JOB_OVER = (
     .where(Job.id == Shard.job_id)
     .where(or_(Job.cancel_requested.is_(True), Job.status.in_(states.TERMINAL)))
 )
+# queued, or running under a lease that expired (its worker died and no sweeper re-queued it yet)
+_CLAIMABLE = or_(
+    Shard.status == "queued",
+    (Shard.status == "running")
+    & or_(Shard.heartbeat_at.is_(None), Shard.heartbeat_at < bindparam("lease_expired_before")),
+)
 CLAIM = (
     update(Shard)
-    .where(Shard.id == bindparam("shard_id"), Shard.status.in_(RUNNABLE), ~_JOB_OVER)
+    .where(Shard.id == bindparam("shard_id"), _CLAIMABLE, ~_JOB_OVER)
     .values(
         status="running",
         attempts=Shard.attempts + 1,
@@ -53,7 +76,34 @@ CLAIM = (
         heartbeat_at=bindparam("now"),
         worker_host=bindparam("host"),
     )
-    .returning(Shard.job_id, Shard.stage_name, Shard.position, Shard.params, Shard.attempts)
+    .returning(
+        Shard.job_id, Shard.stage_name, Shard.position, Shard.params, Shard.attempts, Shard.executions
+    )
+)
+ADD_EXECUTION = insert(ShardExecution)
+# earlier executions still open when a later token claims: their worker died without a word
+CLOSE_LOST = (
+    update(ShardExecution)
+    .where(
+        ShardExecution.shard_id == bindparam("sid"),
+        ShardExecution.token < bindparam("tok"),
+        ShardExecution.finished_at.is_(None),
+    )
+    .values(outcome="lost", finished_at=bindparam("now"))
+)
+END_EXECUTION = (
+    update(ShardExecution)
+    .where(ShardExecution.shard_id == bindparam("sid"), ShardExecution.token == bindparam("tok"))
+    .values(outcome=bindparam("outcome"), error=bindparam("error"), finished_at=bindparam("now"))
+)
+HEARTBEAT = (
+    update(Shard)
+    .where(
+        Shard.id == bindparam("shard_id"),
+        Shard.status == "running",
+        Shard.executions == bindparam("token"),
+    )
+    .values(heartbeat_at=bindparam("now"))
 )
 CANCEL_IF_QUEUED = (
     update(Shard)
@@ -63,9 +113,14 @@ CANCEL_IF_QUEUED = (
 LOCK_JOB = select(Job.status, Job.cancel_requested).where(Job.id == bindparam("job_id")).with_for_update()
 END_SHARD = (
     update(Shard)
-    .where(Shard.id == bindparam("shard_id"), Shard.status == "running")
+    .where(
+        Shard.id == bindparam("shard_id"),
+        Shard.status == "running",
+        Shard.executions == bindparam("token"),
+    )
     .values(
         status=bindparam("status"),
+        worker_host=bindparam("host"),
         result=bindparam("result"),
         error=bindparam("error"),
         wall_s=bindparam("wall_s"),
@@ -334,25 +389,16 @@ class Runtime:
         try:
             result = impl.run(ctx, params)
             status = "succeeded"
+        except ShardLeaseLost as exc:
+            log.warning("shard %s/%s#%d: %s; stopping", ctx.job_id, ctx.stage, ctx.position, exc)
+            status, error = "cancelled", str(exc)
         except ShardCancelled:
             status, error = "cancelled", "cancelled"
         except TRANSIENT as exc:
             message = _describe(exc)
-            if attempts <= self.settings.shard_max_retries:
-                delay = self.settings.shard_retry_backoff_s * 2 ** (attempts - 1)
-                log.warning(
-                    "shard %s/%s#%d transient error (attempt %d), retry in %.1fs: %s",
-                    ctx.job_id,
-                    ctx.stage,
-                    ctx.position,
-                    attempts,
-                    delay,
-                    message,
-                )
-                _CPU_CLOCK.stop(cpu0)
-                self._requeue(shard_id, message)
-                return Outcome("retry", retry_in=delay, error=message)
-            status, error = "failed", f"gave up after {attempts} attempts: {message}"
+            _CPU_CLOCK.stop(cpu0)
+            stop_heartbeat.set()
+            return self._retry_or_fail(shard_id, ctx, attempts, message, wall0, cpu0)
         except Exception as exc:
             log.error(
                 "shard %s/%s#%d failed:\n%s", ctx.job_id, ctx.stage, ctx.position, traceback.format_exc()
@@ -362,24 +408,64 @@ class Runtime:
             stop_heartbeat.set()
         try:
             return self._finish(shard_id, ctx, status, wall0, cpu0, result=result, error=error)
-        except TRANSIENT:
-            raise  # the database blipped: the message is redelivered and the shard re-run
+        except TRANSIENT as exc:  # the database or the store blipped while recording: retry the shard
+            return self._retry_or_fail(shard_id, ctx, attempts, _describe(exc), wall0, cpu0)
         except Exception as exc:  # a bug in recording must not leave the shard "running" forever
             log.exception("recording shard %s/%s#%d failed", ctx.job_id, ctx.stage, ctx.position)
             message = f"internal error while recording the shard's result: {_describe(exc)}"
             return self._finish(shard_id, ctx, "failed", wall0, cpu0, error=message)
 
+    def _retry_or_fail(
+        self, shard_id: str, ctx: ShardContext, attempts: int, message: str, wall0: float, cpu0: _CpuStart
+    ) -> Outcome:
+        """A transient error: re-queue the shard for a retry with backoff, or fail it once retries are
+        spent. Re-queueing matches on the token, so a fenced execution changes nothing."""
+        if attempts <= self.settings.shard_max_retries:
+            delay = self.settings.shard_retry_backoff_s * 2 ** (attempts - 1)
+            log.warning(
+                "shard %s/%s#%d transient error (attempt %d), retry in %.1fs: %s",
+                ctx.job_id,
+                ctx.stage,
+                ctx.position,
+                attempts,
+                delay,
+                message,
+            )
+            self._requeue(shard_id, ctx, message)
+            self._drop_staging(ctx, ctx.token)
+            return Outcome("retry", retry_in=delay, error=message)
+        return self._finish(
+            shard_id, ctx, "failed", wall0, cpu0, error=f"gave up after {attempts} attempts: {message}"
+        )
+
     def _claim(self, shard_id: str) -> Outcome | tuple[ShardContext, dict[str, Any], int]:
-        """Mark the shard running (one UPDATE; the hot path of every shard). A shard already finished, or
-        whose job is cancelled or over, is not run: a queued one of a cancelled job becomes cancelled."""
+        """Mark the shard running under a new token and record the execution (the hot path of every
+        shard). A shard already finished, running under a live lease, or whose job is cancelled or over,
+        is not run: a queued one of a cancelled job becomes cancelled."""
         now = utcnow()
+        host = worker_identity()
+        expired_before = now - timedelta(seconds=self.settings.heartbeat_timeout_s)
         with transaction(self.factory) as s:
             row = s.execute(
-                CLAIM, {"shard_id": shard_id, "now": now, "host": worker_identity()}
+                CLAIM,
+                {"shard_id": shard_id, "now": now, "host": host, "lease_expired_before": expired_before},
             ).one_or_none()
             if row is None:
                 cancelled = s.execute(CANCEL_IF_QUEUED, {"shard_id": shard_id, "now": now}).rowcount  # type: ignore[attr-defined]
                 return Outcome("cancelled" if cancelled else "skipped")
+            token = int(row.executions)
+            if token > 1:
+                s.execute(CLOSE_LOST, {"sid": shard_id, "tok": token, "now": now})
+            s.execute(
+                ADD_EXECUTION,
+                {
+                    "shard_id": shard_id,
+                    "job_id": row.job_id,
+                    "token": token,
+                    "worker": host,
+                    "started_at": now,
+                },
+            )
             spec, demo = self._job_info(s, row.job_id)
         ctx = ShardContext(
             job_id=row.job_id,
@@ -389,6 +475,7 @@ class Runtime:
             demo=demo,
             storage=self.storage,
             scratch=self.settings.resolved_scratch_dir(),
+            token=token,
         )
         return ctx, dict(row.params), int(row.attempts)
 
@@ -404,26 +491,61 @@ class Runtime:
         return hit
 
     def _heartbeat(self, shard_id: str, ctx: ShardContext, stop: threading.Event) -> None:
+        """Renew the lease every ``heartbeat_s``; a beat that matches no row means another token holds the
+        shard (or it was re-queued): the execution is fenced and stops at its next check or write."""
         while not stop.wait(self.heartbeat_s):
             try:
                 with transaction(self.factory) as s:
-                    s.execute(
-                        update(Shard)
-                        .where(Shard.id == shard_id, Shard.status == "running")
-                        .values(heartbeat_at=utcnow())
-                    )
+                    beat = s.execute(HEARTBEAT, {"shard_id": shard_id, "token": ctx.token, "now": utcnow()})
+                    if not beat.rowcount:  # type: ignore[attr-defined]
+                        ctx.lease_lost.set()
+                        log.warning(
+                            "shard %s/%s#%d: execution %s lost its lease; it will write nothing",
+                            ctx.job_id,
+                            ctx.stage,
+                            ctx.position,
+                            ctx.token,
+                        )
+                        return
                     if s.scalar(select(Job.cancel_requested).where(Job.id == ctx.job_id)):
                         ctx.cancelled.set()
             except Exception:  # a missed beat is harmless; the next one tries again
                 log.debug("heartbeat failed", exc_info=True)
 
-    def _requeue(self, shard_id: str, message: str) -> None:
+    def _requeue(self, shard_id: str, ctx: ShardContext, message: str) -> None:
+        now = utcnow()
         with transaction(self.factory) as s:
-            shard = s.scalars(select(Shard).where(Shard.id == shard_id).with_for_update()).one()
-            if shard.status == "running":
-                set_status(shard, "queued")
-                shard.error = f"retrying after transient error: {message}"
-                shard.queued_at = utcnow()
+            requeued = s.execute(
+                update(Shard)
+                .where(Shard.id == shard_id, Shard.status == "running", Shard.executions == ctx.token)
+                .values(status="queued", error=f"retrying after transient error: {message}", queued_at=now)
+            ).rowcount  # type: ignore[attr-defined]
+            s.execute(
+                END_EXECUTION,
+                {
+                    "sid": shard_id,
+                    "tok": ctx.token,
+                    "outcome": "retry" if requeued else "superseded",
+                    "error": message,
+                    "now": now,
+                },
+            )
+
+    def _drop_staging(self, ctx: ShardContext, token: int | None) -> None:
+        """Best effort: remove staged outputs (one token's, or every token's when ``token`` is None)."""
+        if ctx.token is None:
+            return
+        try:
+            self.storage.delete_prefix(staging_prefix(ctx.job_id, ctx.stage, ctx.position, token))
+        except Exception:
+            log.warning("could not clean the staging of %s/%s#%d", ctx.job_id, ctx.stage, ctx.position)
+
+    def _promote(self, ctx: ShardContext) -> None:
+        """Move the accepted execution's staged outputs to their final keys (inside the accepting
+        transaction: the shard's row is updated and the job's row locked, so no other token can commit)."""
+        for staged in ctx.staged:
+            if staged.staged_key != staged.artifact.key:
+                self.storage.move(staged.staged_key, staged.artifact.key)
 
     def _finish(
         self,
@@ -438,7 +560,8 @@ class Runtime:
         """Record the shard's end and, if it was the last open shard of its stage, settle the stage.
 
         Core statements on the hot path: lock the job row (lock order job -> stage -> shard), flip the shard
-        from running (a duplicate that finished first wins; we then do nothing), bump the stage counters."""
+        from running under this execution's token (a newer token, or a duplicate that finished first, wins;
+        we then write nothing), promote the staged outputs, bump the stage counters."""
         states.check("shard", "running", status)
         wall, cpu = time.perf_counter() - wall0, _CPU_CLOCK.stop(cpu0)
         now = utcnow()
@@ -450,6 +573,8 @@ class Runtime:
                 END_SHARD,
                 {
                     "shard_id": shard_id,
+                    "token": ctx.token,
+                    "host": worker_identity(),
                     "status": status,
                     "result": result,
                     "error": error,
@@ -459,76 +584,124 @@ class Runtime:
                     "now": now,
                 },
             ).one_or_none()
-            if row is None:
-                return Outcome("skipped")  # a duplicate delivery finished first
-            if status == "succeeded" and ctx.artifacts:
-                s.execute(delete(Artifact).where(Artifact.key.in_([a.key for a in ctx.artifacts])))
-                s.execute(
-                    insert(Artifact),
-                    [
-                        {
-                            "id": new_id(),
-                            "job_id": ctx.job_id,
-                            "stage_name": ctx.stage,
-                            "shard_position": ctx.position,
-                            "name": a.name,
-                            "key": a.key,
-                            "size_bytes": a.size_bytes,
-                            "content_type": a.content_type,
-                            "created_at": now,
-                        }
-                        for a in ctx.artifacts
-                    ],
-                )
-            st = s.execute(
-                COUNT_STAGE,
-                {
-                    "stage_id": row.stage_id,
-                    "done": int(status == "succeeded"),
-                    "failed": int(status == "failed"),
-                    "add_wall_s": wall,
-                    "add_cpu_s": cpu,
-                    "add_gpu_s": wall if ctx.device.startswith("cuda") else 0.0,
-                    "add_data_s": _data_seconds(result) if status == "succeeded" else 0.0,
-                },
-            ).one()
             s.execute(
-                ADD_EVENT,
+                END_EXECUTION,
                 {
-                    "job_id": ctx.job_id,
-                    "kind": "shard",
-                    "created_at": now,
-                    "data": {
-                        "stage": st.name,
-                        "shard": ctx.position,
-                        "status": status,
-                        "error": error,
-                        "shards_done": st.shards_done,
-                        "shards_failed": st.shards_failed,
-                        "shards_total": st.shards_total,
-                    },
+                    "sid": shard_id,
+                    "tok": ctx.token,
+                    "outcome": status if row is not None else "superseded",
+                    "error": error,
+                    "now": now,
                 },
             )
-            all_ended = st.shards_done + st.shards_failed >= st.shards_total
-            if job.cancel_requested or status == "cancelled" or all_ended:
-                job_obj, stage_obj = s.get(Job, ctx.job_id), s.get(Stage, row.stage_id)
-                assert job_obj is not None and stage_obj is not None
-                counts = _recount(s, stage_obj)
-                open_ = counts.get("queued", 0) + counts.get("running", 0)
-                if not open_ and stage_obj.status == "running":
-                    advance = self._settle(s, job_obj, stage_obj, counts)
-                elif not open_ and job_obj.cancel_requested and job_obj.status not in states.TERMINAL:
-                    finish_cancelled(s, job_obj)
-            if advance:
-                box = Outbox(kind="advance", ref_id=ctx.job_id, queue="cpu")
-                s.add(box)
-                s.flush()
-                box_id = box.id
+            if row is None:
+                fenced = True  # a newer execution holds the shard, or a duplicate finished first
+            else:
+                fenced = False
+                if status == "succeeded":
+                    self._promote(ctx)
+                    if ctx.artifacts:
+                        s.execute(delete(Artifact).where(Artifact.key.in_([a.key for a in ctx.artifacts])))
+                        s.execute(
+                            insert(Artifact),
+                            [
+                                {
+                                    "id": new_id(),
+                                    "job_id": ctx.job_id,
+                                    "stage_name": ctx.stage,
+                                    "shard_position": ctx.position,
+                                    "name": a.name,
+                                    "key": a.key,
+                                    "size_bytes": a.size_bytes,
+                                    "content_type": a.content_type,
+                                    "created_at": now,
+                                }
+                                for a in ctx.artifacts
+                            ],
+                        )
+                advance = self._count(s, ctx, row.stage_id, status, job, result, error, wall, cpu, now)
+                if advance:
+                    box = Outbox(kind="advance", ref_id=ctx.job_id, queue="cpu")
+                    s.add(box)
+                    s.flush()
+                    box_id = box.id
+        if fenced:
+            log.warning(
+                "shard %s/%s#%d: execution %s was superseded; its outputs are discarded",
+                ctx.job_id,
+                ctx.stage,
+                ctx.position,
+                ctx.token,
+            )
+            self._drop_staging(ctx, ctx.token)
+            return Outcome("skipped")
+        if status != "succeeded":
+            self._drop_staging(ctx, ctx.token)
+        elif ctx.token is not None and ctx.token > 1:  # earlier executions may have left staged files
+            self._drop_staging(ctx, None)
         if box_id is not None:
             self.advance_job(ctx.job_id)
             with transaction(self.factory) as s:
                 s.execute(update(Outbox).where(Outbox.id == box_id).values(sent_at=utcnow()))
         return Outcome(status, error=error)
+
+    def _count(
+        self,
+        s: Session,
+        ctx: ShardContext,
+        stage_id: str,
+        status: str,
+        job: Any,
+        result: dict[str, Any] | None,
+        error: str | None,
+        wall: float,
+        cpu: float,
+        now: datetime,
+    ) -> bool:
+        """Bump the stage's counters and cost, record the shard event, and settle the stage when this was
+        its last open shard; True when the next stage may start."""
+        st = s.execute(
+            COUNT_STAGE,
+            {
+                "stage_id": stage_id,
+                "done": int(status == "succeeded"),
+                "failed": int(status == "failed"),
+                "add_wall_s": wall,
+                "add_cpu_s": cpu,
+                "add_gpu_s": wall if ctx.device.startswith("cuda") else 0.0,
+                "add_data_s": _data_seconds(result) if status == "succeeded" else 0.0,
+            },
+        ).one()
+        s.execute(
+            ADD_EVENT,
+            {
+                "job_id": ctx.job_id,
+                "kind": "shard",
+                "created_at": now,
+                "data": {
+                    "stage": st.name,
+                    "shard": ctx.position,
+                    "status": status,
+                    "error": error,
+                    "execution": ctx.token,
+                    "shards_done": st.shards_done,
+                    "shards_failed": st.shards_failed,
+                    "shards_total": st.shards_total,
+                },
+            },
+        )
+        all_ended = st.shards_done + st.shards_failed >= st.shards_total
+        if not (job.cancel_requested or status == "cancelled" or all_ended):
+            return False
+        job_obj, stage_obj = s.get(Job, ctx.job_id), s.get(Stage, stage_id)
+        assert job_obj is not None and stage_obj is not None
+        counts = _recount(s, stage_obj)
+        open_ = counts.get("queued", 0) + counts.get("running", 0)
+        if not open_ and stage_obj.status == "running":
+            return self._settle(s, job_obj, stage_obj, counts)
+        if not open_ and job_obj.cancel_requested and job_obj.status not in states.TERMINAL:
+            finish_cancelled(s, job_obj)
+        return False
 
     def _settle(self, s: Session, job: Job, stage: Stage, counts: dict[str, int]) -> bool:
         """All shards of ``stage`` are terminal: close the stage; True when the next stage may start."""

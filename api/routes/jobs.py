@@ -1,4 +1,5 @@
-"""/v1/jobs: create (idempotent), list (cursor pagination), get, cancel, retry, artifacts, events (SSE)."""
+"""/v1/jobs: create (idempotent), list (cursor pagination), get, cancel, retry, artifacts, shards, events
+(SSE)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from shared.jobs import (
     job_status,
     job_view,
     list_artifacts,
+    list_shards,
     retry_job,
 )
 from shared.models import Demo, Event, Job
@@ -182,6 +184,63 @@ def artifacts(job_id: str, ctx: Ctx, db: DB, tenant_id: TenantId) -> dict[str, A
             }
             for a in list_artifacts(db, job_id)
         ],
+    }
+
+
+class ShardExecutionOut(BaseModel):
+    token: int = Field(description="The execution's fencing token (the shard's execution number).")
+    worker: str = Field(description="host:pid of the worker process that ran it.")
+    started_at: str | None
+    finished_at: str | None
+    outcome: str | None = Field(
+        description="succeeded | failed | cancelled | retry | lost | superseded; null while it runs."
+    )
+    error: str | None
+
+
+class ShardOut(BaseModel):
+    stage: str
+    position: int
+    queue: str
+    status: str
+    attempts: int = Field(description="Claims since the last retry of the job.")
+    executions: int = Field(description="Claims in all (the current fencing token).")
+    worker: str | None = Field(description="The worker whose result was accepted, or the current claimant.")
+    device: str | None
+    error: str | None
+    wall_s: float | None
+    cpu_s: float | None
+    queued_at: str | None
+    started_at: str | None
+    heartbeat_at: str | None
+    finished_at: str | None
+    history: list[ShardExecutionOut]
+
+
+class ShardPage(BaseModel):
+    items: list[ShardOut]
+    total: int = Field(description="Shards matching the filters.")
+    next_offset: int | None = Field(description="Pass as offset for the next page; null on the last page.")
+
+
+@router.get("/{job_id}/shards", response_model=ShardPage)
+def shards(
+    job_id: str,
+    db: DB,
+    tenant_id: TenantId,
+    stage: str | None = Query(None, max_length=64, description="Only this stage's shards."),
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled"] | None = None,
+    limit: int = Query(100, ge=1, le=1000),
+    offset: int = Query(0, ge=0),
+) -> dict[str, Any]:
+    """The job's shards in stage order, each with every execution: which worker ran it under which
+    fencing token and how that ended (a re-sent shard shows its lost and its accepted execution)."""
+    get_job(db, job_id, tenant_id)
+    items, total = list_shards(db, job_id, stage=stage, status=status, limit=limit, offset=offset)
+    return {
+        "items": items,
+        "total": total,
+        "next_offset": offset + len(items) if offset + len(items) < total else None,
     }
 
 

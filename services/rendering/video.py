@@ -63,6 +63,10 @@ CAMERA_CODECS: dict[str, VideoCodec] = {
     "av1": VideoCodec("libsvtav1", "yuv420p", crf=30, crf_max=63, preset="8"),
 }
 
+# Muxers stamp random UIDs and dates (Matroska's SegmentUID and DateUTC) unless bitexact: with it the same
+# frames always give the same bytes, so a re-run shard rewrites an object with identical content.
+_BITEXACT = {"fflags": "+bitexact"}
+
 # FFV1 version 3 with slices: the slices are encoded in parallel threads; g=1 makes every frame a keyframe
 # (seekable, and a chunk boundary never needs an earlier frame's range-coder state).
 _FFV1_OPTIONS = {"level": "3", "slices": "4", "slicecrc": "1", "g": "1"}
@@ -107,7 +111,7 @@ class _VideoWriter:
         self._frame_dtype = np.dtype(frame_dtype)
         rate = fps_fraction(fps)
         try:
-            self._container = av.open(str(self.path), mode="w")
+            self._container = av.open(str(self.path), mode="w", container_options=_BITEXACT)
         except (av.FFmpegError, OSError, ValueError) as exc:
             raise MediaError(f"{self.path}: cannot create video ({exc})") from exc
         self._open = True
@@ -404,7 +408,7 @@ def concat_videos(chunks: Sequence[Path], out: Path) -> VideoProbe:
     n_frames = 0
     last_dts_s: Fraction | None = None
     try:
-        with av.open(str(tmp), mode="w") as dst:
+        with av.open(str(tmp), mode="w", container_options=_BITEXACT) as dst:
             out_stream: Any = None
             for info in infos:
                 with _open_chunk(info.path) as src:

@@ -2,6 +2,13 @@
 
 A stage is two functions around a ``services/`` call. Shard outputs go to deterministic keys
 ``jobs/{job}/{stage}/{position:05d}/{name}``, so running a shard twice overwrites, never duplicates.
+
+Under the runtime every execution of a shard holds a lease with a fencing token (the shard's execution
+number). Its writes land in an execution-scoped staging prefix outside the job
+(``staging/{job}/{stage}/{position:05d}/{token}/{name}``) and the runtime promotes them to their final
+keys only in the transaction that accepts the result of the current token. A worker that lost its lease
+(paused, partitioned, presumed dead) therefore never changes anything under ``jobs/``; it learns of the
+loss at its next heartbeat or write and stops (:class:`ShardLeaseLost`).
 """
 
 from __future__ import annotations
@@ -20,6 +27,12 @@ class TransientError(Exception):
 
 class ShardCancelled(Exception):
     """Raised by :meth:`ShardContext.check_cancelled` when the job was cancelled."""
+
+
+class ShardLeaseLost(ShardCancelled):
+    """This execution's lease was given to another (its token is no longer the shard's current one):
+    stop and write nothing. A subclass of :class:`ShardCancelled`, so stages that stop on a cancel stop
+    on this too."""
 
 
 @dataclass(frozen=True)
@@ -52,8 +65,22 @@ class ArtifactOut:
     content_type: str
 
 
+@dataclass(frozen=True)
+class StagedArtifact:
+    """An output written under ``staged_key``, promoted to ``artifact.key`` when the result is accepted."""
+
+    artifact: ArtifactOut
+    staged_key: str
+
+
 def artifact_key(job_id: str, stage: str, position: int, name: str) -> str:
     return f"jobs/{job_id}/{stage}/{position:05d}/{name}"
+
+
+def staging_prefix(job_id: str, stage: str, position: int, token: int | None = None) -> str:
+    """Where executions of one shard stage their outputs (all tokens, or one token's)."""
+    base = f"staging/{job_id}/{stage}/{position:05d}/"
+    return base if token is None else f"{base}{token}/"
 
 
 @dataclass
@@ -67,31 +94,51 @@ class ShardContext:
     scratch: Path
     cancelled: threading.Event = field(default_factory=threading.Event)
     device: str = "cpu"
-    artifacts: list[ArtifactOut] = field(default_factory=list)
+    # the execution's fencing token; None outside the runtime (a stage run as a library writes its final
+    # keys directly)
+    token: int | None = None
+    lease_lost: threading.Event = field(default_factory=threading.Event)
+    staged: list[StagedArtifact] = field(default_factory=list)
+
+    @property
+    def artifacts(self) -> list[ArtifactOut]:
+        return [s.artifact for s in self.staged]
 
     def key(self, name: str) -> str:
+        """The output's final key (what later stages and the artifact rows name)."""
         return artifact_key(self.job_id, self.stage, self.position, name)
 
     def check_cancelled(self) -> None:
-        """Call between frames/items: raises :class:`ShardCancelled` once the job is cancelled."""
+        """Call between frames/items: raises :class:`ShardCancelled` once the job is cancelled, and
+        :class:`ShardLeaseLost` once another execution holds the shard."""
+        if self.lease_lost.is_set():
+            raise ShardLeaseLost(
+                f"shard {self.job_id}/{self.stage}#{self.position}: execution {self.token} lost its lease"
+            )
         if self.cancelled.is_set():
             raise ShardCancelled(f"job {self.job_id} was cancelled")
 
+    def _write_key(self, name: str) -> str:
+        if self.token is None:
+            return self.key(name)
+        self.check_cancelled()  # a fenced execution writes nothing more, even to its staging prefix
+        return staging_prefix(self.job_id, self.stage, self.position, self.token) + name
+
     def put_file(self, name: str, path: Path, content_type: str = "application/octet-stream") -> str:
-        key = self.key(name)
-        self.storage.put_file(key, path, content_type=content_type)
-        self._record(name, key, path.stat().st_size, content_type)
-        return key
+        staged = self._write_key(name)
+        self.storage.put_file(staged, path, content_type=content_type)
+        return self._record(name, staged, path.stat().st_size, content_type)
 
     def put_bytes(self, name: str, data: bytes, content_type: str = "application/octet-stream") -> str:
-        key = self.key(name)
-        self.storage.put_bytes(key, data, content_type=content_type)
-        self._record(name, key, len(data), content_type)
-        return key
+        staged = self._write_key(name)
+        self.storage.put_bytes(staged, data, content_type=content_type)
+        return self._record(name, staged, len(data), content_type)
 
-    def _record(self, name: str, key: str, size: int, content_type: str) -> None:
-        self.artifacts = [a for a in self.artifacts if a.key != key]
-        self.artifacts.append(ArtifactOut(name, key, size, content_type))
+    def _record(self, name: str, staged_key: str, size: int, content_type: str) -> str:
+        key = self.key(name)
+        self.staged = [s for s in self.staged if s.artifact.key != key]
+        self.staged.append(StagedArtifact(ArtifactOut(name, key, size, content_type), staged_key))
+        return key
 
 
 class StageImpl(Protocol):
