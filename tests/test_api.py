@@ -309,6 +309,7 @@ V1_ROUTES = [
     ("POST", "/v1/jobs/x/cancel"),
     ("POST", "/v1/jobs/x/retry"),
     ("GET", "/v1/jobs/x/artifacts"),
+    ("GET", "/v1/jobs/x/shards"),
     ("GET", "/v1/jobs/x/events"),
 ]
 
@@ -604,11 +605,47 @@ def test_failed_job_reports_failures_and_retries(api: ApiHarness, tmp_path: Path
     assert any(e["data"].get("retried") for e in events.json()["items"])
 
 
-@pytest.mark.parametrize("path", ["/v1/jobs/nope", "/v1/jobs/nope/artifacts", "/v1/jobs/nope/events"])
+@pytest.mark.parametrize(
+    "path", ["/v1/jobs/nope", "/v1/jobs/nope/artifacts", "/v1/jobs/nope/events", "/v1/jobs/nope/shards"]
+)
 def test_unknown_job_is_404(api: ApiHarness, path: str) -> None:
     r = api.client.get(path, headers=api.headers)
     assert r.status_code == 404
     assert_problems(r.json(), hint=False)
+
+
+def test_job_shards_show_each_execution(api: ApiHarness, demo_id: str) -> None:
+    """GET /v1/jobs/{id}/shards: every shard with its executions (token, worker, outcome), filtered by
+    stage and status, paged; another tenant's job is 404 and a bad filter 422."""
+    job = api.client.post(
+        "/v1/jobs", json={"demo_id": demo_id, "spec": INGEST_ONLY}, headers=api.headers
+    ).json()
+    assert wait_job(api, job["id"])["status"] == "succeeded"
+    r = api.client.get(f"/v1/jobs/{job['id']}/shards", headers=api.headers)
+    assert r.status_code == 200, r.text
+    page = r.json()
+    assert page["total"] == 1 and page["next_offset"] is None
+    (shard,) = page["items"]
+    assert (shard["stage"], shard["position"], shard["status"]) == ("ingest", 0, "succeeded")
+    assert (shard["attempts"], shard["executions"]) == (1, 1)
+    (run,) = shard["history"]
+    assert (run["token"], run["outcome"]) == (1, "succeeded")
+    assert run["worker"] == shard["worker"] and run["finished_at"] is not None
+    empty = api.client.get(
+        f"/v1/jobs/{job['id']}/shards", params={"stage": "render"}, headers=api.headers
+    ).json()
+    assert (empty["items"], empty["total"]) == ([], 0)
+    failed = api.client.get(
+        f"/v1/jobs/{job['id']}/shards", params={"status": "failed"}, headers=api.headers
+    ).json()
+    assert failed["total"] == 0
+    bad = api.client.get(f"/v1/jobs/{job['id']}/shards", params={"status": "lost"}, headers=api.headers)
+    assert bad.status_code == 422
+    other = api.client.get(f"/v1/jobs/{job['id']}/shards", headers=api.new_tenant_headers())
+    assert other.status_code == 404
+    doc = api.client.get("/openapi.json").json()
+    schema = doc["paths"]["/v1/jobs/{job_id}/shards"]["get"]["responses"]["200"]["content"]
+    assert schema["application/json"]["schema"]["$ref"].endswith("/ShardPage")
 
 
 def test_bad_last_event_id_is_ignored(api: ApiHarness, demo_id: str) -> None:

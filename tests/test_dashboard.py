@@ -340,6 +340,16 @@ def test_dashboard_follows_a_live_distributed_job(distributed_env: dict[str, str
         _wait(driver, "the failures to clear", lambda: not _visible(driver, "failures-card"))
         assert _stage_done(driver, "synthetic_work") == 6
         assert not _visible(driver, "job-retry") and not _visible(driver, "job-cancel")
+        # --- the shards card: the failed shard's two executions, oldest first
+        _wait(driver, "the shards card", lambda: _visible(driver, "shards-card"))
+        _wait(
+            driver,
+            "shard 4's re-execution",
+            lambda: "#2 succeeded" in _text(driver, "#shard-rows tr.reexecuted"),
+        )
+        rerun = _text(driver, "#shard-rows tr.reexecuted")
+        assert rerun.startswith("synthetic_work 4") and "#1 failed" in rerun, rerun
+        assert len(driver.find_elements(By.CSS_SELECTOR, "#shard-rows tr")) == 7  # 6 work + 1 gather
         core_hours = _text(driver, "#cost-core-hours")
         assert core_hours not in ("", "—")
         view = api_a.get(f"/v1/jobs/{job_id}").json()

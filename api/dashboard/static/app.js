@@ -182,11 +182,12 @@
   }
 
   function clearViews() {
-    for (const id of ["job-rows", "stages", "overall", "cost", "timing", "failure-rows", "previews",
-      "artifact-rows"]) {
+    for (const id of ["job-rows", "stages", "overall", "cost", "timing", "failure-rows", "shard-rows",
+      "previews", "artifact-rows"]) {
       $(id).replaceChildren();
     }
-    for (const id of ["list-error", "job-error", "job-body", "failures-card", "report-link", "job-retry",
+    for (const id of ["list-error", "job-error", "job-body", "failures-card", "shards-card", "report-link",
+      "job-retry",
       "job-cancel", "job-empty", "artifact-empty"]) {
       show($(id), false);
     }
@@ -476,6 +477,22 @@
     $("previews").replaceChildren(...figures);
   }
 
+  function renderShards(items) {
+    // One row per shard; the history cell lists its executions "#token outcome (worker)", oldest first.
+    const rows = items.map((sh) => {
+      const history = (sh.history || []).map((e) => {
+        const worker = e.worker ? ` (${e.worker})` : "";
+        return `#${e.token} ${e.outcome || "running"}${worker}`;
+      }).join(" → ");
+      const cls = sh.executions > 1 ? "reexecuted" : "";
+      return el("tr", { className: cls }, el("td", { text: sh.stage }), el("td", { text: sh.position }),
+        el("td", {}, badge(sh.status)), el("td", { text: sh.executions }),
+        el("td", { text: sh.worker || "—" }), el("td", { text: history || "—" }));
+    });
+    $("shard-rows").replaceChildren(...rows);
+    show($("shards-card"), rows.length > 0);
+  }
+
   async function refreshArtifacts(gen, jobId, job) {
     // Presigned URLs change on every call: refetch only when the job moved, and redraw only when the
     // set of artifacts changed (so a playing preview is not restarted every second).
@@ -483,6 +500,9 @@
     if (state.artifactSig && state.artifactSig.progress === progressSig) return;
     const body = await api("GET", `/v1/jobs/${encodeURIComponent(jobId)}/artifacts`);
     if (gen !== state.gen) return;
+    const shards = await api("GET", `/v1/jobs/${encodeURIComponent(jobId)}/shards?limit=500`);
+    if (gen !== state.gen) return;
+    renderShards(shards.items || []);
     const items = body.items || [];
     const setSig = items.map((a) => `${a.key}:${a.size_bytes}`).join("|");
     if (!state.artifactSig || state.artifactSig.set !== setSig) renderArtifacts(items);
