@@ -439,3 +439,102 @@ def test_frozen_worker_resumed_after_its_lease_was_taken_writes_nothing(cluster:
     assert stopped_after < 4.0, stopped_after  # at its next heartbeat (1 s), not after its 5 s of work left
     assert {s.position: s.executions for s in _shards(ctx, job_id)}[victim.position] == 2
     _assert_exactly_once(ctx, job_id, 2)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_real_plan_and_render_shards_survive_killed_workers(
+    pg_url: str,
+    redis_url: str,
+    seaweed: SeaweedServer,
+    tmp_path: Path,
+    recorded_demo: tuple[Path, Path],
+) -> None:
+    """The real pipeline through Celery: a worker is SIGKILLed (whole process group) mid plan shard, its
+    replacement mid render shard. Each killed shard runs exactly once more, on another worker; nothing
+    under the job changes after it succeeded; storage and artifact rows agree byte for byte. Heartbeat
+    timeout 20 s: the engine's numeric kernels may hold the GIL for seconds."""
+    from shared.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
+    from wanda.local_run import archive_folder
+
+    redis.Redis.from_url(redis_url).flushdb()
+    env = _env(pg_url, redis_url, seaweed.endpoint, seaweed, tmp_path)
+    env.update({"WANDA_HEARTBEAT_TIMEOUT_S": "20", "WANDA_VISIBILITY_TIMEOUT_S": "30"})
+    cluster = Cluster(env, tmp_path)
+    try:
+        ctx = cluster.context()
+        archive = archive_folder(recorded_demo[0], tmp_path / "bundle.tar")
+        tenant = _tenant(ctx)
+        demo = register_demo(
+            ctx.factory,
+            ctx.storage,
+            tenant_id=tenant,
+            archive=archive,
+            sha256=hashlib.sha256(archive.read_bytes()).hexdigest(),
+            size_bytes=archive.stat().st_size,
+            scratch=tmp_path / "scratch",
+        ).demo
+        spec = TaskSpec(
+            stop_after="render",
+            robots=["tiago_dual"],
+            scenes=ScenesSpec(source=False, sim_layouts=[1], placements_per_scene=6),
+            trajectories_per_scene=3,
+            plan_shard_size=1,
+            planning=PlanningSpec(attempts_per_trajectory=6),
+            reconstruction=ReconstructionSpec(frame_stride=6, held_out_views=3, splat_spacing_m=0.015),
+            render=RenderSpec(fps=2, cameras=["head", "right_wrist"]),
+            render_frames_per_shard=40,
+        )
+        first = cluster.start_worker(concurrency=1, queues="cpu,gpu")
+        cluster.wait_ready()
+        job_id = create_job(
+            ctx.factory, ctx.dispatcher, tenant_id=tenant, demo_id=demo.id, spec=spec.model_dump(mode="json")
+        ).job_id
+        victims = []
+        killer = first
+        for stage in ("plan", "render"):
+            wait_for(
+                lambda st=stage: any(s.status == "running" for s in _shards(ctx, job_id, st)),
+                900,
+                f"a running {stage} shard",
+                poll_s=0.5,
+            )
+            time.sleep(1.5)
+            running = [s for s in _shards(ctx, job_id, stage) if s.status == "running"]
+            assert running, f"the {stage} shard ended before it could be killed"
+            victims.append((stage, running[0].position))
+            killer.kill()
+            killer = cluster.start_worker(concurrency=1, queues="cpu,gpu")
+        job = _wait_finished(ctx, job_id, 1200, cluster)
+        assert job.status == "succeeded", job.error
+        at_success = _object_hashes(ctx, f"jobs/{job_id}/")
+        time.sleep(30.0)  # > visibility timeout and heartbeat timeout, many sweeps
+        assert _object_hashes(ctx, f"jobs/{job_id}/") == at_success
+        _assert_storage_matches_rows(ctx, job_id)
+        assert not ctx.storage.list(f"staging/{job_id}/")
+        with ctx.factory() as s:
+            for stage, position in victims:
+                shard = s.scalars(
+                    select(Shard).where(
+                        Shard.job_id == job_id, Shard.stage_name == stage, Shard.position == position
+                    )
+                ).one()
+                runs = list(
+                    s.scalars(
+                        select(ShardExecution)
+                        .where(ShardExecution.shard_id == shard.id)
+                        .order_by(ShardExecution.token)
+                    )
+                )
+                assert shard.executions == 2, (stage, position, [(r.token, r.outcome) for r in runs])
+                assert [r.outcome for r in runs] == ["lost", "succeeded"]
+                assert runs[0].finished_at is not None and runs[0].finished_at <= runs[1].started_at
+                assert runs[0].worker != runs[1].worker == shard.worker_host
+            others = s.scalars(
+                select(Shard.executions).where(
+                    Shard.job_id == job_id, Shard.stage_name.in_(["plan", "render"])
+                )
+            ).all()
+            assert sum(e > 1 for e in others) == len(victims)  # no other shard ran twice
+    finally:
+        cluster.stop()

@@ -30,7 +30,8 @@ Panels = dict[str, dict[int, list[FloatArray]]]
 
 
 def stage_health(shards: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, Any]]:
-    """Per stage: shards, shards that needed more than one attempt, and the errors they met on the way."""
+    """Per stage: shards, shards that needed more than one attempt, shards executed more than once (a
+    worker lost mid-shard, or a retry), and the errors they met on the way."""
     out: dict[str, dict[str, Any]] = {}
     for stage, rows in shards.items():
         retried = [r for r in rows if int(r.get("attempts") or 0) > 1]
@@ -38,6 +39,7 @@ def stage_health(shards: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str,
             "shards": len(rows),
             "succeeded": sum(r.get("status") == "succeeded" for r in rows),
             "retried": len(retried),
+            "re_executed": sum(int(r.get("executions") or 0) > 1 for r in rows),
             "errors": [
                 {"shard": r["position"], "attempts": r["attempts"], "error": r["error"]}
                 for r in rows

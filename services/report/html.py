@@ -102,14 +102,16 @@ def _yield_section(report: dict[str, Any]) -> str:
             name,
             h["shards"],
             h["retried"],
+            h.get("re_executed", 0),
             "; ".join(f"#{e['shard']}: {e['error']}" for e in h["errors"]) or "—",
         ]
         for name, h in report["stages"].items()
     ]
     return (
         out
-        + "<p>Shards per stage (retried = needed more than one attempt):</p>"
-        + _table(["stage", "shards", "retried", "errors met"], health)
+        + "<p>Shards per stage (retried = needed more than one attempt; re-executed = ran more than once,"
+        " e.g. after its worker was lost):</p>"
+        + _table(["stage", "shards", "retried", "re-executed", "errors met"], health)
     )
 
 
