@@ -171,6 +171,14 @@ def retry_job(
         job = lock_job(s, job_id, tenant_id)
         if job.status != "failed":
             raise JobConflict(f"job is {job.status}; only failed jobs can be retried")
+        if not any(stage.status == "failed" for stage in job.stages):
+            # every stage ran and a verdict failed the job (e.g. planning accepted too few trajectories):
+            # the same spec and seeds would generate the same data again
+            raise JobConflict(
+                f"nothing to retry: every stage ran, and {job.error}. A retry would generate the same data "
+                "(same spec, same seeds); change the spec (e.g. planning.attempts_per_trajectory, "
+                "scenes.placements_per_scene or seed) and submit a new job"
+            )
         boxes: list[Outbox] = []
         for stage in job.stages:
             if stage.status != "failed":
@@ -276,6 +284,8 @@ def _view(job: Any, stages: list[Any], *, with_cost: bool) -> dict[str, Any]:
     return {
         "id": job.id,
         "demo_id": job.demo_id,
+        # a failed job with a failed stage re-runs it; one failed by a verdict over its output does not
+        "retryable": job.status == "failed" and any(st.status == "failed" for st in stages),
         "pipeline": job.pipeline,
         "status": job.status,
         "cancel_requested": job.cancel_requested,

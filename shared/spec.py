@@ -874,6 +874,15 @@ class TaskSpec(_Spec):
         ge=0,
         le=2**63 - 1,
         description="Seed of every random stream; the same seed gives the same data.",
+    min_accepted: int = Field(
+        default=1,
+        ge=0,
+        le=MAX_TRAJECTORIES_PER_JOB,
+        description=(
+            "The job fails when planning accepts fewer trajectories than this in all (its error names the "
+            "failure causes); 0 lets an empty job succeed."
+        ),
+    )
     )
     plan_shard_size: int = Field(
         default=8, ge=1, le=10_000, description="Trajectories per planning shard (the unit of retry)."
@@ -910,6 +919,15 @@ class TaskSpec(_Spec):
         if self.n_trajectories > MAX_TRAJECTORIES_PER_JOB:
             raise ValueError(
                 f"{self.n_trajectories} trajectories ({self.scenes.n_scenes} scenes x {len(self.robots)} "
+    @model_validator(mode="after")
+    def _min_accepted_reachable(self) -> TaskSpec:
+        if self.min_accepted > self.n_trajectories:
+            raise ValueError(
+                f"min_accepted ({self.min_accepted}) exceeds the trajectories this job asks for "
+                f"({self.n_trajectories}: scenes x robots x trajectories_per_scene); lower it or ask for more"
+            )
+        return self
+
                 f"robots x {self.trajectories_per_scene} per scene) exceed {MAX_TRAJECTORIES_PER_JOB}; "
                 "split the job into several"
             )

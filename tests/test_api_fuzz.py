@@ -61,6 +61,7 @@ OPERATIONS = [
     ("POST", "/v1/jobs/{job_id}/cancel"),
     ("POST", "/v1/jobs/{job_id}/retry"),
     ("GET", "/v1/jobs/{job_id}/artifacts"),
+    ("GET", "/v1/jobs/{job_id}/shards"),
     ("GET", "/v1/jobs/{job_id}/events"),
     ("GET", "/healthz"),
     ("GET", "/metrics"),

@@ -170,5 +170,7 @@ def run_job(
             f"report: {out / 'report.html'} ({cost['data_s']:.0f} s of data for {cost['total_h']:.3f} "
             f"core/GPU-hours, {cost['h_per_data_h']} h per data-hour)"
         )
+    if view["status"] != "succeeded":
+        console.print(f"[red]job {view['status']}[/red]: {view.get('error') or 'see job.json'}")
     ctx.engine.dispose()
     return view

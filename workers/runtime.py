@@ -313,10 +313,30 @@ class Runtime:
                 ],
             ).all()
             return list(box_ids)
-        set_status(job, "succeeded")
+        failure = self._verdict(s, job)
         job.finished_at = utcnow()
+        if failure is not None:
+            log.warning("job %s ends failed: %s", job.id, failure)
+            set_status(job, "failed")
+            job.error = failure
+            emit(s, job.id, "job", status="failed", error=failure)
+            return []
+        set_status(job, "succeeded")
         emit(s, job.id, "job", status="succeeded")
         return []
+
+    def _verdict(self, s: Session, job: Job) -> str | None:
+        """Every stage ran: the first verdict of a stage that judges the job's output (``verdict`` on its
+        implementation, e.g. plan's ``min_accepted``) that says it failed, or None. Judged at the end, not
+        when the stage settles, so the report still renders what was generated and why it fell short."""
+        judges = [(st.name, getattr(get_stage(st.name), "verdict", None)) for st in job.stages]
+        if not any(j for _, j in judges):
+            return None
+        ctx = self._plan_context(s, job)
+        for _, judge in judges:
+            if judge is not None and (failure := judge(ctx)) is not None:
+                return str(failure)
+        return None
 
     def _plan_context(self, s: Session, job: Job) -> PlanContext:
         results: dict[str, list[dict[str, Any]]] = {}

@@ -13,7 +13,8 @@ from typing import Any
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2rem auto;max-width:1100px;
 color:#1d2330;padding:0 1rem}
-h1{font-size:1.5rem}h2{font-size:1.15rem;margin-top:2rem;border-bottom:1px solid #dde;padding-bottom:.3rem}
+h1{font-size:1.5rem}.failed{background:#fdecea;border:1px solid #e5a29b;color:#8a1c12;padding:.7rem 1rem;
+border-radius:6px}h2{font-size:1.15rem;margin-top:2rem;border-bottom:1px solid #dde;padding-bottom:.3rem}
 table{border-collapse:collapse;margin:.5rem 0}td,th{border:1px solid #d8dbe4;padding:.3rem .6rem;
 text-align:right}th{background:#f1f3f8}td:first-child,th:first-child{text-align:left}
 .cards{display:flex;gap:1rem;flex-wrap:wrap}.card{background:#f5f7fb;border:1px solid #dde;
@@ -178,6 +179,13 @@ def _media(items: list[Media]) -> str:
     return "".join(out)
 
 
+def _verdict_banner(verdict: dict[str, Any]) -> str:
+    """The reason the job failed, first thing on the page (the causes table is under Yield)."""
+    if not verdict.get("failed"):
+        return ""
+    return f"<p class=failed><b>This job failed:</b> {escape(str(verdict.get('reason')))}</p>"
+
+
 def render_html(report: dict[str, Any], media: list[Media]) -> str:
     cost = report["cost"]
     plan = report["yield"].get("plan") or {}
@@ -194,7 +202,8 @@ def render_html(report: dict[str, Any], media: list[Media]) -> str:
         f"<!doctype html><html lang=en><head><meta charset=utf-8><title>{escape(title)}</title>"
         f"<style>{_CSS}</style></head><body><h1>{escape(title)}</h1>"
         f"<p class=muted>robots: {escape(', '.join(report.get('robots') or []))}</p>"
-        f"<div class=cards>{card_html}</div>"
+        + _verdict_banner(report.get("verdict") or {})
+        + f"<div class=cards>{card_html}</div>"
         + _cost_section(cost)
         + _yield_section(report)
         + _cse_section(report["cse"])

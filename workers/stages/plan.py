@@ -270,9 +270,50 @@ class PlanStage:
     def plan(self, ctx: PlanContext) -> list[dict[str, Any]]:
         spec = TaskSpec.model_validate(ctx.spec)
         shards = []
+def plan_verdict(min_accepted: int, results: list[dict[str, Any]]) -> str | None:
+    """Why the job must fail after planning, or None: fewer accepted trajectories than ``min_accepted``.
+
+    The message names the counts, the failed attempts by cause (most frequent first) and, with several
+    worlds or robots, which of them came up short, e.g. ``plan accepted 0 of 4 trajectories: ik 20,
+    no_placement 2 (source/tiago_dual 0 of 2, sim_layout/1/tiago_dual 0 of 2); see plan_report.json``."""
+    accepted = sum(int(r.get("accepted", 0)) for r in results)
+    if accepted >= min_accepted:
+        return None
+    requested = sum(int(r.get("requested", 0)) for r in results)
+    causes: dict[str, int] = {}
+    groups: dict[str, list[int]] = {}
+    for r in results:
+        for cause, n in (r.get("failed_attempts_by_cause") or {}).items():
+            causes[cause] = causes.get(cause, 0) + int(n)
+        g = groups.setdefault(f"{r.get('world')}/{r.get('robot')}", [0, 0])
+        g[0] += int(r.get("accepted", 0))
+        g[1] += int(r.get("requested", 0))
+    text = f"plan accepted {accepted} of {requested} trajectories"
+    if min_accepted > 1:
+        text += f" (the spec's min_accepted is {min_accepted})"
+    ranked = sorted(causes.items(), key=lambda kv: (-kv[1], kv[0]))
+    text += ": " + (", ".join(f"{c} {n}" for c, n in ranked) if ranked else "no attempt was made")
+    if len(groups) > 1:
+        text += " (" + ", ".join(f"{k} {a} of {n}" for k, (a, n) in groups.items()) + ")"
+    return text + "; see plan_report.json"
+
+
+def _causes(trajectories: list[dict[str, Any]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for t in trajectories:
+        for a in t["attempts"]:
+            if not a["ok"]:
+                out[a["cause"]] = out.get(a["cause"], 0) + 1
+    return dict(sorted(out.items()))
+
+
         for k, (wi, w) in enumerate(world_ids(spec)):
             for robot in spec.robots:
                 for first in range(0, spec.trajectories_per_scene, spec.plan_shard_size):
+    def verdict(self, ctx: PlanContext) -> str | None:
+        """Checked when the job's last stage is done: a job that generated too little has failed."""
+        return plan_verdict(TaskSpec.model_validate(ctx.spec).min_accepted, ctx.results.get("plan", []))
+
                     last = min(first + spec.plan_shard_size, spec.trajectories_per_scene)
                     shards.append(
                         {
@@ -404,4 +445,5 @@ class PlanStage:
                 world.mesh, world.grid, paths, work / "base_paths.png", title=f"{params['world']} {robot.id}"
             )
             ctx.put_file("base_paths.png", png, "image/png")
+                "failed_attempts_by_cause": _causes(report["trajectories"]),
         return {"world": params["world"], "robot": robot.id, **report["summary"], "trajectories": listed}

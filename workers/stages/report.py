@@ -16,7 +16,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from shared.spec import TaskSpec
 from workers.stages.base import PlanContext, ShardContext, artifact_key
+from workers.stages.plan import plan_verdict
 
 REPORT_INPUTS = ("configure", "plan", "render", "package")
 MAX_TRAJECTORIES = 400  # coverage figures from at most this many trajectories (evenly spaced)
@@ -63,6 +65,10 @@ class ReportStage:
             trajectories=trajectories,
         )
         report["cse"]["coverage_trajectories"] = len(trajectories)
+        # the same verdict that ends the job (runtime): a job that generated too little says so up top
+        min_accepted = TaskSpec.model_validate(ctx.spec).min_accepted
+        failure = plan_verdict(min_accepted, plan_results) if "plan" in results else None
+        report["verdict"] = {"failed": failure is not None, "reason": failure}
 
         media: list[Media] = []
         with tempfile.TemporaryDirectory(prefix="report-") as tmp:

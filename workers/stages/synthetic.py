@@ -3,7 +3,8 @@
 Used by ``bench/scaling.py`` and the reliability tests. Spec keys: ``shards`` (int), ``work_ms`` (float),
 ``fail_positions`` (shards that fail permanently), ``fail_once_positions`` (fail permanently on their
 first execution only: a retried job then succeeds), ``flaky_positions`` (raise a transient error on their
-first attempt). Markers for the "first" cases live in the shared scratch folder.
+first attempt), ``min_outputs`` (the job fails at its end when gather saw fewer outputs: a verdict, like
+plan's ``min_accepted``). Markers for the "first" cases live in the shared scratch folder.
 """
 
 from __future__ import annotations
@@ -64,3 +65,8 @@ class SyntheticGather:
             raise ValueError(f"work outputs are not one per shard: {positions}")
         ctx.put_bytes("gathered.json", json.dumps(outputs).encode(), "application/json")
         return {"n": len(outputs)}
+
+    def verdict(self, ctx: PlanContext) -> str | None:
+        n = sum(int(r.get("n", 0)) for r in ctx.results.get("synthetic_gather", []))
+        want = int(ctx.spec.get("min_outputs", 0))
+        return f"gather saw {n} outputs, fewer than min_outputs {want}" if n < want else None

@@ -416,7 +416,8 @@
 
   function renderButtons(job) {
     const running = job.status === "queued" || job.status === "running";
-    show($("job-retry"), job.status === "failed");
+    // a job failed by a verdict over its output (every stage ran) would regenerate the same data
+    show($("job-retry"), job.status === "failed" && job.retryable !== false);
     $("job-retry").disabled = false;
     const cancel = $("job-cancel");
     show(cancel, running && !job.cancel_requested);
