@@ -20,17 +20,10 @@ from shared.dispatch import sweep
 from shared.jobs import create_job, list_shards
 from shared.models import Artifact, Shard, ShardExecution, Tenant, utcnow
 from tests.conftest import embedded_settings
+from tests.test_jobs import Recorder
 from workers.embedded import embedded_context
 from workers.runtime import Outcome, Runtime
 from workers.stages.base import ShardContext, ShardLeaseLost
-
-
-class Recorder:
-    def __init__(self) -> None:
-        self.sent: list[tuple[str, str, str]] = []
-
-    def send(self, kind: str, ref_id: str, queue: str) -> None:
-        self.sent.append((kind, ref_id, queue))
 
 
 @pytest.fixture

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 import redis
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
 from shared.celery_dispatch import CeleryDispatcher
 from shared.context import AppContext
@@ -124,6 +125,22 @@ def _wait_finished(ctx: AppContext, job_id: str, timeout_s: float, cluster: Clus
     return _job(ctx, job_id)
 
 
+def _shard_events(s: Session, job_id: str, **data: str) -> int:
+    """How many of the job's shard events carry all of ``data`` (e.g. ``status="succeeded"``)."""
+    return int(
+        s.scalar(
+            select(func.count())
+            .select_from(Event)
+            .where(
+                Event.job_id == job_id,
+                Event.kind == "shard",
+                *(Event.data[k].as_string() == v for k, v in data.items()),
+            )
+        )
+        or 0
+    )
+
+
 def _assert_exactly_once(ctx: AppContext, job_id: str, n: int) -> None:
     """Each work shard left one artifact row and one object; gather saw every output once."""
     with ctx.factory() as s:
@@ -132,16 +149,7 @@ def _assert_exactly_once(ctx: AppContext, job_id: str, n: int) -> None:
             .where(Artifact.job_id == job_id, Artifact.stage_name == "synthetic_work")
             .group_by(Artifact.shard_position)
         ).all()
-        succeeded_events = s.scalar(
-            select(func.count())
-            .select_from(Event)
-            .where(
-                Event.job_id == job_id,
-                Event.kind == "shard",
-                Event.data["stage"].as_string() == "synthetic_work",
-                Event.data["status"].as_string() == "succeeded",
-            )
-        )
+        succeeded_events = _shard_events(s, job_id, stage="synthetic_work", status="succeeded")
         gather = s.scalars(
             select(Shard.result).where(Shard.job_id == job_id, Shard.stage_name == "synthetic_gather")
         ).one()
@@ -392,16 +400,7 @@ def test_killed_worker_shard_is_resent_once_and_runs_once_more(cluster: Cluster)
     assert lost.worker != rerun.worker and by_pos[victim.position].worker_host == rerun.worker
     assert lost.finished_at is not None and lost.finished_at <= rerun.started_at  # never side by side
     with ctx.factory() as s:
-        requeues = s.scalar(
-            select(func.count())
-            .select_from(Event)
-            .where(
-                Event.job_id == job_id,
-                Event.kind == "shard",
-                Event.data["reason"].as_string() == "lost",
-            )
-        )
-    assert requeues == 1
+        assert _shard_events(s, job_id, reason="lost") == 1  # the sweeper re-queued it once
 
 
 def test_frozen_worker_resumed_after_its_lease_was_taken_writes_nothing(cluster: Cluster) -> None:

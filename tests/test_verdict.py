@@ -12,16 +12,16 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from shared import states
 from shared.context import AppContext
 from shared.jobs import JobConflict, create_job, get_job, job_status, retry_job
-from shared.models import Tenant
 from shared.spec import TaskSpec
-from tests.conftest import embedded_settings
-from workers.embedded import InProcessExecutor, embedded_context
+from tests import test_jobs
+from tests.test_jobs import _run
+from workers.embedded import InProcessExecutor
 from workers.stages.plan import plan_verdict
 
 ROOT = Path(__file__).resolve().parents[1]
+env = test_jobs.env  # the fixture: an embedded context, its executor and a tenant
 
 
 def test_plan_verdict_names_counts_causes_and_worlds() -> None:
@@ -50,27 +50,6 @@ def test_min_accepted_beyond_the_request_is_a_spec_error() -> None:
     assert TaskSpec().min_accepted == 1
 
 
-@pytest.fixture
-def env(tmp_path: Path) -> tuple[AppContext, InProcessExecutor, str]:
-    ctx, executor = embedded_context(embedded_settings(tmp_path / "home"))
-    with ctx.factory() as s, s.begin():
-        t = Tenant(name="t")
-        s.add(t)
-        s.flush()
-        tenant_id = t.id
-    return ctx, executor, tenant_id
-
-
-def _run(ctx: AppContext, executor: InProcessExecutor, job_id: str) -> dict:
-    def over() -> bool:
-        with ctx.factory() as s:
-            return get_job(s, job_id).status in states.TERMINAL
-
-    executor.run_until(over, poll_s=0.05)
-    with ctx.engine.connect() as conn:
-        return job_status(conn, job_id)
-
-
 @pytest.mark.parametrize(("min_outputs", "status"), [(3, "succeeded"), (4, "failed")])
 def test_a_verdict_fails_the_job_after_every_stage_ran(
     env: tuple[AppContext, InProcessExecutor, str], min_outputs: int, status: str
@@ -84,7 +63,9 @@ def test_a_verdict_fails_the_job_after_every_stage_ran(
         pipeline="synthetic",
         spec={"shards": 3, "work_ms": 1, "min_outputs": min_outputs},
     ).job_id
-    view = _run(ctx, executor, job_id)
+    _run(ctx, executor, job_id)
+    with ctx.engine.connect() as conn:
+        view = job_status(conn, job_id)
     assert view["status"] == status
     assert [st["status"] for st in view["stages"]] == ["succeeded", "succeeded"]  # the report would run
     if status == "succeeded":

@@ -329,12 +329,12 @@ class Runtime:
         """Every stage ran: the first verdict of a stage that judges the job's output (``verdict`` on its
         implementation, e.g. plan's ``min_accepted``) that says it failed, or None. Judged at the end, not
         when the stage settles, so the report still renders what was generated and why it fell short."""
-        judges = [(st.name, getattr(get_stage(st.name), "verdict", None)) for st in job.stages]
-        if not any(j for _, j in judges):
+        judges = [j for st in job.stages if (j := getattr(get_stage(st.name), "verdict", None)) is not None]
+        if not judges:
             return None
         ctx = self._plan_context(s, job)
-        for _, judge in judges:
-            if judge is not None and (failure := judge(ctx)) is not None:
+        for judge in judges:
+            if (failure := judge(ctx)) is not None:
                 return str(failure)
         return None
 
