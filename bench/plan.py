@@ -1,7 +1,10 @@
 """Planning benchmark: yield, failure causes, checker collisions, throughput and navigation visibility.
 
-Usage: ``python bench/plan.py --demo DIR [--placements 200] [--robot tiago_dual]``
-with ``DIR/bundle`` a recorded demo; its reconstruction is made into ``DIR/recon`` when missing. Samples
+Usage: ``python bench/plan.py --demo DIR [--placements 200] [--robot tiago_dual] [--recon RECON]
+[--no-completed-floor]``
+with ``DIR/bundle`` a recorded demo; its reconstruction is made into ``DIR/recon`` when missing (or read
+from ``RECON``); ``--no-completed-floor`` drops the floor the reconstruction completed, as
+``spec.planning.completed_floor = false`` does. Samples
 ``--placements`` configurations with ``configure`` on the world's support surfaces, plans one trajectory per
 configuration (one attempt, so yield = valid trajectories / placements), re-verifies each with the independent
 checker, then plans the same configurations with the visibility cost off (first-feasible policy, zero
@@ -99,6 +102,18 @@ def main() -> None:
         help="write one JSON line per configuration (side, index, outcome, cause, detail, CPU s) here",
     )
     ap.add_argument(
+        "--completed-floor",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="plan on the floor the reconstruction completed (spec.planning.completed_floor)",
+    )
+    ap.add_argument(
+        "--recon",
+        type=Path,
+        default=None,
+        help="the source world's reconstruction (scene/, source_task/) instead of DIR/recon",
+    )
+    ap.add_argument(
         "--visibility-off",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -121,14 +136,19 @@ def main() -> None:
     from services.robots.model import load_robot
 
     root = args.demo
-    if not (root / "recon" / "source_task" / "source_task.json").exists():
+    recon = args.recon or root / "recon"
+    if args.recon is None and not (recon / "source_task" / "source_task.json").exists():
         _reconstruct(root)
-    source = SourceTask.load(root / "recon" / "source_task")
+    source = SourceTask.load(recon / "source_task")
     robot = load_robot(args.robot)
     cfg = PlannerConfig()
     if args.layout is None:
-        mesh = trimesh.load(root / "recon/scene/scene_mesh.ply", force="mesh", process=False)
+        from services.reconstruction.completion import vertex_provenance, without_completed_floor
+
+        mesh = trimesh.load(recon / "scene" / "scene_mesh.ply", force="mesh", process=False)
         assert isinstance(mesh, trimesh.Trimesh)
+        if not args.completed_floor:
+            mesh = without_completed_floor(mesh, vertex_provenance(mesh))
         world = build_planning_world("source", mesh, robot, cfg, source.driven_base)
         start_near = source.driven_base
     else:

@@ -1,7 +1,7 @@
 """Rendering benchmark: milliseconds per 3-camera time step by part, and core-hours per data-hour.
 
 Usage: ``python bench/render.py [--run out/run] [--steps 12] [--device cpu|cuda] [--world sim_layout/1]
-[--fg-backend pybullet|numba]``
+[--fg-backend pybullet|numba] [--modes policy,full]``
 with ``--run`` the output folder of ``wanda run`` (``make demo`` writes ``out/run``): its first accepted
 trajectory in ``--world`` (default: the first world with one), the world's splats and the task objects.
 Renders ``--steps`` evenly spaced time steps of that trajectory with every render camera the robot has,
@@ -129,8 +129,10 @@ def main() -> None:
         choices=["pybullet", "numba"],
         help="foreground renderer: pybullet's EGL one or the numba CPU rasterizer",
     )
+    ap.add_argument("--modes", default="policy,full", help="render modes to measure (comma-separated)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    modes = args.modes.split(",")
 
     from services.planning.source_task import SourceTask
     from services.planning.trajectory import Trajectory, resample
@@ -162,12 +164,12 @@ def main() -> None:
         "splats": splats.n,
         "fg_backend": args.fg_backend,
     }
-    res["policy"] = _mode("policy", traj, robot, splats, objects, steps, args.device, args.fg_backend)
-    res["full"] = _mode("full", traj, robot, splats, objects, steps, args.device, args.fg_backend)
+    for mode in modes:
+        res[mode] = _mode(mode, traj, robot, splats, objects, steps, args.device, args.fg_backend)
     p = res["policy"]
     res.update(
         policy_ms_per_step=p["ms_per_step"],
-        full_ms_per_step=res["full"]["ms_per_step"],
+        full_ms_per_step=res["full"]["ms_per_step"] if "full" in res else None,
         bg_ms=p["bg_ms"],
         fg_ms=p["fg_ms"],
         composite_ms=p["composite_ms"],

@@ -445,6 +445,11 @@ class PlanningSpec(_Spec):
             "the first feasible one."
         ),
     )
+    completed_floor: bool = Field(
+        default=True,
+        description="Configure and plan on floor the reconstruction completed within the room's bounds "
+        "(never observed); completed walls and ceiling stay obstacles either way.",
+    )
     base_candidates: BaseCandidatesSpec = Field(
         default=BaseCandidatesSpec(), description="How base candidates are sampled around the object."
     )

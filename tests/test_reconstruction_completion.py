@@ -3,6 +3,8 @@ filled plane against its true texture (Telea and exemplar), footprints under obj
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -150,3 +152,29 @@ def test_footprint_on_a_table_is_filled_at_the_tables_height() -> None:
     assert np.allclose(crgb, [0.6, 0.5, 0.4], atol=0.02)
     # without the object's standing place nothing is filled: the footprint comes from where objects stood
     assert len(complete_scene(mesh, xyz, normals, rgb, [], cfg).splat_arrays()[0]) == 0
+
+
+def test_completed_floor_can_be_left_out_of_planning(tmp_path: Path) -> None:
+    from services.reconstruction.completion import OBSERVED, vertex_provenance, without_completed_floor
+
+    mesh, xyz, normals, rgb = _observed_room()
+    done = complete_scene(mesh, xyz, normals, rgb, [], CompletionConfig(footprints=False))
+    extra, prov = done.mesh()
+    merged = trimesh.util.concatenate([mesh, extra])
+    assert isinstance(merged, trimesh.Trimesh)
+    merged.vertex_attributes["provenance"] = np.concatenate([np.zeros(len(mesh.vertices), np.uint8), prov])
+    merged.export(tmp_path / "scene_mesh.ply")
+    loaded = trimesh.load(tmp_path / "scene_mesh.ply", force="mesh", process=False)
+    assert isinstance(loaded, trimesh.Trimesh)
+    vprov = vertex_provenance(loaded)
+    assert (vprov != OBSERVED).sum() == len(prov)
+    kept = without_completed_floor(loaded, vprov)
+    dropped = len(loaded.faces) - len(kept.faces)
+    completed_floor = (
+        (vprov[loaded.faces] != OBSERVED).any(axis=1)
+        & (loaded.face_normals[:, 2] > 0.9)
+        & (loaded.triangles_center[:, 2] < 0.15)
+    )
+    assert dropped == completed_floor.sum() > 0
+    # the completed walls stay (no ceiling in this room: walls end at 1.5 m)
+    assert (np.abs(kept.face_normals[:, 2]) < 0.2).sum() == (np.abs(loaded.face_normals[:, 2]) < 0.2).sum()

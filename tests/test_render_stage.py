@@ -131,3 +131,25 @@ def test_a_rendered_step_equals_an_independent_render(planned_job: dict) -> None
         assert psnr > 32.0  # H.264 at crf 18 of the same image
         depth = read_depth_video(r["_dir"] / r["cameras"][cam]["depth"])[k - r["steps"][0]]
         assert np.mean(depth == f.depth_mm) > 0.99  # lossless, and the renderer is deterministic
+
+
+def test_renders_report_their_holes(planned_job: dict) -> None:
+    """Every render record gives each camera's hole fraction, measured from the rendered coverage alone; the
+    job's summary weights them by steps per world and camera; the completed source world has almost none
+    (without completion, against the simulator's truth: tests/test_reconstruction_fidelity.py)."""
+    from services.rendering.summary import render_summary
+
+    renders = [{k: v for k, v in r.items() if k != "_dir"} for r in _renders(planned_job)]
+    acc: dict[tuple[str, str], list[float]] = defaultdict(lambda: [0.0, 0.0])
+    for r in renders:
+        assert set(r["hole_fraction"]) == set(r["cameras"])
+        n = r["steps"][1] - r["steps"][0]
+        for cam, frac in r["hole_fraction"].items():
+            assert 0.0 <= frac <= 1.0
+            acc[(r["world"], cam)][0] += frac * n
+            acc[(r["world"], cam)][1] += n
+    summary = render_summary(renders)["hole_fraction"]
+    print("hole fraction by world and camera", summary)
+    for (world, cam), (a, n) in acc.items():
+        assert abs(summary[world][cam] - a / n) <= 1e-5
+    assert summary["source"]["head"] <= 0.02

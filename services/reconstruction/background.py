@@ -48,6 +48,9 @@ class BackgroundConfig:
     far_stride_px: int = 6
     renderer: Literal["auto", "egl", "tiny"] = "auto"
     fuse_cameras: Literal["all", "head"] = "all"  # "all": the wrists too, after the head (module docstring)
+    # TSDF weight of a non-head frame: where the head saw a surface it keeps it (its views are the
+    # registered, farther and so less parallax-prone ones), where it never looked the wrists make it
+    other_camera_weight: float = 0.25
     refine_poses: bool = True  # correct planar odometry drift by frame-to-model ICP while fusing
     refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
 
@@ -116,7 +119,9 @@ def fuse_background(bundle: Bundle, robot: Robot, cfg: BackgroundConfig | None =
         other_poses[c] = C @ T_raw[c]
         for n, v in enumerate(vs):
             vs[n] = v._replace(T_world_cam=other_poses[c][n])
-            volume.integrate(v.depth, v.rgb, v.K, other_poses[c][n], ignore=v.ignore)
+            volume.integrate(
+                v.depth, v.rgb, v.K, other_poses[c][n], ignore=v.ignore, weight=cfg.other_camera_weight
+            )
         views.extend(vs)
     far, far_rgb = far_points(views, cfg.max_depth_m, cfg.far_depth_m, cfg.far_stride_px)
     mesh = extract_mesh(volume)

@@ -324,3 +324,27 @@ def standing_places(
 
 def erode(mask: BoolArray, px: int) -> BoolArray:
     return np.asarray(ndimage.binary_erosion(mask, iterations=px) if px > 0 else mask, dtype=bool)
+
+
+def vertex_provenance(mesh: trimesh.Trimesh) -> NDArray[np.uint8]:
+    """Per-vertex provenance of a scene mesh loaded from a world's ``scene_mesh.ply`` (trimesh keeps the
+    PLY's extra vertex properties in ``metadata["_ply_raw"]``); all :data:`OBSERVED` without one."""
+    raw = mesh.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
+    names = getattr(getattr(raw, "dtype", None), "names", None) or ()
+    if raw is None or "provenance" not in names or len(raw) != len(mesh.vertices):
+        return np.zeros(len(mesh.vertices), dtype=np.uint8)
+    return np.asarray(raw["provenance"], dtype=np.uint8)
+
+
+def without_completed_floor(
+    mesh: trimesh.Trimesh, provenance: NDArray[np.uint8], floor_max_z_m: float = 0.15
+) -> trimesh.Trimesh:
+    """``mesh`` without its completed floor: faces with a completed vertex that face up below
+    ``floor_max_z_m`` (completed walls, ceiling and support surfaces stay: they are obstacles or
+    surfaces to place on, not ground to drive on)."""
+    completed = (provenance[mesh.faces] != OBSERVED).any(axis=1)
+    floor = (mesh.face_normals[:, 2] > 0.9) & (mesh.triangles_center[:, 2] < floor_max_z_m)
+    out = mesh.copy()
+    out.update_faces(~(completed & floor))
+    out.remove_unreferenced_vertices()
+    return out

@@ -176,12 +176,18 @@ def load_source_task(ctx: ShardContext, dest: Path) -> Any:
 
 
 def load_mesh(ctx: ShardContext, world_index: int, dest: Path) -> Any:
-    """The scene mesh (collider) of reconstruct shard ``world_index``."""
+    """The scene mesh (collider) of reconstruct shard ``world_index``; its completed floor (reconstruct's
+    world completion) is dropped unless ``spec.planning.completed_floor``: unknown floor is then not
+    driven on (completed walls and ceiling stay obstacles either way)."""
     import trimesh
+
+    from services.reconstruction.completion import vertex_provenance, without_completed_floor
 
     _fetch(ctx, "reconstruct", world_index, ["scene_mesh.ply"], dest)
     mesh = trimesh.load(dest / "scene_mesh.ply", force="mesh", process=False)
     assert isinstance(mesh, trimesh.Trimesh)
+    if not TaskSpec.model_validate(ctx.spec).planning.completed_floor:
+        mesh = without_completed_floor(mesh, vertex_provenance(mesh))
     return mesh
 
 

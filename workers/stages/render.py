@@ -97,7 +97,7 @@ class RenderStage:
         from services.rendering.color import color_jitter, sample_domain_randomization
         from services.rendering.foreground import Light
         from services.rendering.splats import load_splat_scene
-        from services.rendering.trajectory_render import TrajectoryRenderer
+        from services.rendering.trajectory_render import TrajectoryRenderer, holes
         from services.rendering.video import (
             CameraVideoWriter,
             DepthVideoWriter,
@@ -159,6 +159,8 @@ class RenderStage:
                 }
                 encode_ms = 0.0
                 sheet: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
+                # pixels neither splats nor foreground cover, from the render alone (no ground truth needed)
+                hole_px = dict.fromkeys(cameras, 0)
                 t0 = time.perf_counter()
                 try:
                     for k in range(first, last):
@@ -166,6 +168,7 @@ class RenderStage:
                         frames = r.render_step(traj, k, light, post)
                         te = time.perf_counter()
                         for c, f in frames.items():
+                            hole_px[c] += int(holes(f).sum())
                             writers[c].add(f.rgb)
                             if c in depth_writers:
                                 depth_writers[c].add(f.depth_mm)
@@ -223,6 +226,9 @@ class RenderStage:
                 "device": ctx.device,
                 "backend": cfg.backend,
                 "n_splats": n_splats,
+                "hole_fraction": {
+                    c: round(hole_px[c] / max(1, steps * sizes[c][0] * sizes[c][1]), 5) for c in cameras
+                },
                 "setup_s": round(setup_s, 2),
                 "wall_s": round(wall_s, 2),
                 "ms_per_step": {k_: round(v / max(steps, 1), 1) for k_, v in timings.items()},
