@@ -351,7 +351,8 @@ class LocalStorage(Storage):
             folder = folder.parent
 
     def delete_prefix(self, prefix: str) -> int:
-        """Delete every object under ``prefix``; return how many."""
+        """Delete every object under ``prefix``; return how many. A prefix ending in ``/`` that names a
+        folder loses its empty subfolders too (left by ``move``)."""
         objects = list(self._iter_objects(_require_nonempty_prefix(prefix)))
         n = 0
         for obj in objects:
@@ -362,17 +363,24 @@ class LocalStorage(Storage):
             except FileNotFoundError:
                 continue
             self._prune(path.parent)
+        folder = self.root / prefix.rstrip("/")
+        if prefix.endswith("/") and folder.is_dir():
+            for here, _, _ in os.walk(folder, topdown=False):
+                with contextlib.suppress(OSError):  # not empty: a write landed meanwhile
+                    os.rmdir(here)
+            self._prune(folder.parent)
         return n
 
     def move(self, src: str, dst: str) -> None:
-        """``os.replace`` within the root (atomic on one filesystem)."""
+        """``os.replace`` within the root (atomic on one filesystem). The source's emptied folder is left
+        in place (promotion moves many files out of one folder; pruning each time and re-creating the
+        folders for the next shard cost more than the moves): ``delete_prefix`` of it removes it."""
         source, dest = self._path(src), self._path(dst)
         dest.parent.mkdir(parents=True, exist_ok=True)
         try:
             os.replace(source, dest)
         except FileNotFoundError:
             raise ObjectNotFound(f"no object {src!r} in {self.root}") from None
-        self._prune(source.parent)
 
     def presigned_url(self, key: str, expires_s: int = 3600) -> str:
         """``{public_base_url}/v1/blobs/{key}?expires=<unix>&sig=<hex>`` (relative when no base URL)."""

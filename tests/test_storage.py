@@ -299,8 +299,10 @@ def test_move_replaces_the_destination_and_removes_the_source(storage: Storage, 
     if isinstance(storage, S3Storage):
         head = storage._client.head_object(Bucket=storage.bucket, Key=f"{ns}elsewhere/deep/out.json")
         assert head["ContentType"] == "application/json"
-    else:
-        assert not (storage.root / ns / "staging").exists()  # the emptied folder is pruned
+    else:  # the emptied source folder stays until a delete_prefix of it (promotion moves many files)
+        assert (storage.root / ns / "staging" / "7").is_dir()
+        assert storage.delete_prefix(f"{ns}staging/") == 0
+        assert not (storage.root / ns / "staging").exists()
     with pytest.raises(ObjectNotFound):
         storage.move(f"{ns}staging/7/out.json", f"{ns}final/out.json")
 

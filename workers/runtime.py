@@ -25,9 +25,9 @@ import time
 import traceback
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import Float, Integer, bindparam, delete, exists, func, insert, or_, select, update
+from sqlalchemy import Float, Integer, Table, bindparam, delete, exists, func, insert, or_, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -80,20 +80,22 @@ CLAIM = (
         Shard.job_id, Shard.stage_name, Shard.position, Shard.params, Shard.attempts, Shard.executions
     )
 )
-ADD_EXECUTION = insert(ShardExecution)
+# table-level (Core) statements: the ORM's bulk-DML path costs more than the round trip here
+_EXECUTIONS = cast(Table, ShardExecution.__table__)
+ADD_EXECUTION = insert(_EXECUTIONS)
 # earlier executions still open when a later token claims: their worker died without a word
 CLOSE_LOST = (
-    update(ShardExecution)
+    update(_EXECUTIONS)
     .where(
-        ShardExecution.shard_id == bindparam("sid"),
-        ShardExecution.token < bindparam("tok"),
-        ShardExecution.finished_at.is_(None),
+        _EXECUTIONS.c.shard_id == bindparam("sid"),
+        _EXECUTIONS.c.token < bindparam("tok"),
+        _EXECUTIONS.c.finished_at.is_(None),
     )
     .values(outcome="lost", finished_at=bindparam("now"))
 )
 END_EXECUTION = (
-    update(ShardExecution)
-    .where(ShardExecution.shard_id == bindparam("sid"), ShardExecution.token == bindparam("tok"))
+    update(_EXECUTIONS)
+    .where(_EXECUTIONS.c.shard_id == bindparam("sid"), _EXECUTIONS.c.token == bindparam("tok"))
     .values(outcome=bindparam("outcome"), error=bindparam("error"), finished_at=bindparam("now"))
 )
 HEARTBEAT = (
@@ -454,7 +456,7 @@ class Runtime:
                 message,
             )
             self._requeue(shard_id, ctx, message)
-            self._drop_staging(ctx, ctx.token)
+            self._drop_staging(ctx)
             return Outcome("retry", retry_in=delay, error=message)
         return self._finish(
             shard_id, ctx, "failed", wall0, cpu0, error=f"gave up after {attempts} attempts: {message}"
@@ -553,14 +555,20 @@ class Runtime:
                 },
             )
 
-    def _drop_staging(self, ctx: ShardContext, token: int | None) -> None:
-        """Best effort: remove staged outputs (one token's, or every token's when ``token`` is None)."""
+    def _drop_staging(self, ctx: ShardContext, *, whole_stage: bool = False) -> None:
+        """Best effort: remove this execution's staged outputs, or (once the stage settled) what every
+        execution of the stage staged, killed ones' included."""
         if ctx.token is None:
             return
+        prefix = (
+            staging_prefix(ctx.job_id, ctx.stage)
+            if whole_stage
+            else staging_prefix(ctx.job_id, ctx.stage, ctx.position, ctx.token)
+        )
         try:
-            self.storage.delete_prefix(staging_prefix(ctx.job_id, ctx.stage, ctx.position, token))
+            self.storage.delete_prefix(prefix)
         except Exception:
-            log.warning("could not clean the staging of %s/%s#%d", ctx.job_id, ctx.stage, ctx.position)
+            log.warning("could not clean the staging %s", prefix)
 
     def _promote(self, ctx: ShardContext) -> None:
         """Move the accepted execution's staged outputs to their final keys (inside the accepting
@@ -641,7 +649,9 @@ class Runtime:
                                 for a in ctx.artifacts
                             ],
                         )
-                advance = self._count(s, ctx, row.stage_id, status, job, result, error, wall, cpu, now)
+                advance, closed = self._count(
+                    s, ctx, row.stage_id, status, job, result, error, wall, cpu, now
+                )
                 if advance:
                     box = Outbox(kind="advance", ref_id=ctx.job_id, queue="cpu")
                     s.add(box)
@@ -655,12 +665,12 @@ class Runtime:
                 ctx.position,
                 ctx.token,
             )
-            self._drop_staging(ctx, ctx.token)
+            self._drop_staging(ctx)
             return Outcome("skipped")
-        if status != "succeeded":
-            self._drop_staging(ctx, ctx.token)
-        elif ctx.token is not None and ctx.token > 1:  # earlier executions may have left staged files
-            self._drop_staging(ctx, None)
+        if closed:  # the stage is settled: what any of its executions staged (killed ones' too) goes
+            self._drop_staging(ctx, whole_stage=True)
+        elif status != "succeeded":
+            self._drop_staging(ctx)
         if box_id is not None:
             self.advance_job(ctx.job_id)
             with transaction(self.factory) as s:
@@ -679,9 +689,9 @@ class Runtime:
         wall: float,
         cpu: float,
         now: datetime,
-    ) -> bool:
+    ) -> tuple[bool, bool]:
         """Bump the stage's counters and cost, record the shard event, and settle the stage when this was
-        its last open shard; True when the next stage may start."""
+        its last open shard. Returns (the next stage may start, the stage has no open shard left)."""
         st = s.execute(
             COUNT_STAGE,
             {
@@ -714,16 +724,16 @@ class Runtime:
         )
         all_ended = st.shards_done + st.shards_failed >= st.shards_total
         if not (job.cancel_requested or status == "cancelled" or all_ended):
-            return False
+            return False, False
         job_obj, stage_obj = s.get(Job, ctx.job_id), s.get(Stage, stage_id)
         assert job_obj is not None and stage_obj is not None
         counts = _recount(s, stage_obj)
         open_ = counts.get("queued", 0) + counts.get("running", 0)
         if not open_ and stage_obj.status == "running":
-            return self._settle(s, job_obj, stage_obj, counts)
+            return self._settle(s, job_obj, stage_obj, counts), True
         if not open_ and job_obj.cancel_requested and job_obj.status not in states.TERMINAL:
             finish_cancelled(s, job_obj)
-        return False
+        return False, not open_
 
     def _settle(self, s: Session, job: Job, stage: Stage, counts: dict[str, int]) -> bool:
         """All shards of ``stage`` are terminal: close the stage; True when the next stage may start."""

@@ -77,10 +77,13 @@ def artifact_key(job_id: str, stage: str, position: int, name: str) -> str:
     return f"jobs/{job_id}/{stage}/{position:05d}/{name}"
 
 
-def staging_prefix(job_id: str, stage: str, position: int, token: int | None = None) -> str:
-    """Where executions of one shard stage their outputs (all tokens, or one token's)."""
-    base = f"staging/{job_id}/{stage}/{position:05d}/"
-    return base if token is None else f"{base}{token}/"
+def staging_prefix(job_id: str, stage: str, position: int | None = None, token: int | None = None) -> str:
+    """Where executions stage their outputs: one execution's (``token``), or all of one shard's or of the
+    whole stage's."""
+    base = f"staging/{job_id}/{stage}/"
+    if position is None:
+        return base
+    return f"{base}{position:05d}/" + ("" if token is None else f"{token}/")
 
 
 @dataclass
