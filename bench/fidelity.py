@@ -223,7 +223,7 @@ def main() -> None:
                 log(f"{world} {c}: {json.dumps(s)}")
                 if rows[c]:
                     name = f"{world.replace('/', '_')}_{c}.png"
-                    cv2.imwrite(str(sheets / name), comparison_sheet(rows[c])[..., ::-1])
+                    cv2.imwrite(str(sheets / name), comparison_sheet(rows[c], ("truth", "ours"))[..., ::-1])
     log(f"rendered and compared in {time.perf_counter() - t0:.0f} s; sheets in {sheets}")
     print(json.dumps(result))
 

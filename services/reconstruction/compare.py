@@ -51,8 +51,11 @@ def error_image(row: ComparisonRow) -> NDArray[np.uint8]:
     return np.ascontiguousarray(heat)
 
 
-def comparison_sheet(rows: Sequence[ComparisonRow]) -> NDArray[np.uint8]:
-    """One row per view: recorded | rendered | error heat map, each labelled (RGB uint8 image)."""
+def comparison_sheet(
+    rows: Sequence[ComparisonRow], titles: tuple[str, str] = ("recorded", "rendered")
+) -> NDArray[np.uint8]:
+    """One row per view: recorded | rendered | error heat map, each labelled (RGB uint8 image); ``titles``
+    name the first two panels (e.g. ``("truth", "ours")`` against a simulator's render)."""
     if not rows:
         raise ValueError("no views to compare")
     lines = []
@@ -60,8 +63,8 @@ def comparison_sheet(rows: Sequence[ComparisonRow]) -> NDArray[np.uint8]:
         lines.append(
             np.concatenate(
                 [
-                    _labelled(r.recorded, f"recorded {r.label}"),
-                    _labelled(r.rendered, "rendered"),
+                    _labelled(r.recorded, f"{titles[0]} {r.label}"),
+                    _labelled(r.rendered, titles[1]),
                     _labelled(error_image(r), "|error| (grey: robot/objects)"),
                 ],
                 axis=1,
