@@ -122,7 +122,9 @@ def test_wanda_run_of_an_unreachable_placement_exits_1_with_the_causes(
         cwd=ROOT, capture_output=True, text=True, timeout=1100,
     )  # fmt: skip
     assert done.returncode == 1, done.stderr[-3000:]
-    summary = json.loads(done.stdout)
+    # the summary is the last thing printed (native libraries print their banners on stdout too)
+    printed = "\n" + done.stdout
+    summary = json.loads(printed[printed.rindex("\n{\n") + 1 :])
     assert summary["status"] == "failed"
     assert summary["error"].startswith("plan accepted 0 of 1 trajectories: "), summary["error"]
     assert set(summary["stages"].values()) == {"succeeded"}
