@@ -103,6 +103,7 @@ def plan_trajectories(recon: Path, n: int, plans: Path, seed: int) -> list[Path]
         start_near=source.driven_base,
         height_windows=torso_height_windows(robot, source),
     )
+    log(f"configure: {len(confs.configurations)} of {4 * n} configurations, failures {confs.failures}")
     planner = TrajectoryPlanner(robot, world, source, cfg)
     plans.mkdir(parents=True, exist_ok=True)
     out: list[Path] = []
