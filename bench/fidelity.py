@@ -13,9 +13,11 @@ plans them (configure, then one plan per configuration until that many are accep
 same trajectories). At ``--frames`` evenly spaced frames of each, every render camera (policy
 resolution, the render stage's own intrinsics and level of detail, colour jitter off) is rendered by the
 product and by the simulator in the same state (:mod:`services.demo.sim.fidelity`). For reference the
-same is done along the demo's own path at ``--held-out`` frames that no camera fused.
+same is done along the demo's own path at ``--held-out`` frames that no camera fused, and with
+``--turned N`` at N navigation states turned in place by 90, 180 and 270 degrees in the navigation posture
+(``source/turned``: new viewpoints where planning yields no trajectory).
 
-Printed per world (``source``: generated trajectories; ``source/demo_path``) and camera
+Printed per world (``source``: generated trajectories; ``source/demo_path``; ``source/turned``) and camera
 (:class:`services.rendering.image_metrics.ViewStats`): ``hole_fraction``, ``black_fraction``,
 ``psnr_db``, ``psnr_fit_db`` (after a per-image gain/offset fit), ``ssim``, ``depth_rel_median``, over all
 non-robot pixels, and ``footprint_*`` the same at the demo's object footprints (true surface beneath
@@ -142,12 +144,23 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--held-out", type=int, default=12)
     ap.add_argument("--sheet-rows", type=int, default=6)
+    ap.add_argument(
+        "--turned",
+        type=int,
+        default=0,
+        help="also render this many navigation states turned in place by 90/180/270 deg (source/turned)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_num_threads(1)
 
     from services.demo.reader import open_bundle
-    from services.demo.sim.fidelity import GroundTruthComparer, ViewPair, demo_path_trajectory
+    from services.demo.sim.fidelity import (
+        GroundTruthComparer,
+        ViewPair,
+        demo_path_trajectory,
+        turned_trajectory,
+    )
     from services.planning.source_task import SourceTask
     from services.planning.trajectory import Trajectory
     from services.reconstruction.compare import ComparisonRow, comparison_sheet
@@ -168,6 +181,9 @@ def main() -> None:
     with open_bundle(args.bundle) as b:
         n_frames = b.n_frames
         grippers = {a: np.asarray(g, dtype=np.float64) for a, g in b.states.grippers.items()}
+        navigation = {
+            k for sg in b.manifest.segments if sg.kind == "navigation" for k in range(sg.start, sg.end)
+        }
     held = held_out_frames(recon, n_frames, args.held_out)
     worlds: dict[str, list[tuple[Trajectory, list[int]]]] = {
         "source": [
@@ -178,6 +194,11 @@ def main() -> None:
             (demo_path_trajectory(robot, source, gt_dir, grippers, held), list(range(len(held))))
         ],
     }
+    if args.turned > 0:
+        nav = [k for k in range(n_frames) if k in navigation]
+        at = [nav[int(i)] for i in np.linspace(0, len(nav) - 1, args.turned).round()]
+        turned = turned_trajectory(robot, source, gt_dir, grippers, at)
+        worlds["source/turned"] = [(turned, list(range(turned.n_frames)))]
     sheets = args.work / "sheets"
     sheets.mkdir(parents=True, exist_ok=True)
     result: dict[str, dict[str, dict[str, Any]]] = {}

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from services.demo.reader import open_bundle
-from services.demo.sim.fidelity import GroundTruthComparer, demo_path_trajectory
+from services.demo.sim.fidelity import GroundTruthComparer, turned_trajectory
 from services.planning.source_task import SourceTask
 from services.planning.trajectory import Trajectory
 from services.rendering.image_metrics import ViewStats
@@ -50,29 +50,9 @@ def world(recorded_demo: tuple[Path, Path], tmp_path_factory: pytest.TempPathFac
 
 
 def _turned(world: dict, source: SourceTask) -> Trajectory:
-    """The demo's true states at four navigation frames, the base turned in place by each of TURNS_DEG,
-    in the navigation posture."""
-    robot = world["robot"]
+    """The demo's true states at four navigation frames, turned in place by each of TURNS_DEG."""
     frames = [world["nav"][int(i)] for i in np.linspace(0, len(world["nav"]) - 1, 4).round()]
-    demo = demo_path_trajectory(robot, source, world["gt"], world["grippers"], frames)
-    idx = np.repeat(np.arange(len(frames)), len(TURNS_DEG))
-    base = demo.base[idx].copy()
-    base[:, 2] += np.radians(np.tile(TURNS_DEG, len(frames)))
-    joints = np.tile(robot.navigation_joints(), (len(idx), 1))
-    return Trajectory(
-        robot_id=robot.id,
-        world="source",
-        fps=demo.fps,
-        seed=0,
-        joint_names=list(robot.joint_names),
-        base=base,
-        joints=joints,
-        grippers={a: g[idx] for a, g in demo.grippers.items()},
-        objects={n: T[idx] for n, T in demo.objects.items()},
-        object_contact={n: c[idx] for n, c in demo.object_contact.items()},
-        cameras={},
-        segments=[],
-    )
+    return turned_trajectory(world["robot"], source, world["gt"], world["grippers"], frames, TURNS_DEG)
 
 
 def _measure(world: dict, observed_only: bool) -> dict[str, dict]:

@@ -141,6 +141,37 @@ def demo_path_trajectory(
     )
 
 
+def turned_trajectory(
+    robot: Robot,
+    source: SourceTask,
+    gt_dir: Path,
+    grippers: dict[str, FloatArray],
+    frames: list[int],
+    turns_deg: tuple[float, ...] = (90.0, 180.0, 270.0),
+) -> Trajectory:
+    """New viewpoints without planning: the demo's true states at ``frames`` with the base turned in place by
+    each of ``turns_deg`` and the arms in the navigation posture (the wrists look up at the walls and the
+    ceiling), objects where they were. For worlds where planning yields no trajectory to render."""
+    demo = demo_path_trajectory(robot, source, gt_dir, grippers, frames)
+    idx = np.repeat(np.arange(len(frames)), len(turns_deg))
+    base = demo.base[idx].copy()
+    base[:, 2] += np.radians(np.tile(turns_deg, len(frames)))
+    return Trajectory(
+        robot_id=robot.id,
+        world="source",
+        fps=demo.fps,
+        seed=0,
+        joint_names=list(robot.joint_names),
+        base=base,
+        joints=np.tile(robot.navigation_joints(), (len(idx), 1)),
+        grippers={a: g[idx] for a, g in demo.grippers.items()},
+        objects={n: T[idx] for n, T in demo.objects.items()},
+        object_contact={n: c[idx] for n, c in demo.object_contact.items()},
+        cameras={},
+        segments=[],
+    )
+
+
 class GroundTruthComparer:
     """Renders states of the source world with the product's renderer and the simulator (module docstring).
 
