@@ -350,6 +350,7 @@ def test_dashboard_follows_a_live_distributed_job(distributed_env: dict[str, str
         rerun = _text(driver, "#shard-rows tr.reexecuted")
         assert rerun.startswith("synthetic_work 4") and "#1 failed" in rerun, rerun
         assert len(driver.find_elements(By.CSS_SELECTOR, "#shard-rows tr")) == 7  # 6 work + 1 gather
+        _full_screenshot(driver, SCREENSHOTS / "dashboard_job_shards.png")
         core_hours = _text(driver, "#cost-core-hours")
         assert core_hours not in ("", "—")
         view = api_a.get(f"/v1/jobs/{job_id}").json()
