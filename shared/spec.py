@@ -874,11 +874,6 @@ class TaskSpec(_Spec):
     trajectories_per_scene: int = Field(
         default=4, ge=1, le=100_000, description="Trajectories generated per scene and per robot."
     )
-    seed: int = Field(
-        default=0,
-        ge=0,
-        le=2**63 - 1,
-        description="Seed of every random stream; the same seed gives the same data.",
     min_accepted: int = Field(
         default=1,
         ge=0,
@@ -888,6 +883,11 @@ class TaskSpec(_Spec):
             "failure causes); 0 lets an empty job succeed."
         ),
     )
+    seed: int = Field(
+        default=0,
+        ge=0,
+        le=2**63 - 1,
+        description="Seed of every random stream; the same seed gives the same data.",
     )
     plan_shard_size: int = Field(
         default=8, ge=1, le=10_000, description="Trajectories per planning shard (the unit of retry)."
@@ -920,11 +920,6 @@ class TaskSpec(_Spec):
         return v
 
     @model_validator(mode="after")
-    def _job_size(self) -> TaskSpec:
-        if self.n_trajectories > MAX_TRAJECTORIES_PER_JOB:
-            raise ValueError(
-                f"{self.n_trajectories} trajectories ({self.scenes.n_scenes} scenes x {len(self.robots)} "
-    @model_validator(mode="after")
     def _min_accepted_reachable(self) -> TaskSpec:
         if self.min_accepted > self.n_trajectories:
             raise ValueError(
@@ -933,6 +928,11 @@ class TaskSpec(_Spec):
             )
         return self
 
+    @model_validator(mode="after")
+    def _job_size(self) -> TaskSpec:
+        if self.n_trajectories > MAX_TRAJECTORIES_PER_JOB:
+            raise ValueError(
+                f"{self.n_trajectories} trajectories ({self.scenes.n_scenes} scenes x {len(self.robots)} "
                 f"robots x {self.trajectories_per_scene} per scene) exceed {MAX_TRAJECTORIES_PER_JOB}; "
                 "split the job into several"
             )

@@ -270,12 +270,6 @@ class ConfigureStage:
         return {"world": params["world"], "configurations": len(res.configurations), "failures": res.failures}
 
 
-class PlanStage:
-    name = "plan"
-
-    def plan(self, ctx: PlanContext) -> list[dict[str, Any]]:
-        spec = TaskSpec.model_validate(ctx.spec)
-        shards = []
 def plan_verdict(min_accepted: int, results: list[dict[str, Any]]) -> str | None:
     """Why the job must fail after planning, or None: fewer accepted trajectories than ``min_accepted``.
 
@@ -313,13 +307,19 @@ def _causes(trajectories: list[dict[str, Any]]) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-        for k, (wi, w) in enumerate(world_ids(spec)):
-            for robot in spec.robots:
-                for first in range(0, spec.trajectories_per_scene, spec.plan_shard_size):
+class PlanStage:
+    name = "plan"
+
     def verdict(self, ctx: PlanContext) -> str | None:
         """Checked when the job's last stage is done: a job that generated too little has failed."""
         return plan_verdict(TaskSpec.model_validate(ctx.spec).min_accepted, ctx.results.get("plan", []))
 
+    def plan(self, ctx: PlanContext) -> list[dict[str, Any]]:
+        spec = TaskSpec.model_validate(ctx.spec)
+        shards = []
+        for k, (wi, w) in enumerate(world_ids(spec)):
+            for robot in spec.robots:
+                for first in range(0, spec.trajectories_per_scene, spec.plan_shard_size):
                     last = min(first + spec.plan_shard_size, spec.trajectories_per_scene)
                     shards.append(
                         {
@@ -445,11 +445,11 @@ def _causes(trajectories: list[dict[str, Any]]) -> dict[str, int]:
                 "data_s": round(sum(accepted), 3),
                 "cpu_s": round(cpu_s, 3),
                 "data_s_per_core_s": round(sum(accepted) / cpu_s, 3) if cpu_s > 0 else None,
+                "failed_attempts_by_cause": _causes(report["trajectories"]),
             }
             ctx.put_bytes("plan_report.json", json.dumps(report, indent=1).encode(), "application/json")
             png = base_paths_plot(
                 world.mesh, world.grid, paths, work / "base_paths.png", title=f"{params['world']} {robot.id}"
             )
             ctx.put_file("base_paths.png", png, "image/png")
-                "failed_attempts_by_cause": _causes(report["trajectories"]),
         return {"world": params["world"], "robot": robot.id, **report["summary"], "trajectories": listed}
