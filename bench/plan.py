@@ -1,7 +1,7 @@
 """Planning benchmark: yield, failure causes, checker collisions, throughput and navigation visibility.
 
 Usage: ``python bench/plan.py --demo DIR [--placements 200] [--robot tiago_dual] [--recon RECON]
-[--no-completed-floor]``
+[--no-completed-floor] [--truth GT]``
 with ``DIR/bundle`` a recorded demo; its reconstruction is made into ``DIR/recon`` when missing (or read
 from ``RECON``); ``--no-completed-floor`` drops the floor the reconstruction completed, as
 ``spec.planning.completed_floor = false`` does. Samples
@@ -9,9 +9,16 @@ from ``RECON``); ``--no-completed-floor`` drops the floor the reconstruction com
 configuration (one attempt, so yield = valid trajectories / placements), re-verifies each with the independent
 checker, then plans the same configurations with the visibility cost off (first-feasible policy, zero
 weights, no re-spin) to compare the visible fraction of navigation. Last line: one JSON object with keys
-``yield``, ``failures``, ``collisions``, ``data_s_per_core_s``, ``visibility_on``, ``visibility_off``, and
-``reference_ms``: the machine's speed on a fixed workload (:func:`reference_ms`), for comparing runs made
-on different days.
+``yield``, ``failures``, ``collisions``, ``data_s_per_core_s``, ``visibility_on``, ``visibility_off``,
+``truth`` and ``reference_ms``: the machine's speed on a fixed workload (:func:`reference_ms`), for
+comparing runs made on different days.
+
+``truth``: in the source world of a simulated demo, every trajectory accepted with the visibility cost on
+is re-checked against the simulator's true scene (:class:`services.demo.sim.truth_check.TruthChecker`;
+``--truth GT``, by default ``DIR/bundle.groundtruth`` when it exists): ``{trajectories, frames,
+frames_beyond_1cm, frames_beyond_2cm, trajectories_beyond_1cm, worst_penetration_m, worst: {trajectory
+(configuration index), frame, link, body}, by_link: {link or object: frames beyond 1 cm}, cpu_s}``; null
+without ground truth or in a sim layout. Its CPU time is left out of ``cpu_s`` and ``data_s_per_core_s``.
 """
 
 from __future__ import annotations
@@ -83,6 +90,30 @@ def nav_visible_fraction(traj: Any, planner: Any) -> float:
     return seen / total if total else float("nan")
 
 
+def truth_summary(reports: dict[int, Any]) -> dict[str, Any]:
+    """The ``truth`` entry: :class:`~services.demo.sim.truth_check.TruthReport` per configuration index,
+    pooled."""
+    worst: dict[str, Any] | None = None
+    worst_m = 0.0
+    by_link: Counter[str] = Counter()
+    for i, r in reports.items():
+        by_link.update(r.part_frames_beyond(0.01))
+        w = r.worst
+        if w is not None and w.depth_m > worst_m:
+            worst_m = w.depth_m
+            worst = {"trajectory": i, "frame": w.frame, "link": w.part, "body": w.body}
+    return {
+        "trajectories": len(reports),
+        "frames": sum(r.frames for r in reports.values()),
+        "frames_beyond_1cm": sum(r.frames_beyond(0.01) for r in reports.values()),
+        "frames_beyond_2cm": sum(r.frames_beyond(0.02) for r in reports.values()),
+        "trajectories_beyond_1cm": sum(r.frames_beyond(0.01) > 0 for r in reports.values()),
+        "worst_penetration_m": round(worst_m, 4),
+        "worst": worst,
+        "by_link": dict(by_link.most_common()),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--demo", type=Path, required=True)
@@ -112,6 +143,13 @@ def main() -> None:
         type=Path,
         default=None,
         help="the source world's reconstruction (scene/, source_task/) instead of DIR/recon",
+    )
+    ap.add_argument(
+        "--truth",
+        type=Path,
+        default=None,
+        help="ground-truth sidecar of the demo (default: DIR/bundle.groundtruth when it exists): re-check "
+        "accepted source-world trajectories against the simulator's true scene",
     )
     ap.add_argument(
         "--visibility-off",
@@ -187,6 +225,16 @@ def main() -> None:
         cfg, policy="first_feasible", respin=False, weights=VisibilityWeights(0.0, 0.0, 0.0, 0.0, 0.0)
     )
     details = args.details.open("w") if args.details else None
+    truth_dir = args.truth or (root / "bundle.groundtruth")
+    truth = None
+    if args.layout is None and (truth_dir / "ground_truth.json").exists():
+        from services.demo.sim.truth_check import TruthChecker
+
+        truth = TruthChecker(robot, truth_dir, source)
+    elif args.truth is not None:
+        raise SystemExit(f"--truth {args.truth}: no ground_truth.json there, or planning in a sim layout")
+    truth_reports: dict[int, Any] = {}
+    truth_cpu = 0.0
 
     def detail(**row: Any) -> None:
         if details is not None:
@@ -231,12 +279,29 @@ def main() -> None:
                     cpu_s=round(time.process_time() - t_one, 2),
                 )
                 continue
+            cpu_one = time.process_time() - t_one
+            truth_row = None
+            if truth is not None and label == "on":
+                t_truth = time.process_time()
+                tr = truth_reports[i] = truth.check(res)
+                truth_cpu += time.process_time() - t_truth
+                truth_row = tr.summary()
+                if tr.worst is not None:
+                    w = tr.worst
+                    print(
+                        f"[truth] {i}: {tr.frames_beyond(0.01)}/{tr.frames} frames beyond 1 cm, "
+                        f"{tr.frames_beyond(0.02)} beyond 2 cm; worst {100 * w.depth_m:.1f} cm at frame "
+                        f"{w.frame}: {w.part} in {w.body}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
             detail(
                 side=label,
                 index=i,
                 ok=True,
                 duration_s=round(res.duration_s, 2),
-                cpu_s=round(time.process_time() - t_one, 2),
+                cpu_s=round(cpu_one, 2),
+                truth=truth_row,
             )
             accepted += 1
             data_s += res.duration_s
@@ -246,7 +311,7 @@ def main() -> None:
                 file=sys.stderr,
                 flush=True,
             )
-        cpu = time.process_time() - t_cpu
+        cpu = time.process_time() - t_cpu - (truth_cpu if label == "on" else 0.0)
         if label == "on":
             n = max(1, len(confs.configurations))
             out.update(
@@ -261,6 +326,10 @@ def main() -> None:
                 }
             )
     checker.close()
+    out["truth"] = None
+    if truth is not None:
+        truth.close()
+        out["truth"] = {**truth_summary(truth_reports), "cpu_s": round(truth_cpu, 2)}
     if details is not None:
         details.close()
     out["visibility_on"] = round(float(np.mean(vis["on"])), 4) if vis["on"] else None

@@ -34,23 +34,21 @@ class SceneCollisionChecker:
         self.client = p.connect(p.DIRECT)
         try:
             root = Path(asset_dir) if asset_dir is not None else Path(self._tmp.name)  # type: ignore[union-attr]
-            world = spawn_world(self.client, layout, root)
+            self.world = spawn_world(self.client, layout, root)
             self.body, self.index = load_pybullet_robot(self.client, robot)
         except BaseException:
             self.close()
             raise
-        self.statics = [bid for name, bid in world.static.items() if name != "floor"]
+        self.statics = [bid for name, bid in self.world.static.items() if name != "floor"]
+
+    def set_state(self, base_xyyaw: FloatArray, joint_values: dict[str, float]) -> None:
+        """Pose the robot: planar base ``(x, y, yaw)`` in the world frame and the named joints."""
+        set_pybullet_state(self.client, self.body, self.index, base_xyyaw, joint_values)
 
     def min_distance(self, base_xyyaw: FloatArray, joints: FloatArray) -> float:
         """Smallest signed distance (m, negative = penetration) from the robot to the scene, capped at
         ``margin_m``."""
-        set_pybullet_state(
-            self.client,
-            self.body,
-            self.index,
-            base_xyyaw,
-            dict(zip(self.robot.joint_names, joints, strict=True)),
-        )
+        self.set_state(base_xyyaw, dict(zip(self.robot.joint_names, joints, strict=True)))
         p.performCollisionDetection(physicsClientId=self.client)
         d = self.margin_m
         for sid in self.statics:
