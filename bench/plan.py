@@ -1,10 +1,11 @@
 """Planning benchmark: yield, failure causes, checker collisions, throughput and navigation visibility.
 
 Usage: ``python bench/plan.py --demo DIR [--placements 200] [--robot tiago_dual] [--recon RECON]
-[--no-completed-floor] [--truth GT]``
+[--no-completed-floor] [--no-unobserved-obstacles] [--truth GT]``
 with ``DIR/bundle`` a recorded demo; its reconstruction is made into ``DIR/recon`` when missing (or read
 from ``RECON``); ``--no-completed-floor`` drops the floor the reconstruction completed, as
-``spec.planning.completed_floor = false`` does. Samples
+``spec.planning.completed_floor = false`` does, ``--no-unobserved-obstacles`` the frontier of the space no
+camera saw (``spec.planning.unobserved_obstacles = false``: unknown space counts as free). Samples
 ``--placements`` configurations with ``configure`` on the world's support surfaces, plans one trajectory per
 configuration (one attempt, so yield = valid trajectories / placements), re-verifies each with the independent
 checker, then plans the same configurations with the visibility cost off (first-feasible policy, zero
@@ -139,6 +140,12 @@ def main() -> None:
         help="plan on the floor the reconstruction completed (spec.planning.completed_floor)",
     )
     ap.add_argument(
+        "--unobserved-obstacles",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="treat space no camera saw as occupied (spec.planning.unobserved_obstacles)",
+    )
+    ap.add_argument(
         "--recon",
         type=Path,
         default=None,
@@ -160,7 +167,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from services.planning.checker import TrajectoryChecker
-    from services.planning.configure import configure_world, torso_height_windows
+    from services.planning.configure import configure_world, source_approaches, torso_height_windows
     from services.planning.planner import (
         PlannerConfig,
         TrajectoryPlanner,
@@ -181,13 +188,13 @@ def main() -> None:
     robot = load_robot(args.robot)
     cfg = PlannerConfig()
     if args.layout is None:
-        from services.reconstruction.completion import vertex_provenance, without_completed_floor
+        from services.reconstruction.completion import planning_meshes
 
-        mesh = trimesh.load(recon / "scene" / "scene_mesh.ply", force="mesh", process=False)
-        assert isinstance(mesh, trimesh.Trimesh)
-        if not args.completed_floor:
-            mesh = without_completed_floor(mesh, vertex_provenance(mesh))
-        world = build_planning_world("source", mesh, robot, cfg, source.driven_base)
+        loaded = trimesh.load(recon / "scene" / "scene_mesh.ply", force="mesh", process=False)
+        assert isinstance(loaded, trimesh.Trimesh)
+        meshes = planning_meshes(loaded, args.completed_floor, args.unobserved_obstacles)
+        mesh, frontier = meshes.surfaces, meshes.frontier
+        world = build_planning_world("source", mesh, robot, cfg, source.driven_base, frontier)
         start_near = source.driven_base
     else:
         import tempfile
@@ -199,7 +206,7 @@ def main() -> None:
             export_world(args.layout, Path(tmp))
             mesh = import_splat_world(Path(tmp) / SPLATS, Path(tmp) / COLLIDER, metres_per_unit=1.0).mesh
         world = build_planning_world(f"sim_layout/{args.layout}", mesh, robot, cfg)
-        start_near = None
+        start_near, frontier = None, None
     rng = np.random.default_rng(args.seed)
     confs = configure_world(
         source,
@@ -211,9 +218,12 @@ def main() -> None:
         robot_radius_floor_m=base_radius(robot),
         start_near=start_near,
         height_windows=torso_height_windows(robot, source),
+        frontier=frontier,
+        approach=source_approaches(source, load_robot(source.robot_id)),
     )
+    # the collider: surfaces and the frontier of unobserved space (world.mesh)
     checker = TrajectoryChecker(
-        robot, mesh.vertices, mesh.faces, {n: o.mesh for n, o in source.objects.items()}
+        robot, world.mesh.vertices, world.mesh.faces, {n: o.mesh for n, o in source.objects.items()}
     )
     out: dict[str, object] = {
         "task": source.instruction,

@@ -450,6 +450,12 @@ class PlanningSpec(_Spec):
         description="Configure and plan on floor the reconstruction completed within the room's bounds "
         "(never observed); completed walls and ceiling stay obstacles either way.",
     )
+    unobserved_obstacles: bool = Field(
+        default=True,
+        description="Treat space no camera saw as occupied: the reconstruction's frontier between observed "
+        "free and unobserved space joins the collider of configure, planning and the checker (the "
+        "completed floor stays drivable). Off, unobserved space counts as free, as in earlier versions.",
+    )
     base_candidates: BaseCandidatesSpec = Field(
         default=BaseCandidatesSpec(), description="How base candidates are sampled around the object."
     )
@@ -780,6 +786,15 @@ class ReconstructionSpec(_Spec):
     complete_structure: bool = Field(
         default=True,
         description="Complete floor, walls and ceiling no camera saw, within the room's observed bounds.",
+    )
+    unobserved_floor_layer_m: float = Field(
+        default=0.35,
+        ge=0.0,
+        le=2.0,
+        description="The frontier of space no camera saw (an obstacle to planning, see "
+        "planning.unobserved_obstacles) starts this high: below it the base drives on observed, driven or "
+        "completed floor, as the occupancy grid decides (a head camera looking ahead rarely sees the floor "
+        "beside the robot). 0 closes unobserved space down to the floor.",
     )
     completion_inpainter: Literal["telea", "exemplar"] = Field(
         default="telea",

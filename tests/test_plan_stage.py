@@ -108,6 +108,42 @@ def test_every_attempt_is_accounted_for_and_accepted_trajectories_recheck(planne
     assert accepted[("sim_layout/1", "tiago")] >= 1, accepted
 
 
+def test_source_world_trajectories_keep_out_of_the_true_scene(
+    planned: dict, recorded_demo: tuple[Path, Path]
+) -> None:
+    # the reconstruction closes the space no camera saw (a frontier above the floor layer), planning treats
+    # it as occupied, and every accepted source-world trajectory, re-checked against the simulator's TRUE
+    # scene, stays out of it: at most 1 cm of penetration (what a reconstructed surface is off by)
+    from services.demo.sim.truth_check import TruthChecker
+    from services.reconstruction.completion import UNOBSERVED, vertex_provenance
+    from services.reconstruction.unobserved import UnobservedConfig
+
+    _, ground_truth = recorded_demo
+    [(_, task_json)] = _artifacts(planned, "reconstruct", "source_task.json")
+    source = SourceTask.load(task_json.parent)
+    mesh_path = dict(_artifacts(planned, "reconstruct", "scene_mesh.ply"))[0]
+    mesh = trimesh.load(mesh_path, force="mesh", process=False)
+    frontier = (vertex_provenance(mesh)[mesh.faces] == UNOBSERVED).all(axis=1)
+    assert frontier.sum() > 1000
+    tops = mesh.vertices[mesh.faces[frontier]][:, :, 2].max(axis=1)
+    assert tops.min() >= UnobservedConfig().floor_layer_m - 1e-6
+    report = json.loads((mesh_path.parent / "report.json").read_text())
+    assert report["unobserved"]["frontier_faces"] == int(frontier.sum())
+    [(_, placements)] = [a for a in _artifacts(planned, "configure", "placements.json") if a[0] == 0]
+    assert "unobserved_approach" in json.loads(placements.read_text())["report"]["failures"]
+    checked = 0
+    for _, report_path in _artifacts(planned, "plan", "plan_report.json"):
+        if json.loads(report_path.read_text())["world"] != "source":
+            continue
+        for traj_path in sorted(report_path.parent.glob("trajectory_*.npz")):
+            traj = Trajectory.load(traj_path)
+            with TruthChecker(load_robot(traj.robot_id), ground_truth, source) as truth:
+                rep = truth.check(traj)
+            assert rep.frames_beyond(0.01) == 0, (traj_path, rep.worst)
+            checked += 1
+    assert checked >= 1
+
+
 def _walled_world() -> trimesh.Trimesh:
     """An 8 x 8 m floor with a 2 x 2 m closet walled on all four sides, a 0.75 m table inside it."""
     parts = [trimesh.creation.box((8.0, 8.0, 0.02), transform=_at(0.0, 0.0, -0.01))]

@@ -26,7 +26,7 @@ off per query (the target object while the hand is in contact with it).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import coal
 import numpy as np
@@ -42,6 +42,18 @@ from services.scenes.mesh_collision import MeshBody, bvh_from_arrays
 IntArray = NDArray[np.int64]
 
 SELF_MARGIN_M = 0.01
+
+
+def scene_collider(mesh: trimesh.Trimesh, frontier: trimesh.Trimesh | None = None) -> trimesh.Trimesh:
+    """The mesh a world's collisions are checked against: its surfaces plus, for a reconstruction, the
+    frontier that closes the space no camera saw (:mod:`services.reconstruction.unobserved`)."""
+    if frontier is None or not len(frontier.faces):
+        return mesh
+    return trimesh.Trimesh(
+        np.concatenate([mesh.vertices, frontier.vertices]),
+        np.concatenate([mesh.faces, np.asarray(frontier.faces) + len(mesh.vertices)]),
+        process=False,
+    )
 
 
 def padded_bvh(vertices: FloatArray, faces: IntArray, pad_m: float) -> coal.BVHModelOBBRSS:
@@ -126,6 +138,9 @@ class CollisionConfig:
     object_margin_m: float = 0.01  # clearance kept from placed objects
     floor_clearance_m: float = 0.03
     tile_m: float = 0.75
+    # clearance from the scene while the demo's contact is replayed: its hand came close to the table, and
+    # a reconstructed board or edge is a centimetre or two off
+    replay_scene_margin_m: float = 0.01
 
 
 def scene_tiles(
@@ -318,7 +333,7 @@ class CollisionQuery:
         robot = world.robot
         cfg = world.cfg
         if margins is not None:
-            cfg = CollisionConfig(margins[0], margins[1], cfg.floor_clearance_m, cfg.tile_m)
+            cfg = replace(cfg, scene_margin_m=margins[0], object_margin_m=margins[1])
         if max(cfg.scene_margin_m, cfg.object_margin_m) > world.pad_m:
             raise ValueError(f"margins {margins} exceed the world's broadphase padding {world.pad_m} m")
         self.robot = robot

@@ -13,18 +13,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
+import shapely
 import trimesh
 from scipy import ndimage
+from shapely import Polygon, contains_xy
 
 from services.planning.base_candidates import object_relative_base
+from services.planning.collision_world import scene_collider
 from services.planning.occupancy import OccupancyGrid2D, with_obstacles
 from services.planning.source_task import SourceContact, SourceTask
 from services.planning.transforms import rot_z, yaw_of
-from services.scenes.mesh_collision import MeshBody
+from services.robots.model import Robot
+from services.scenes.mesh_collision import MeshBody, spheres_collide
 from services.scenes.placement import PlacementConfig, sample_configurations
 from services.scenes.regions import (
     GeometricProposer,
@@ -49,6 +54,11 @@ SIDE_FAN_RAYS = 9
 TORSO_SLACK_M = 0.02  # vertical reach beyond the torso lift's range (torso_height_windows)
 FINAL_APPROACH_M = 0.6  # as the planner's: the last leg to a base goal is driven straight in
 REACH_OVERSAMPLE = 3
+# the source hand's approach to its object, as spheres about its grasp frame, wrist and their midpoint at
+# a few frames before the object moves (approach_points): none may enter space no camera saw
+APPROACH_RADIUS_M = 0.05
+APPROACH_SAMPLES = 8
+APPROACH_STILL_M = 0.005  # the object is still (at its reference pose) while it moved less than this
 
 
 @dataclass
@@ -139,6 +149,37 @@ def sample_start_base(
     return np.array([xy[0], xy[1], rng.uniform(-math.pi, math.pi)])
 
 
+def approach_points(robot: Robot, contact: SourceContact, samples: int = APPROACH_SAMPLES) -> FloatArray:
+    """Points (M, 3) in the contact's object frame (its pose at the reference frame) that the source hands
+    pass through while the object stands at its reference pose: each arm's grasp frame, wrist link and
+    their midpoint at ``samples`` frames of that stretch, by forward kinematics of the source robot (the
+    source task's own; the replay keeps these poses relative to the object wherever it is placed)."""
+    p_ref = contact.T_world_obj_ref[:3, 3]
+    still = np.flatnonzero(np.linalg.norm(contact.T_world_obj[:, :3, 3] - p_ref, axis=1) < APPROACH_STILL_M)
+    if not len(still):
+        return np.zeros((0, 3))
+    picks = still[np.unique(np.linspace(0, len(still) - 1, samples).round().astype(int))]
+    data = robot.new_data()
+    frames = [
+        robot.frame_id(f)
+        for a in contact.arms
+        for f in (robot.spec.arms[a].ee_frame, robot.spec.arms[a].wrist_link)
+    ]
+    out = []
+    for t in picks:
+        pin.framesForwardKinematics(robot.model, data, robot.q(contact.base[t], contact.joints[t]))
+        p = np.array([data.oMf[f].translation for f in frames]).reshape(-1, 2, 3)
+        pts = np.concatenate([p[:, 0], p[:, 1], 0.5 * (p[:, 0] + p[:, 1])])
+        T_obj_world = np.linalg.inv(contact.T_world_obj[t])
+        out.append(pts @ T_obj_world[:3, :3].T + T_obj_world[:3, 3])
+    return np.concatenate(out)
+
+
+def source_approaches(source: SourceTask, robot: Robot) -> dict[int, FloatArray]:
+    """:func:`approach_points` of every contact of ``source``; ``robot`` is the source robot's model."""
+    return {k: approach_points(robot, c) for k, c in enumerate(source.contacts)}
+
+
 def source_reach(contact: SourceContact) -> float:
     """Planar distance (m) from the source base to the target object at the segment's reference frame."""
     i = contact.ref
@@ -191,6 +232,37 @@ def reachable_from(
     return f
 
 
+def reachable_parts(
+    region: Region, reachable: Callable[[FloatArray, float], bool], reach: float, step_m: float = 0.05
+) -> list[Region]:
+    """The parts of ``region`` where an object's centre is ``reachable`` from ``reach`` away: the region's
+    points on a ``step_m`` lattice that are, as squares of that size clipped to the region's outline, one
+    region per connected piece (same id, area in proportion). Empty when no part is reachable."""
+    poly = Polygon(np.asarray(region.polygon, dtype=float))
+    lo, hi = np.asarray(poly.bounds[:2]), np.asarray(poly.bounds[2:])
+    gx, gy = np.meshgrid(np.arange(lo[0], hi[0] + step_m, step_m), np.arange(lo[1], hi[1] + step_m, step_m))
+    lattice = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    lattice = lattice[contains_xy(poly, lattice[:, 0], lattice[:, 1])]
+    ok = np.array([reachable(p, reach) for p in lattice], dtype=bool)
+    if not ok.any():
+        return []
+    if ok.all():
+        return [region]
+    h = 0.5 * step_m + 1e-6
+    squares = shapely.box(lattice[ok, 0] - h, lattice[ok, 1] - h, lattice[ok, 0] + h, lattice[ok, 1] + h)
+    part = shapely.union_all(squares).intersection(poly)
+    pieces = [g for g in getattr(part, "geoms", [part]) if isinstance(g, Polygon) and g.area > step_m**2]
+    return [
+        replace(
+            region,
+            polygon=np.asarray(g.exterior.coords)[:-1],
+            area=region.area * g.area / max(poly.area, 1e-12),
+            why=f"{region.why}; the part a base can reach",
+        )
+        for g in pieces
+    ]
+
+
 def demo_side_reachable(
     reachable: Callable[[FloatArray, float], bool],
     contact: SourceContact,
@@ -221,6 +293,8 @@ def configure_world(
     robot_radius_floor_m: float = 0.3,
     start_near: FloatArray | None = None,
     height_windows: dict[int, tuple[float, float]] | None = None,
+    frontier: trimesh.Trimesh | None = None,
+    approach: dict[int, FloatArray] | None = None,
 ) -> WorldConfigurations:
     """``n`` configurations of ``mesh``'s world for the task (see the module docstring). A configuration
     whose object lies farther from every cell a base of ``robot_radius_floor_m`` fits in than the source
@@ -228,12 +302,28 @@ def configure_world(
     a can in the middle of a large table. An object that is not rotationally symmetric must leave a base
     room on the side the demo approached it from (:func:`demo_side_reachable`; else ``approach_blocked``): a
     bin turned with that side to the wall. ``height_windows`` (:func:`torso_height_windows`) limit the
-    support heights per contact."""
+    support heights per contact.
+
+    ``frontier`` (a reconstruction's closure of the space no camera saw) joins ``mesh`` as an obstacle to
+    objects, never as a surface to place on; with ``approach`` (per contact, :func:`approach_points` in the
+    object's frame) a placement whose hand approach would enter it is skipped (``unobserved_approach``)."""
     proposer = proposer or GeometricProposer()
     surfaces = detect_support_surfaces(mesh)
     requests = contact_requests(source, height_windows)
-    regions = {k: proposer.propose(surfaces, r) for k, r in requests.items()}
-    scene = MeshBody.from_trimesh(mesh)
+    reach = {k: source_reach(c) + REACH_SLACK_M for k, c in enumerate(source.contacts)}
+    # where the robot can drive with its arms held (it turns in place at waypoints, sweeping its whole
+    # radius) and connected to the start: every object must be reachable from there by the final
+    # straight-in leg (FINAL_APPROACH_M, footprint only) and the source's own base-object distance
+    drivable = drivable_region(grid, robot_radius_m, start_near)
+    reachable = reachable_from(grid, drivable, robot_radius_floor_m)
+    proposed = {k: proposer.propose(surfaces, r) for k, r in requests.items()}
+    # objects are placed where a base can reach them only (in a reconstruction that stops where the cameras
+    # stopped, most of a house's floor and tables lie beyond the known space)
+    parts = {k: [reachable_parts(r, reachable, reach[k]) for r in regs] for k, regs in proposed.items()}
+    regions = {k: [p for ps in pieces for p in ps] for k, pieces in parts.items()}
+    unreachable_regions = sum(not ps for pieces in parts.values() for ps in pieces)
+    scene = MeshBody.from_trimesh(scene_collider(mesh, frontier))
+    unknown = MeshBody.from_trimesh(frontier) if frontier is not None and len(frontier.faces) else None
     bodies = {k: MeshBody.from_trimesh(source.objects[c.object].mesh) for k, c in enumerate(source.contacts)}
     # larger objects first: they are harder to fit
     order = sorted(requests, key=lambda k: -requests[k].object.radius_m)
@@ -249,12 +339,7 @@ def configure_world(
     failures.setdefault("no_start_pose", 0)
     failures.setdefault("out_of_reach", 0)
     failures.setdefault("approach_blocked", 0)
-    reach = {k: source_reach(c) + REACH_SLACK_M for k, c in enumerate(source.contacts)}
-    # where the robot can drive with its arms held (it turns in place at waypoints, sweeping its whole
-    # radius) and connected to the start: every object must be reachable from there by the final
-    # straight-in leg (FINAL_APPROACH_M, footprint only) and the source's own base-object distance
-    drivable = drivable_region(grid, robot_radius_m, start_near)
-    reachable = reachable_from(grid, drivable, robot_radius_floor_m)
+    failures.setdefault("unobserved_approach", 0)
     out: list[dict[str, Any]] = []
     for conf in configs:
         if len(out) == n:
@@ -279,6 +364,17 @@ def configure_world(
             if not source.objects[c.object].symmetric
         ):
             failures["approach_blocked"] += 1
+            continue
+        if (
+            unknown is not None
+            and approach
+            and any(
+                spheres_collide(unknown, np.eye(4), approach[k] @ T[:3, :3].T + T[:3, 3], APPROACH_RADIUS_M)
+                for k, T in placement.items()
+                if k in approach
+            )
+        ):
+            failures["unobserved_approach"] += 1
             continue
         # the robot starts clear of the placed objects too (the planner's grids mark them: a bin placed on
         # the demo's path would otherwise stand where the robot starts)
@@ -315,6 +411,7 @@ def configure_world(
             for k, regs in regions.items()
         },
         "requested": n,
+        "unreachable_regions": unreachable_regions,
         "configurations": len(out),
         "failures": failures,
     }

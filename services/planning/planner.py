@@ -87,7 +87,7 @@ from services.planning.body_path import (
     poses_clear,
 )
 from services.planning.checker import CONTACT_ACCEL_FACTOR, CheckConfig
-from services.planning.collision_world import CollisionConfig, CollisionQuery, CollisionWorld
+from services.planning.collision_world import CollisionConfig, CollisionQuery, CollisionWorld, scene_collider
 from services.planning.occupancy import OccupancyGrid2D, occupancy_from_mesh, with_known_floor, with_obstacles
 from services.planning.source_task import APPROACH_WINDOW_M, SourceContact, SourceTask, contact_window
 from services.planning.trajectory import PlanFailure, Trajectory, TrajectorySegment
@@ -119,6 +119,7 @@ BRAKE_ACCEL_FRACTION = 0.5  # of the acceleration limits: the stop after a repla
 # committed path's check then finds, failing the commit (0.2-0.3 s did, at 30 fps)
 SWEEP_PERIOD_S = 0.1
 SWEEP_MARGIN_M = 0.005
+NAV_TOP_MARGIN_M = 0.05  # unobserved space this far above the driving robot's top still blocks the grid
 # during a replay the head looks at the target's tracked centre smoothed over this (Gaussian sigma, s): the
 # reconstruction tracks it to a millimetre or so per frame, and half a metre from the camera that turns the
 # head by a millirad a frame, 2-3 rad/s^2 at 30 fps (past the acceleration limit) for nothing seen
@@ -221,12 +222,49 @@ def build_planning_world(
     robot: Robot,
     cfg: PlannerConfig = PlannerConfig(),
     driven_base: FloatArray | None = None,
+    frontier: trimesh.Trimesh | None = None,
 ) -> PlanningWorld:
-    """Occupancy grid (:func:`planning_grid`), collision tiles and ray caster of a world's scene mesh."""
-    grid = planning_grid(mesh, robot, cfg, driven_base)
+    """Occupancy grid (:func:`planning_grid`), collision tiles and ray caster of a world's scene mesh.
+
+    ``frontier``: the closure of the space no camera saw (a reconstruction's,
+    :mod:`services.reconstruction.unobserved`). It joins ``mesh`` in the collider (the world's ``mesh`` and
+    its collision tiles: unknown space is not free, whatever touches it is checked in 3-D) and, as far as
+    it blocks driving, in the occupancy grid (:func:`driving_frontier`); not in the ray caster (visibility
+    is what the rendered views show, and they show the observed and completed surfaces)."""
+    collider = scene_collider(mesh, frontier)
+    driving = None if frontier is None else driving_frontier(frontier, robot)
+    grid = planning_grid(scene_collider(mesh, driving), robot, cfg, driven_base)
     return PlanningWorld(
-        world_id, mesh, grid, CollisionWorld(robot, mesh, cfg.collision), OcclusionRaycaster(mesh)
+        world_id, collider, grid, CollisionWorld(robot, collider, cfg.collision), OcclusionRaycaster(mesh)
     )
+
+
+def driving_frontier(frontier: trimesh.Trimesh, robot: Robot) -> trimesh.Trimesh:
+    """The part of ``frontier`` the occupancy grid blocks: up to the driving robot's top
+    (:func:`navigation_top`, plus ``NAV_TOP_MARGIN_M``). The grid keeps a robot's whole turning disc clear
+    of it, also along the demo's own path: the demo's robot proved the space its body took free (the
+    reconstruction carves it), not the rest of that disc."""
+    tri = frontier.vertices[frontier.faces]
+    keep = tri[:, :, 2].min(axis=1) <= navigation_top(robot) + NAV_TOP_MARGIN_M
+    return trimesh.Trimesh(frontier.vertices, frontier.faces[keep], process=False)
+
+
+def navigation_top(robot: Robot) -> float:
+    """Height (m) of the robot's highest collision geometry (its bounding sphere's top) in the navigation
+    posture: space above it does not block driving (arm motions up there are checked in 3-D)."""
+    import pinocchio as pin
+
+    gm = robot.collision_model
+    gd = pin.GeometryData(gm)
+    pin.updateGeometryPlacements(
+        robot.model, robot.new_data(), gm, gd, robot.q((0.0, 0.0, 0.0), robot.navigation_joints())
+    )
+    top = 0.0
+    for g, M in zip(gm.geometryObjects, gd.oMg, strict=True):
+        g.geometry.computeLocalAABB()
+        centre = M.act(np.asarray(g.geometry.aabb_center, dtype=float))
+        top = max(top, float(centre[2] + g.geometry.aabb_radius))
+    return top
 
 
 def sweep_clear_slack(grid: OccupancyGrid2D) -> float:
@@ -484,6 +522,7 @@ class TrajectoryPlanner:
         margin_m: float | None = None,
         self_collision: bool = True,
         moving: frozenset[str] | None = None,
+        scene_margin_m: float | None = None,
     ) -> CollisionQuery:
         """Collision query for the world as ``state`` has it: objects not in a hand placed, carried ones on
         their hands; clearances ``margin_m`` from the scene and objects (default: the config's); without
@@ -497,6 +536,7 @@ class TrajectoryPlanner:
             margin_m,
             self_collision,
             moving,
+            scene_margin_m,
         )
         query: CollisionQuery = _cached(
             self._queries,
@@ -504,7 +544,9 @@ class TrajectoryPlanner:
             lambda: self.world.collision.query(
                 {n: (self.solids[n], T) for n, T in placed.items()},
                 {n: (arm, self.solids[n], T) for n, (arm, T) in state.carried.items()},
-                margins=None if margin_m is None else (margin_m, margin_m),
+                margins=None
+                if margin_m is None
+                else (margin_m if scene_margin_m is None else scene_margin_m, margin_m),
                 self_collision=self_collision,
                 moving=moving,
             ),
@@ -558,8 +600,9 @@ class TrajectoryPlanner:
         sweep = self._sweep_query(state)
         # along a candidate's path only the base moves: the goal test above covers self-collision
         drive = self._query(state, SWEEP_MARGIN_M, self_collision=False)
-        # the replayed contact is the demo's own: checked for penetration, without clearance margins
-        replay_query = self._query(state, 0.0)
+        # the replayed contact is the demo's own: no clearance from the objects, a small one from the scene
+        # (CollisionConfig.replay_scene_margin_m: a reconstructed board is a centimetre or two off)
+        replay_query = self._query(state, 0.0, scene_margin_m=self.cfg.collision.replay_scene_margin_m)
         # a base pose where every disc of the driving body (arms held, carried objects in hand) clears the
         # grid's obstacle band (below) cannot touch anything there: its exact whole-body test is skipped
         # while ranking candidate paths (the committed path is still checked on every frame)

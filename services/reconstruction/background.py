@@ -31,6 +31,7 @@ from services.reconstruction.camera_poses import camera_trajectories
 from services.reconstruction.pose_refine import DriftCorrector, PoseRefineConfig, TSDFSurface
 from services.reconstruction.self_mask import intrinsics_matrix
 from services.reconstruction.tsdf import TSDFVolume, bounds_from_frames, extract_mesh
+from services.reconstruction.unobserved import ObservedSpace, UnobservedConfig, carve_rays, free_depth
 from services.reconstruction.views import View, camera_views, head_views
 from services.robots.model import Robot
 
@@ -68,9 +69,17 @@ class BackgroundResult:
     # noisy to fuse, enough to tell where far walls stand and what colour they are
     far_points: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
     far_rgb: NDArray[np.uint8] = field(default_factory=lambda: np.zeros((0, 3), dtype=np.uint8))
+    # which voxels the cameras saw free, saw behind a surface, or never saw (the unobserved-space frontier's
+    # input, :mod:`services.reconstruction.unobserved`); dropped once the frontier is made
+    space: ObservedSpace | None = None
 
 
-def fuse_background(bundle: Bundle, robot: Robot, cfg: BackgroundConfig | None = None) -> BackgroundResult:
+def fuse_background(
+    bundle: Bundle,
+    robot: Robot,
+    cfg: BackgroundConfig | None = None,
+    unobserved: UnobservedConfig | None = None,
+) -> BackgroundResult:
     """Fuse the cameras' views of the static scene into a mesh (see the module docstring).
 
     Pixels of the robot (rendered at the recorded joint state) and of every annotated object are left
@@ -125,6 +134,19 @@ def fuse_background(bundle: Bundle, robot: Robot, cfg: BackgroundConfig | None =
         views.extend(vs)
     far, far_rgb = far_points(views, cfg.max_depth_m, cfg.far_depth_m, cfg.far_stride_px)
     mesh = extract_mesh(volume)
+    space = None
+    if unobserved is not None and unobserved.enabled:
+        space = ObservedSpace.from_volume(volume)
+        if unobserved.carve_rays:
+            t_rays = time.perf_counter()
+            rays = (
+                (free_depth(v.depth, cfg.far_depth_m, v.ignore, cfg.max_depth_m), v.K, v.T_world_cam)
+                for v in views
+            )
+            space.report["ray_carved_voxels"] = carve_rays(
+                space, rays, unobserved.ray_margin_m, unobserved.ray_margin_rel
+            )
+            space.report["ray_carve_s"] = round(time.perf_counter() - t_rays, 2)
     report = {
         "camera": cam,
         "cameras": [cam, *others],
@@ -144,7 +166,7 @@ def fuse_background(bundle: Bundle, robot: Robot, cfg: BackgroundConfig | None =
     if corrector is not None:
         report["pose_refine"] = corrector.report()
     report["far_points"] = len(far)
-    return BackgroundResult(mesh, frames, T_odom_cam, views, report, other_poses, far, far_rgb)
+    return BackgroundResult(mesh, frames, T_odom_cam, views, report, other_poses, far, far_rgb, space)
 
 
 def far_points(

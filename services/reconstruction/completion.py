@@ -55,10 +55,13 @@ BoolArray = NDArray[np.bool_]
 OBSERVED = 0
 COMPLETED_STRUCTURE = 1
 COMPLETED_FOOTPRINT = 2
+# the frontier of space no camera saw (:mod:`services.reconstruction.unobserved`): collider only, no splats
+UNOBSERVED = 3
 PROVENANCE_NAMES = {
     OBSERVED: "observed",
     COMPLETED_STRUCTURE: "completed_structure",
     COMPLETED_FOOTPRINT: "completed_footprint",
+    UNOBSERVED: "unobserved",
 }
 
 Z = np.array([0.0, 0.0, 1.0])
@@ -342,9 +345,45 @@ def without_completed_floor(
     """``mesh`` without its completed floor: faces with a completed vertex that face up below
     ``floor_max_z_m`` (completed walls, ceiling and support surfaces stay: they are obstacles or
     surfaces to place on, not ground to drive on)."""
-    completed = (provenance[mesh.faces] != OBSERVED).any(axis=1)
+    completed = np.isin(provenance[mesh.faces], (COMPLETED_STRUCTURE, COMPLETED_FOOTPRINT)).any(axis=1)
     floor = (mesh.face_normals[:, 2] > 0.9) & (mesh.triangles_center[:, 2] < floor_max_z_m)
     out = mesh.copy()
     out.update_faces(~(completed & floor))
     out.remove_unreferenced_vertices()
     return out
+
+
+@dataclass(frozen=True)
+class WorldMeshes:
+    """A scene mesh split for planning: ``surfaces`` (observed and completed: support surfaces, rays) and
+    ``frontier`` (the closure of unobserved space, :mod:`services.reconstruction.unobserved`; empty when the
+    world has none or it was left out). The collider is both
+    (:func:`services.planning.collision_world.scene_collider`)."""
+
+    surfaces: trimesh.Trimesh
+    frontier: trimesh.Trimesh
+
+
+def planning_meshes(
+    mesh: trimesh.Trimesh, completed_floor: bool = True, unobserved_obstacles: bool = True
+) -> WorldMeshes:
+    """``mesh`` (a world's ``scene_mesh.ply`` as loaded, its provenance in the PLY) split into surfaces and
+    the unobserved frontier; without ``completed_floor`` the completed floor is dropped
+    (:func:`without_completed_floor`), without ``unobserved_obstacles`` the frontier."""
+    prov = vertex_provenance(mesh)
+    frontier_face = (prov[mesh.faces] == UNOBSERVED).any(axis=1)
+
+    def part(keep: NDArray[np.bool_]) -> tuple[trimesh.Trimesh, NDArray[np.uint8]]:
+        used = np.unique(mesh.faces[keep])
+        remap = np.full(len(mesh.vertices), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        colours = getattr(mesh.visual, "vertex_colors", None)
+        kept = None if colours is None or len(colours) != len(mesh.vertices) else np.asarray(colours)[used]
+        out = trimesh.Trimesh(mesh.vertices[used], remap[mesh.faces[keep]], vertex_colors=kept, process=False)
+        return out, prov[used]
+
+    surfaces, surfaces_prov = part(~frontier_face)
+    if not completed_floor:
+        surfaces = without_completed_floor(surfaces, surfaces_prov)
+    frontier, _ = part(frontier_face & unobserved_obstacles)
+    return WorldMeshes(surfaces, frontier)

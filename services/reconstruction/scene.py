@@ -29,11 +29,12 @@ from numpy.typing import NDArray
 
 from services.demo.reader import Bundle
 from services.reconstruction.background import BackgroundConfig, BackgroundResult, fuse_background
-from services.reconstruction.camera_poses import camera_trajectories
+from services.reconstruction.camera_poses import base_trajectory, camera_trajectories, joints_in_model_order
 from services.reconstruction.compare import ComparisonRow, comparison_sheet, psnr
 from services.reconstruction.completion import (
     OBSERVED,
     PROVENANCE_NAMES,
+    UNOBSERVED,
     Completion,
     CompletionConfig,
     StandingPlace,
@@ -43,6 +44,13 @@ from services.reconstruction.completion import (
 )
 from services.reconstruction.splat_refine import PhotometricRefineConfig, refine_splats, render_view
 from services.reconstruction.splats import SeededSplats, SplatSeedConfig, disc_scales, seed_splats
+from services.reconstruction.unobserved import (
+    ObservedSpace,
+    UnobservedConfig,
+    carve_objects,
+    carve_robot,
+    frontier_report,
+)
 from services.reconstruction.views import head_views, scene_pixels
 from services.rendering.splat_ply import write_splats_ply
 from services.rendering.splats import GaussianScene
@@ -56,6 +64,7 @@ SPLATS = "splats.ply"
 CAMERA_POSES = "camera_poses.npz"
 COMPARISON = "comparison.png"
 COMPLETION = "completion.png"
+UNOBSERVED_PNG = "unobserved.png"
 REPORT = "report.json"
 
 
@@ -65,6 +74,7 @@ class SceneConfig:
     splats: SplatSeedConfig = field(default_factory=SplatSeedConfig)
     refine: PhotometricRefineConfig = field(default_factory=PhotometricRefineConfig)  # off by default
     completion: CompletionConfig = field(default_factory=CompletionConfig)
+    unobserved: UnobservedConfig = field(default_factory=UnobservedConfig)
     held_out_views: int = 10  # head views left out of fusion, rendered and compared (PSNR)
     render_backend: Literal["auto", "torch", "gsplat"] = "auto"
 
@@ -88,6 +98,10 @@ class SceneResult:
     report: dict[str, Any]
     completion: Completion | None = None
     mesh_provenance: NDArray[np.uint8] | None = None  # per vertex of background.mesh (0 = observed)
+    # observed / unobserved voxels with the demo robot's body carved (cfg.unobserved.enabled), for the
+    # frontier (:func:`services.reconstruction.unobserved.add_frontier` once the objects are known)
+    space: ObservedSpace | None = None
+    driven_xy: FloatArray | None = None  # the demo's drift-corrected base path (N, 2), for pictures
 
 
 def held_out_frames(bundle: Bundle, fused: Sequence[int], n: int, segments: Sequence[str]) -> list[int]:
@@ -228,6 +242,49 @@ def add_completion(
     return out, mesh, mesh_prov
 
 
+def add_frontier(
+    result: SceneResult,
+    objects: Sequence[tuple[trimesh.Trimesh, FloatArray]],
+    cfg: UnobservedConfig,
+    progress: Progress | None = None,
+) -> None:
+    """Append the unobserved-space frontier to ``result``'s mesh (provenance ``UNOBSERVED``), once the task
+    objects are known: ``objects`` are ``(mesh, T_odom_obj (N, 4, 4))`` of each demo object, whose volumes
+    at those poses are carved first (they stood there and were moved). Reports into
+    ``result.report["unobserved"]``; the observed-space grids are dropped. No-op without them."""
+    space, result.space = result.space, None
+    if space is None:
+        return
+    (progress or (lambda _m: None))("closing the unobserved space")
+    t0 = time.perf_counter()
+    space.report["object_carved_voxels"] = carve_objects(space, objects, cfg.object_margin_m)
+    frontier = space.frontier(cfg)
+    result.report["unobserved"] = frontier_report(space, frontier, time.perf_counter() - t0)
+    if not len(frontier.faces):
+        return
+    mesh = result.background.mesh
+    prov = result.mesh_provenance
+    if prov is None:
+        prov = np.full(len(mesh.vertices), OBSERVED, dtype=np.uint8)
+    colours = np.concatenate(
+        [
+            np.asarray(mesh.visual.vertex_colors),  # type: ignore[union-attr]
+            np.tile(np.array([[128, 128, 128, 255]], dtype=np.uint8), (len(frontier.vertices), 1)),
+        ]
+    )
+    merged = trimesh.Trimesh(
+        np.concatenate([mesh.vertices, frontier.vertices]),
+        np.concatenate([mesh.faces, frontier.faces + len(mesh.vertices)]),
+        vertex_colors=colours,
+        process=False,
+    )
+    merged.metadata.update(mesh.metadata)
+    result.background.mesh = merged
+    result.mesh_provenance = np.concatenate(
+        [prov, np.full(len(frontier.vertices), UNOBSERVED, dtype=np.uint8)]
+    )
+
+
 def reconstruct_scene(
     bundle: Bundle, robot: Robot, cfg: SceneConfig | None = None, progress: Progress | None = None
 ) -> SceneResult:
@@ -239,10 +296,24 @@ def reconstruct_scene(
     say = progress or (lambda _msg: None)
     t0 = time.perf_counter()
     say("fusing the background")
-    bg = fuse_background(bundle, robot, cfg.background)
+    bg = fuse_background(bundle, robot, cfg.background, cfg.unobserved)
     cam = bundle.manifest.head_camera
     T_fused_raw = camera_trajectories(bundle, robot, frames=bg.frames, cameras=[cam])[cam]
     drift = DriftCorrection.from_poses(bg.frames, T_fused_raw, bg.T_odom_cam)
+    space, bg.space = bg.space, None
+    uc = cfg.unobserved
+    if space is not None and uc.enabled:
+        say("carving the robot's body out of the unobserved space")
+        t_carve = time.perf_counter()
+        carve_frames = np.arange(0, bundle.n_frames, max(1, uc.carve_stride))
+        T_odom_base = drift(carve_frames) @ base_trajectory(bundle.states.base[carve_frames])
+        joints = joints_in_model_order(robot, bundle.states)[carve_frames]
+        space.report["robot_carved_voxels"] = carve_robot(
+            space, robot, joints, T_odom_base, uc.carve_margin_m
+        )
+        space.report["robot_carve_s"] = round(time.perf_counter() - t_carve, 2)
+    else:
+        space = None
     t1 = time.perf_counter()
     say(f"seeding splats on {len(bg.mesh.faces)} faces")
     views, bg.views = bg.views, []  # the scene result need not hold every frame's images
@@ -310,7 +381,10 @@ def reconstruct_scene(
             "total": round(t3 - t0, 2),
         },
     }
-    return SceneResult(bg, splats, held_out, T_fused_raw, drift, report, completion, mesh_prov)
+    driven_xy = (drift(np.arange(bundle.n_frames)) @ base_trajectory(bundle.states.base))[:, :2, 3]
+    return SceneResult(
+        bg, splats, held_out, T_fused_raw, drift, report, completion, mesh_prov, space, driven_xy
+    )
 
 
 def write_scene(result: SceneResult, out: Path, comparison_rows: int = 4) -> dict[str, Path]:
@@ -340,6 +414,10 @@ def write_scene(result: SceneResult, out: Path, comparison_rows: int = 4) -> dic
     if s.provenance is not None and (s.provenance != OBSERVED).any():
         files[COMPLETION] = out / COMPLETION
         cv2.imwrite(str(files[COMPLETION]), provenance_image(s)[..., ::-1])
+    if result.mesh_provenance is not None and (result.mesh_provenance == UNOBSERVED).any():
+        files[UNOBSERVED_PNG] = out / UNOBSERVED_PNG
+        image = unobserved_image(mesh, result.mesh_provenance, result.driven_xy)
+        cv2.imwrite(str(files[UNOBSERVED_PNG]), image[..., ::-1])
     poses: dict[str, NDArray[Any]] = {
         "frames": np.asarray(result.background.frames),
         "T_odom_cam": result.background.T_odom_cam,
@@ -386,3 +464,41 @@ def provenance_image(splats: SeededSplats, px_m: float = 0.02, max_z_m: float = 
         tinted[row[sel], col[sel]] = (0.35 * base + 0.65 * np.array(tint)).astype(np.uint8)
     gap = np.full((h, 4, 3), 255, dtype=np.uint8)
     return np.concatenate([colour, gap, tinted], axis=1)
+
+
+def unobserved_image(
+    mesh: trimesh.Trimesh,
+    provenance: NDArray[np.uint8],
+    driven_xy: FloatArray | None = None,
+    px_m: float = 0.02,
+    max_z_m: float = 1.9,
+) -> NDArray[np.uint8]:
+    """Top-down picture (world x right, y up) of where the planner treats space as unknown: the scene's
+    surfaces in grey (the highest below ``max_z_m`` wins a pixel, brighter higher), the frontier of
+    unobserved space over them coloured by height (orange at the floor layer to yellow at ``max_z_m``),
+    and the demo's base path (``driven_xy`` (N, 2)) in white."""
+    centres = mesh.triangles_center
+    frontier = (provenance[mesh.faces] == UNOBSERVED).any(axis=1)
+    keep = centres[:, 2] < max_z_m
+    if not keep.any():
+        return np.zeros((8, 8, 3), dtype=np.uint8)
+    lo = centres[keep, :2].min(axis=0)
+    hi = centres[keep, :2].max(axis=0)
+    w, h = (np.floor((hi - lo) / px_m).astype(np.int64) + 1).tolist()
+    img = np.zeros((h, w, 3), dtype=np.uint8)
+    for sel, colour in ((keep & ~frontier, None), (keep & frontier, "height")):
+        c = centres[sel]
+        order = np.argsort(c[:, 2])
+        ij = np.floor((c[order, :2] - lo) / px_m).astype(np.int64)
+        z = np.clip(c[order, 2] / max_z_m, 0.0, 1.0)
+        if colour is None:
+            g = (60 + 120 * z).astype(np.uint8)
+            rgb = np.stack([g, g, g], axis=1)
+        else:
+            rgb = np.stack([np.full_like(z, 255), 90 + 165 * z, 20 + 0 * z], axis=1).astype(np.uint8)
+        img[h - 1 - ij[:, 1], ij[:, 0]] = rgb
+    if driven_xy is not None and len(driven_xy):
+        ij = np.floor((np.asarray(driven_xy)[:, :2] - lo) / px_m).astype(np.int64)
+        ok = (ij >= 0).all(axis=1) & (ij[:, 0] < w) & (ij[:, 1] < h)
+        img[h - 1 - ij[ok, 1], ij[ok, 0]] = 255
+    return img

@@ -73,3 +73,17 @@ def distance(a: MeshBody, T_world_a: ArrayLike, b: MeshBody, T_world_b: ArrayLik
     req = coal.DistanceRequest()
     res = coal.DistanceResult()
     return float(coal.distance(a.placed(T_world_a), b.placed(T_world_b), req, res))
+
+
+def spheres_collide(body: MeshBody, T_world_body: ArrayLike, centres: ArrayLike, radius_m: float) -> bool:
+    """True when some sphere of ``radius_m`` about ``centres`` (M, 3, world frame) touches ``body``'s
+    surface."""
+    obj = body.placed(T_world_body)
+    sphere = coal.Sphere(float(radius_m))
+    req = coal.CollisionRequest()
+    for c in np.asarray(centres, dtype=np.float64).reshape(-1, 3):
+        res = coal.CollisionResult()
+        placed = coal.CollisionObject(sphere, coal.Transform3s(np.eye(3), np.ascontiguousarray(c)))
+        if coal.collide(obj, placed, req, res) > 0:
+            return True
+    return False

@@ -176,19 +176,20 @@ def load_source_task(ctx: ShardContext, dest: Path) -> Any:
 
 
 def load_mesh(ctx: ShardContext, world_index: int, dest: Path) -> Any:
-    """The scene mesh (collider) of reconstruct shard ``world_index``; its completed floor (reconstruct's
-    world completion) is dropped unless ``spec.planning.completed_floor``: unknown floor is then not
-    driven on (completed walls and ceiling stay obstacles either way)."""
+    """The scene meshes (:class:`services.reconstruction.completion.WorldMeshes`) of reconstruct shard
+    ``world_index``: its completed floor (reconstruct's world completion) is dropped unless
+    ``spec.planning.completed_floor`` (unknown floor is then not driven on; completed walls and ceiling stay
+    obstacles either way), and the frontier of unobserved space joins the collider unless
+    ``spec.planning.unobserved_obstacles`` is off."""
     import trimesh
 
-    from services.reconstruction.completion import vertex_provenance, without_completed_floor
+    from services.reconstruction.completion import planning_meshes
 
     _fetch(ctx, "reconstruct", world_index, ["scene_mesh.ply"], dest)
     mesh = trimesh.load(dest / "scene_mesh.ply", force="mesh", process=False)
     assert isinstance(mesh, trimesh.Trimesh)
-    if not TaskSpec.model_validate(ctx.spec).planning.completed_floor:
-        mesh = without_completed_floor(mesh, vertex_provenance(mesh))
-    return mesh
+    p = TaskSpec.model_validate(ctx.spec).planning
+    return planning_meshes(mesh, p.completed_floor, p.unobserved_obstacles)
 
 
 def driven_base(ctx: ShardContext, world_index: int, source: Any) -> Any:
@@ -205,7 +206,8 @@ class ConfigureStage:
         return [{"world": w, "index": i, "position": k} for k, (i, w) in enumerate(world_ids(spec))]
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
-        from services.planning.configure import configure_world, torso_height_windows
+        from services.planning.collision_world import scene_collider
+        from services.planning.configure import configure_world, source_approaches, torso_height_windows
         from services.planning.planner import PlannerConfig, base_radius, planning_grid, swept_radius
         from services.robots.model import load_robot
         from services.scenes.placement import placements_plot
@@ -218,9 +220,10 @@ class ConfigureStage:
             # and start poses); a robot that cannot use a configuration records that attempt's failure
             robot = load_robot(spec.robots[0])
             wi = int(params["index"])
-            mesh = load_mesh(ctx, wi, work / "world")
+            meshes = load_mesh(ctx, wi, work / "world")
+            mesh = meshes.surfaces
             driven = driven_base(ctx, wi, source)
-            grid = planning_grid(mesh, robot, PlannerConfig(), driven)
+            grid = planning_grid(scene_collider(mesh, meshes.frontier), robot, PlannerConfig(), driven)
             rng = np.random.default_rng(trajectory_seed(spec.seed, params["world"], "configure", 0))
             res = configure_world(
                 source,
@@ -232,6 +235,8 @@ class ConfigureStage:
                 robot_radius_floor_m=base_radius(robot),
                 start_near=driven,
                 height_windows=torso_height_windows(robot, source),
+                frontier=meshes.frontier,
+                approach=source_approaches(source, load_robot(source.robot_id)),
             )
             doc = {
                 "world": params["world"],
@@ -347,8 +352,10 @@ class PlanStage:
             robot = load_robot(params["robot"])
             cfg = planner_config(spec.planning, spec.cse)
             world_id = dict(world_ids(spec))[wi]
-            mesh = load_mesh(ctx, wi, work / "world")
-            world = build_planning_world(world_id, mesh, robot, cfg, driven_base(ctx, wi, source))
+            meshes = load_mesh(ctx, wi, work / "world")
+            world = build_planning_world(
+                world_id, meshes.surfaces, robot, cfg, driven_base(ctx, wi, source), meshes.frontier
+            )
             _fetch(ctx, "configure", int(params["configure_position"]), ["placements.json"], work)
             pool = json.loads((work / "placements.json").read_text())["configurations"]
 

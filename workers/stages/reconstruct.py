@@ -46,6 +46,7 @@ def scene_config(spec: ReconstructionSpec, seed: int) -> SceneConfig:
     from services.reconstruction.scene import SceneConfig
     from services.reconstruction.splat_refine import PhotometricRefineConfig
     from services.reconstruction.splats import SplatSeedConfig
+    from services.reconstruction.unobserved import UnobservedConfig
 
     return SceneConfig(
         background=BackgroundConfig(
@@ -62,6 +63,7 @@ def scene_config(spec: ReconstructionSpec, seed: int) -> SceneConfig:
             structure=spec.complete_structure,
             inpainter=spec.completion_inpainter,
         ),
+        unobserved=UnobservedConfig(floor_layer_m=spec.unobserved_floor_layer_m),
     )
 
 
@@ -163,12 +165,14 @@ def reconstruct_source_world(
     from services.planning.source_from_demo import source_task_from_demo
     from services.reconstruction.object_files import write_objects
     from services.reconstruction.objects import reconstruct_objects
-    from services.reconstruction.scene import reconstruct_scene, write_scene
+    from services.reconstruction.scene import add_frontier, reconstruct_scene, write_scene
 
-    scene = reconstruct_scene(bundle, robot, scene_config(spec, seed), lambda _m: check_cancelled())
-    files = write_scene(scene, out / "scene")
+    cfg = scene_config(spec, seed)
+    scene = reconstruct_scene(bundle, robot, cfg, lambda _m: check_cancelled())
     tracks = reconstruct_objects(bundle, robot, object_config(spec, seed), odom_correction=scene.drift)
     check_cancelled()
+    add_frontier(scene, [(t.mesh, t.T_odom_obj) for t in tracks], cfg.unobserved)
+    files = write_scene(scene, out / "scene")
     files.update(write_objects(tracks, out / "objects", bundle, robot, scene.drift))
     source = source_task_from_demo(bundle, robot, out / "scene", out / "objects")
     files.update(source.save(out / "source_task"))
