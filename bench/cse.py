@@ -43,11 +43,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.plan import _reconstruct  # noqa: E402
+from bench.plan import _reconstruct, source_world  # noqa: E402
 from services.expansion.coverage import (  # noqa: E402
     CELL_M,
     OBJ_CELL_M,
@@ -69,7 +68,7 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
     """Plan the configurations with CSE off and on (module docstring); writes the accepted trajectories
     into ``traj_dir`` and returns ``planning.json``'s content."""
     from services.planning.checker import TrajectoryChecker
-    from services.planning.configure import configure_world, torso_height_windows
+    from services.planning.configure import configure_world, source_approaches, torso_height_windows
     from services.planning.planner import TrajectoryPlanner, base_radius, build_planning_world, swept_radius
     from services.planning.source_task import SourceTask
     from services.planning.trajectory import PlanFailure
@@ -86,9 +85,7 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
     cfg_on = planner_config(planning, CSESpec())
     cfg_off = planner_config(planning)
     if args.layout == 0:
-        mesh = trimesh.load(root / "recon/scene/scene_mesh.ply", force="mesh", process=False)
-        assert isinstance(mesh, trimesh.Trimesh)
-        world = build_planning_world("source", mesh, robot, cfg_off, source.driven_base)
+        world, mesh, frontier = source_world(root / "recon", robot, cfg_off)
         start_near = source.driven_base
     else:  # as bench/plan.py: the layout exported, then imported like an external splat world
         from services.demo.sim.world_export import COLLIDER, SPLATS, export_world
@@ -98,7 +95,7 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
             export_world(args.layout, Path(tmp))
             mesh = import_splat_world(Path(tmp) / SPLATS, Path(tmp) / COLLIDER, metres_per_unit=1.0).mesh
         world = build_planning_world(f"sim_layout/{args.layout}", mesh, robot, cfg_off)
-        start_near = None
+        start_near, frontier = None, None
     max_attempts = args.max_attempts or 3 * args.trajectories
     confs = configure_world(
         source,
@@ -110,9 +107,11 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
         robot_radius_floor_m=base_radius(robot),
         start_near=start_near,
         height_windows=torso_height_windows(robot, source),
+        frontier=frontier,
+        approach=source_approaches(source, load_robot(source.robot_id)),
     ).configurations
     checker = TrajectoryChecker(
-        robot, mesh.vertices, mesh.faces, {n: o.mesh for n, o in source.objects.items()}
+        robot, world.mesh.vertices, world.mesh.faces, {n: o.mesh for n, o in source.objects.items()}
     )
     doc: dict[str, Any] = {
         "task": source.instruction,

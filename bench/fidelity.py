@@ -73,26 +73,17 @@ def plan_trajectories(recon: Path, n: int, plans: Path, seed: int) -> list[Path]
     found = sorted(plans.glob("trajectory_*.npz"))
     if len(found) >= n:
         return found[:n]
-    import trimesh
-
-    from services.planning.configure import configure_world, torso_height_windows
-    from services.planning.planner import (
-        PlannerConfig,
-        TrajectoryPlanner,
-        base_radius,
-        build_planning_world,
-        swept_radius,
-    )
+    from bench.plan import source_world
+    from services.planning.configure import configure_world, source_approaches, torso_height_windows
+    from services.planning.planner import PlannerConfig, TrajectoryPlanner, base_radius, swept_radius
     from services.planning.source_task import SourceTask
     from services.planning.trajectory import PlanFailure
     from services.robots.model import load_robot
 
     source = SourceTask.load(recon / "source_task")
     robot = load_robot(source.robot_id)
-    mesh = trimesh.load(recon / "scene" / "scene_mesh.ply", force="mesh", process=False)
-    assert isinstance(mesh, trimesh.Trimesh)
     cfg = PlannerConfig()
-    world = build_planning_world("source", mesh, robot, cfg, source.driven_base)
+    world, mesh, frontier = source_world(recon, robot, cfg)
     rng = np.random.default_rng(seed)
     confs = configure_world(
         source,
@@ -104,6 +95,8 @@ def plan_trajectories(recon: Path, n: int, plans: Path, seed: int) -> list[Path]
         robot_radius_floor_m=base_radius(robot),
         start_near=source.driven_base,
         height_windows=torso_height_windows(robot, source),
+        frontier=frontier,
+        approach=source_approaches(source, robot),
     )
     log(f"configure: {len(confs.configurations)} of {4 * n} configurations, failures {confs.failures}")
     planner = TrajectoryPlanner(robot, world, source, cfg)

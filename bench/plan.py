@@ -50,6 +50,25 @@ def _reconstruct(root: Path) -> None:
         reconstruct_source_world(b, load_robot(b.manifest.robot_id), ReconstructionSpec(), 0, root / "recon")
 
 
+def source_world(
+    recon: Path, robot: Any, cfg: Any, completed_floor: bool = True, unobserved_obstacles: bool = True
+) -> tuple[Any, Any, Any]:
+    """``(world, surfaces, frontier)`` of the reconstructed source world in ``recon`` (its ``scene/`` and
+    ``source_task/``) as the plan stage builds it (``spec.planning.completed_floor`` and
+    ``unobserved_obstacles`` as given); ``surfaces`` are what configure places on, ``world.mesh`` the
+    collider (with the frontier of unobserved space)."""
+    from services.planning.planner import build_planning_world
+    from services.planning.source_task import SourceTask
+    from services.reconstruction.completion import planning_meshes
+
+    source = SourceTask.load(recon / "source_task")
+    loaded = trimesh.load(recon / "scene" / "scene_mesh.ply", force="mesh", process=False)
+    assert isinstance(loaded, trimesh.Trimesh)
+    meshes = planning_meshes(loaded, completed_floor, unobserved_obstacles)
+    world = build_planning_world("source", meshes.surfaces, robot, cfg, source.driven_base, meshes.frontier)
+    return world, meshes.surfaces, meshes.frontier
+
+
 def reference_ms(robot: Any, n: int = 20000, repeats: int = 5) -> float:
     """CPU milliseconds, best of ``repeats``, of a fixed workload made like the planner's inner loops:
     pinocchio forward kinematics and frame placements of ``n`` seeded random postures, a small numpy
@@ -188,13 +207,9 @@ def main() -> None:
     robot = load_robot(args.robot)
     cfg = PlannerConfig()
     if args.layout is None:
-        from services.reconstruction.completion import planning_meshes
-
-        loaded = trimesh.load(recon / "scene" / "scene_mesh.ply", force="mesh", process=False)
-        assert isinstance(loaded, trimesh.Trimesh)
-        meshes = planning_meshes(loaded, args.completed_floor, args.unobserved_obstacles)
-        mesh, frontier = meshes.surfaces, meshes.frontier
-        world = build_planning_world("source", mesh, robot, cfg, source.driven_base, frontier)
+        world, mesh, frontier = source_world(
+            recon, robot, cfg, args.completed_floor, args.unobserved_obstacles
+        )
         start_near = source.driven_base
     else:
         import tempfile

@@ -99,7 +99,7 @@ class SceneResult:
     completion: Completion | None = None
     mesh_provenance: NDArray[np.uint8] | None = None  # per vertex of background.mesh (0 = observed)
     # observed / unobserved voxels with the demo robot's body carved (cfg.unobserved.enabled), for the
-    # frontier (:func:`services.reconstruction.unobserved.add_frontier` once the objects are known)
+    # frontier (:func:`add_frontier`, once the objects are known)
     space: ObservedSpace | None = None
     driven_xy: FloatArray | None = None  # the demo's drift-corrected base path (N, 2), for pictures
 
@@ -226,20 +226,31 @@ def add_completion(
         provenance=np.concatenate([splats.provenance_or_observed(), prov]),
     )
     extra, extra_prov = completion.mesh()
-    mesh_prov = np.full(len(mesh.vertices), OBSERVED, dtype=np.uint8)
-    if len(extra.faces):
-        colours = np.concatenate(
-            [np.asarray(mesh.visual.vertex_colors), np.asarray(extra.visual.vertex_colors)]  # type: ignore[union-attr]
-        )
-        merged = trimesh.Trimesh(
-            np.concatenate([mesh.vertices, extra.vertices]),
-            np.concatenate([mesh.faces, extra.faces + len(mesh.vertices)]),
-            vertex_colors=colours,
-            process=False,
-        )
-        merged.metadata.update(mesh.metadata)
-        mesh, mesh_prov = merged, np.concatenate([mesh_prov, extra_prov])
+    mesh, mesh_prov = appended(mesh, np.full(len(mesh.vertices), OBSERVED, dtype=np.uint8), extra, extra_prov)
     return out, mesh, mesh_prov
+
+
+def appended(
+    mesh: trimesh.Trimesh,
+    provenance: NDArray[np.uint8],
+    extra: trimesh.Trimesh,
+    extra_provenance: NDArray[np.uint8],
+) -> tuple[trimesh.Trimesh, NDArray[np.uint8]]:
+    """``mesh`` with ``extra``'s faces appended (vertex colours, ``mesh``'s metadata) and the vertices'
+    provenance; ``mesh`` itself when ``extra`` has no faces."""
+    if not len(extra.faces):
+        return mesh, provenance
+    colours = np.concatenate(
+        [np.asarray(mesh.visual.vertex_colors), np.asarray(extra.visual.vertex_colors)]  # type: ignore[union-attr]
+    )
+    merged = trimesh.Trimesh(
+        np.concatenate([mesh.vertices, extra.vertices]),
+        np.concatenate([mesh.faces, extra.faces + len(mesh.vertices)]),
+        vertex_colors=colours,
+        process=False,
+    )
+    merged.metadata.update(mesh.metadata)
+    return merged, np.concatenate([provenance, extra_provenance])
 
 
 def add_frontier(
@@ -260,28 +271,13 @@ def add_frontier(
     space.report["object_carved_voxels"] = carve_objects(space, objects, cfg.object_margin_m)
     frontier = space.frontier(cfg)
     result.report["unobserved"] = frontier_report(space, frontier, time.perf_counter() - t0)
-    if not len(frontier.faces):
-        return
-    mesh = result.background.mesh
     prov = result.mesh_provenance
     if prov is None:
-        prov = np.full(len(mesh.vertices), OBSERVED, dtype=np.uint8)
-    colours = np.concatenate(
-        [
-            np.asarray(mesh.visual.vertex_colors),  # type: ignore[union-attr]
-            np.tile(np.array([[128, 128, 128, 255]], dtype=np.uint8), (len(frontier.vertices), 1)),
-        ]
-    )
-    merged = trimesh.Trimesh(
-        np.concatenate([mesh.vertices, frontier.vertices]),
-        np.concatenate([mesh.faces, frontier.faces + len(mesh.vertices)]),
-        vertex_colors=colours,
-        process=False,
-    )
-    merged.metadata.update(mesh.metadata)
-    result.background.mesh = merged
-    result.mesh_provenance = np.concatenate(
-        [prov, np.full(len(frontier.vertices), UNOBSERVED, dtype=np.uint8)]
+        prov = np.full(len(result.background.mesh.vertices), OBSERVED, dtype=np.uint8)
+    grey = np.tile(np.array([[128, 128, 128, 255]], dtype=np.uint8), (len(frontier.vertices), 1))
+    frontier = trimesh.Trimesh(frontier.vertices, frontier.faces, vertex_colors=grey, process=False)
+    result.background.mesh, result.mesh_provenance = appended(
+        result.background.mesh, prov, frontier, np.full(len(frontier.vertices), UNOBSERVED, dtype=np.uint8)
     )
 
 

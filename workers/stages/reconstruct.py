@@ -109,6 +109,12 @@ class ReconstructStage:
             "splats": scene.report["splats"]["count"],
             "psnr_db_median": scene.report["held_out"]["psnr_db_median"],
             "objects": [f"{t.name}/seg{t.segment_index}" for t in tracks],
+            # the space no camera saw, closed for planning (docs/reconstruction.md, unobserved space)
+            "unobserved": {
+                k: v
+                for k, v in scene.report.get("unobserved", {}).items()
+                if k in ("frontier_faces", "frontier_area_m2", "unknown_fraction")
+            },
         }
 
     def _other_world(self, ctx: ShardContext, spec: TaskSpec, params: dict[str, Any]) -> dict[str, Any]:

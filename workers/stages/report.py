@@ -100,11 +100,15 @@ class ReportStage:
 
     @staticmethod
     def _stage_figures(ctx: ShardContext, results: dict[str, list[dict[str, Any]]]) -> list[Any]:
-        """Placement and base-path plots of every configure/plan shard, the first contact sheets and the
-        first preview video small enough to inline."""
+        """The source world's unobserved space, placement and base-path plots of every configure/plan
+        shard, the first contact sheets and the first preview video small enough to inline."""
         from services.report.html import Media
 
         media: list[Media] = []
+        key = artifact_key(ctx.job_id, "reconstruct", 0, "unobserved.png")
+        if ctx.storage.exists(key):
+            title = "source world: space no camera saw (orange to yellow by height), planned as occupied"
+            media.append(Media(title, ctx.storage.get_bytes(key), "image/png"))
         for p, r in enumerate(results.get("configure", [])):
             key = artifact_key(ctx.job_id, "configure", p, "placements.png")
             if ctx.storage.exists(key):
