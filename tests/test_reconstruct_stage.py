@@ -12,6 +12,7 @@ import trimesh
 from rich.console import Console
 
 from services.demo.sim.record import load_ground_truth
+from services.reconstruction.completion import planning_meshes
 from services.reconstruction.metrics import mesh_surface_distance
 from services.reconstruction.objects import object_pose_errors
 from services.rendering.splat_ply import read_splats_ply
@@ -55,7 +56,8 @@ def test_scene_mesh_and_splats_match_the_world(reconstructed: dict, recorded_dem
     _, gt_dir = recorded_demo
     _, gt = load_ground_truth(gt_dir)
     scene = trimesh.load(gt_dir / "scene.glb", force="mesh")
-    mesh = trimesh.load(_artifact(reconstructed, "scene_mesh.ply"), force="mesh")
+    loaded = trimesh.load(_artifact(reconstructed, "scene_mesh.ply"), force="mesh", process=False)
+    mesh = planning_meshes(loaded).surfaces  # the frontier of unobserved space lies where nothing was seen
     mesh.apply_transform(gt["T_world_odom"])
     rng = np.random.default_rng(1)
     pts = mesh.vertices[rng.choice(len(mesh.vertices), 8000, replace=False)]

@@ -138,6 +138,10 @@ class _VideoWriter:
                 f"got {image.dtype} {image.shape}"
             )
         frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format=self._frame_format)
+        if self._frame_format != self._stream.pix_fmt:
+            # converted here, not inside the encoder: the encoder's own conversion gave different bytes for
+            # the same frames from one encode to the next (a re-run shard must write what it wrote before)
+            frame = frame.reformat(format=self._stream.pix_fmt)
         frame.pts = self.n_frames
         try:  # the encoder opens, and checks its options (crf, preset), at the first frame
             self._container.mux(self._stream.encode(frame))
@@ -213,6 +217,11 @@ class CameraVideoWriter(_VideoWriter):
         options = {"crf": str(crf), "preset": spec.preset if preset is None else preset}
         if keyframe_interval is not None:
             options["g"] = str(keyframe_interval)
+        if codec == "h264":
+            # a re-run shard must write the bytes it wrote before: three encodes of the same wrist frames gave
+            # three files; with one thread and the conversion done before the encoder (add) they are one.
+            # At policy sizes (224 px) a thread encodes a frame in about a millisecond
+            options["threads"] = "1"
         if codec == "av1":
             # SVT-AV1 prints a banner and its configuration (~20 lines) to stderr per encoder, read from
             # SVT_LOG once per process at the first encoder; 1 = errors only. A user's own setting wins.
