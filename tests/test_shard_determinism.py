@@ -126,9 +126,9 @@ def _rerun(job: dict, stage: str, tmp: Path) -> list[tuple[str, bytes, bytes]]:
 
 # The render case fails on this machine since 2026-12-24 at 327577b as well as after it (it passed in that
 # morning's CI): the right wrist's MP4 differs in bytes (decoded: up to 50 levels on ~14 % of the pixels)
-# while its depth stream and the head's video match. Encoding the same frames three times now gives one
-# file (one x264 thread, conversion before the encoder: services/rendering/video.py), so the wrist frames
-# themselves differ between the job's render and the re-run; not found yet. Kept visible, not strict.
+# while its depth stream and the head's video match. The frames handed to the writer are the same in every
+# re-run (hashed); the bytes of the wrist's H.264 stream are not, also with one x264 thread (and PyAV's own
+# thread count at 1) and the conversion done before the encoder. Not found yet; kept visible, not strict.
 RENDER_RERUN = pytest.param(
     "render",
     marks=pytest.mark.xfail(reason="wrist video differs between a job's render and its re-run", strict=False),

@@ -218,8 +218,9 @@ class CameraVideoWriter(_VideoWriter):
         if keyframe_interval is not None:
             options["g"] = str(keyframe_interval)
         if codec == "h264":
-            # a re-run shard must write the bytes it wrote before: three encodes of the same wrist frames gave
-            # three files; with one thread and the conversion done before the encoder (add) they are one.
+            # a re-run shard should write the bytes it wrote before: encoding the same wrist frames one file
+            # after another gave three files, with one thread and the conversion done before the encoder
+            # (add) one; a job's render and its re-run still differ (tests/test_shard_determinism.py).
             # At policy sizes (224 px) a thread encodes a frame in about a millisecond
             options["threads"] = "1"
         if codec == "av1":
