@@ -119,7 +119,6 @@ class ShelfWorld:
     truth: trimesh.Trimesh  # the room, the table and the board
     mesh: trimesh.Trimesh  # reconstructed: no board in it
     frontier: trimesh.Trimesh
-    space: ObservedSpace
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +134,7 @@ def shelf() -> ShelfWorld:
     for T in cameras():
         volume.integrate(depth_image(caster, T, dark), rgb, K, T)
     space = ObservedSpace.from_volume(volume)
-    return ShelfWorld(truth, extract_mesh(volume), space.frontier(UnobservedConfig()), space)
+    return ShelfWorld(truth, extract_mesh(volume), space.frontier(UnobservedConfig()))
 
 
 @pytest.fixture(scope="module")

@@ -42,6 +42,7 @@ from services.scenes.mesh_collision import MeshBody, bvh_from_arrays
 IntArray = NDArray[np.int64]
 
 SELF_MARGIN_M = 0.01
+NAV_TOP_MARGIN_M = 0.05  # unobserved space this far above the driving robot's top still blocks the grid
 
 
 def scene_collider(mesh: trimesh.Trimesh, frontier: trimesh.Trimesh | None = None) -> trimesh.Trimesh:
@@ -54,6 +55,32 @@ def scene_collider(mesh: trimesh.Trimesh, frontier: trimesh.Trimesh | None = Non
         np.concatenate([mesh.faces, np.asarray(frontier.faces) + len(mesh.vertices)]),
         process=False,
     )
+
+
+def driving_frontier(frontier: trimesh.Trimesh, robot: Robot) -> trimesh.Trimesh:
+    """The part of ``frontier`` the occupancy grid blocks: up to the driving robot's top
+    (:func:`navigation_top`, plus ``NAV_TOP_MARGIN_M``). The grid keeps a robot's whole turning disc clear
+    of it, also along the demo's own path: the demo's robot proved the space its body took free (the
+    reconstruction carves it), not the rest of that disc."""
+    tri = frontier.vertices[frontier.faces]
+    keep = tri[:, :, 2].min(axis=1) <= navigation_top(robot) + NAV_TOP_MARGIN_M
+    return trimesh.Trimesh(frontier.vertices, frontier.faces[keep], process=False)
+
+
+def navigation_top(robot: Robot) -> float:
+    """Height (m) of the robot's highest collision geometry (its bounding sphere's top) in the navigation
+    posture: space above it does not block driving (arm motions up there are checked in 3-D)."""
+    gm = robot.collision_model
+    gd = pin.GeometryData(gm)
+    pin.updateGeometryPlacements(
+        robot.model, robot.new_data(), gm, gd, robot.q((0.0, 0.0, 0.0), robot.navigation_joints())
+    )
+    top = 0.0
+    for g, M in zip(gm.geometryObjects, gd.oMg, strict=True):
+        g.geometry.computeLocalAABB()
+        centre = M.act(np.asarray(g.geometry.aabb_center, dtype=float))
+        top = max(top, float(centre[2] + g.geometry.aabb_radius))
+    return top
 
 
 def padded_bvh(vertices: FloatArray, faces: IntArray, pad_m: float) -> coal.BVHModelOBBRSS:

@@ -87,7 +87,13 @@ from services.planning.body_path import (
     poses_clear,
 )
 from services.planning.checker import CONTACT_ACCEL_FACTOR, CheckConfig
-from services.planning.collision_world import CollisionConfig, CollisionQuery, CollisionWorld, scene_collider
+from services.planning.collision_world import (
+    CollisionConfig,
+    CollisionQuery,
+    CollisionWorld,
+    driving_frontier,
+    scene_collider,
+)
 from services.planning.occupancy import OccupancyGrid2D, occupancy_from_mesh, with_known_floor, with_obstacles
 from services.planning.source_task import APPROACH_WINDOW_M, SourceContact, SourceTask, contact_window
 from services.planning.trajectory import PlanFailure, Trajectory, TrajectorySegment
@@ -119,7 +125,6 @@ BRAKE_ACCEL_FRACTION = 0.5  # of the acceleration limits: the stop after a repla
 # committed path's check then finds, failing the commit (0.2-0.3 s did, at 30 fps)
 SWEEP_PERIOD_S = 0.1
 SWEEP_MARGIN_M = 0.005
-NAV_TOP_MARGIN_M = 0.05  # unobserved space this far above the driving robot's top still blocks the grid
 # during a replay the head looks at the target's tracked centre smoothed over this (Gaussian sigma, s): the
 # reconstruction tracks it to a millimetre or so per frame, and half a metre from the camera that turns the
 # head by a millirad a frame, 2-3 rad/s^2 at 30 fps (past the acceleration limit) for nothing seen
@@ -237,34 +242,6 @@ def build_planning_world(
     return PlanningWorld(
         world_id, collider, grid, CollisionWorld(robot, collider, cfg.collision), OcclusionRaycaster(mesh)
     )
-
-
-def driving_frontier(frontier: trimesh.Trimesh, robot: Robot) -> trimesh.Trimesh:
-    """The part of ``frontier`` the occupancy grid blocks: up to the driving robot's top
-    (:func:`navigation_top`, plus ``NAV_TOP_MARGIN_M``). The grid keeps a robot's whole turning disc clear
-    of it, also along the demo's own path: the demo's robot proved the space its body took free (the
-    reconstruction carves it), not the rest of that disc."""
-    tri = frontier.vertices[frontier.faces]
-    keep = tri[:, :, 2].min(axis=1) <= navigation_top(robot) + NAV_TOP_MARGIN_M
-    return trimesh.Trimesh(frontier.vertices, frontier.faces[keep], process=False)
-
-
-def navigation_top(robot: Robot) -> float:
-    """Height (m) of the robot's highest collision geometry (its bounding sphere's top) in the navigation
-    posture: space above it does not block driving (arm motions up there are checked in 3-D)."""
-    import pinocchio as pin
-
-    gm = robot.collision_model
-    gd = pin.GeometryData(gm)
-    pin.updateGeometryPlacements(
-        robot.model, robot.new_data(), gm, gd, robot.q((0.0, 0.0, 0.0), robot.navigation_joints())
-    )
-    top = 0.0
-    for g, M in zip(gm.geometryObjects, gd.oMg, strict=True):
-        g.geometry.computeLocalAABB()
-        centre = M.act(np.asarray(g.geometry.aabb_center, dtype=float))
-        top = max(top, float(centre[2] + g.geometry.aabb_radius))
-    return top
 
 
 def sweep_clear_slack(grid: OccupancyGrid2D) -> float:
