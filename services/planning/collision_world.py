@@ -330,16 +330,18 @@ class CollisionWorld:
         margins: tuple[float, float] | None = None,
         self_collision: bool = True,
         moving: frozenset[str] | None = None,
+        co_holders: dict[str, tuple[str, ...]] | None = None,
     ) -> CollisionQuery:
         """A query object for one configuration of the world: ``placed`` objects (static, ``T_world_obj``)
-        and ``carried`` ones (``arm``, body, ``T_ee_obj``) attached to that arm's end-effector frame.
+        and ``carried`` ones (``arm``, body, ``T_ee_obj``) attached to that arm's end-effector frame;
+        ``co_holders`` names the other arms holding a carried object too (their hands touch it).
         ``self_collision=False`` leaves out the robot's self pairs (thousands): for a robot that only moves
         its base (held joints: self-collision does not change with the base pose).
 
         ``moving`` (robot joint names; None: all and the base) keeps only the pairs whose relative pose
         those joints change: exact for configurations that differ only in them from one the full query
         finds free (an arm's joint-space search from a checked start, the base parked)."""
-        return CollisionQuery(self, placed or {}, carried or {}, margins, self_collision, moving)
+        return CollisionQuery(self, placed or {}, carried or {}, margins, self_collision, moving, co_holders)
 
 
 class CollisionQuery:
@@ -353,6 +355,7 @@ class CollisionQuery:
         margins: tuple[float, float] | None = None,
         self_collision: bool = True,
         moving: frozenset[str] | None = None,
+        co_holders: dict[str, tuple[str, ...]] | None = None,
     ):
         """``margins`` (scene, objects) override the config's clearances (e.g. 0 for the replayed contact);
         ``self_collision`` False drops the self pairs, ``moving`` the pairs those joints do not move (see
@@ -384,7 +387,8 @@ class CollisionQuery:
             obj_ids[name] = gm.addGeometryObject(
                 pin.GeometryObject(f"carried_{name}", frame.parentJoint, fid, placement, world.padded(body))
             )
-            carried_ids.append((obj_ids[name], _hand_joints(robot, arm)))
+            hands = set().union(*(_hand_joints(robot, a) for a in (arm, *(co_holders or {}).get(name, ()))))
+            carried_ids.append((obj_ids[name], hands))
         # the pairs as a (symmetric) margin matrix, NaN where unchecked: bodies x tiles, bodies x placed
         # objects, each carried object x tiles, placed objects and the bodies outside its hand
         n = len(gm.geometryObjects)

@@ -30,7 +30,7 @@ from services.planning.source_task import SourceContact, SourceTask
 from services.planning.transforms import rot_z, yaw_of
 from services.robots.model import Robot
 from services.scenes.mesh_collision import MeshBody, spheres_collide
-from services.scenes.placement import PlacementConfig, sample_configurations
+from services.scenes.placement import PlacementConfig, YawField, sample_configurations
 from services.scenes.regions import (
     GeometricProposer,
     ObjectFootprint,
@@ -51,6 +51,10 @@ REACH_SLACK_M = 0.03
 # relative to the object, so from the far side the arm would have to turn the grasp around)
 SIDE_FAN_RAD = math.radians(60.0)
 SIDE_FAN_RAYS = 9
+# two hands on one object (the box) hold it square to the base: the feasible bases are the demo's pose
+# relative to it give or take a few degrees of bearing (the planner's two-hand candidates, see
+# PlannerConfig.two_hand_candidates)
+TWO_HAND_FAN_RAD = math.radians(15.0)
 TORSO_SLACK_M = 0.02  # vertical reach beyond the torso lift's range (torso_height_windows)
 FINAL_APPROACH_M = 0.6  # as the planner's: the last leg to a base goal is driven straight in
 REACH_OVERSAMPLE = 3
@@ -232,12 +236,31 @@ def reachable_from(
     return f
 
 
+def facing_open_floor(grid: OccupancyGrid2D, region: BoolArray, contact: SourceContact) -> YawField:
+    """The yaw field (:data:`~services.scenes.placement.YawField`) turning contact's object so the demo's
+    base, carried with it, stands toward the nearest cell of ``region`` (where a base can drive): the
+    bearing the source base had in the object's frame, at the reference frame, pointed there."""
+    _, (rows, cols) = ndimage.distance_transform_edt(~region, return_indices=True)
+    T = contact.T_world_obj_ref
+    b = contact.base[contact.ref]
+    phi_rel = math.atan2(b[1] - T[1, 3], b[0] - T[0, 3]) - yaw_of(T)
+
+    def field(xy: FloatArray) -> FloatArray:
+        rc = grid.cell_of(np.asarray(xy, dtype=float))
+        rc = np.clip(rc, 0, np.array(region.shape) - 1)
+        d = grid.centre_of(np.stack([rows[rc[:, 0], rc[:, 1]], cols[rc[:, 0], rc[:, 1]]], axis=1)) - xy
+        return np.arctan2(d[:, 1], d[:, 0]) - phi_rel
+
+    return field
+
+
 def reachable_parts(
     region: Region, reachable: Callable[[FloatArray, float], bool], reach: float, step_m: float = 0.05
 ) -> list[Region]:
-    """The parts of ``region`` where an object's centre is ``reachable`` from ``reach`` away: the region's
-    points on a ``step_m`` lattice that are, as squares of that size clipped to the region's outline, one
-    region per connected piece (same id, area in proportion). Empty when no part is reachable."""
+    """``region`` with its object centres kept where they are ``reachable`` from ``reach`` away
+    (:attr:`Region.centres`): the region's points on a ``step_m`` lattice that are, as squares of that size
+    clipped to the region's outline, cut into pieces without holes. The footprint may still reach over
+    the rest of the outline. ``[]`` when no part is reachable, ``[region]`` when all of it is."""
     poly = Polygon(np.asarray(region.polygon, dtype=float))
     lo, hi = np.asarray(poly.bounds[:2]), np.asarray(poly.bounds[2:])
     gx, gy = np.meshgrid(np.arange(lo[0], hi[0] + step_m, step_m), np.arange(lo[1], hi[1] + step_m, step_m))
@@ -251,25 +274,48 @@ def reachable_parts(
     h = 0.5 * step_m + 1e-6
     squares = shapely.box(lattice[ok, 0] - h, lattice[ok, 1] - h, lattice[ok, 0] + h, lattice[ok, 1] + h)
     part = shapely.union_all(squares).intersection(poly)
-    pieces = [g for g in getattr(part, "geoms", [part]) if isinstance(g, Polygon) and g.area > step_m**2]
-    return [
-        replace(
-            region,
-            polygon=np.asarray(g.exterior.coords)[:-1],
-            area=region.area * g.area / max(poly.area, 1e-12),
-            why=f"{region.why}; the part a base can reach",
-        )
-        for g in pieces
+    pieces = [
+        np.asarray(s.exterior.coords)[:-1]
+        for g in getattr(part, "geoms", [part])
+        if isinstance(g, Polygon)
+        for s in simply_connected(g)
+        if s.area > 0.25 * step_m**2
     ]
+    if not pieces:
+        return []
+    return [replace(region, centres=tuple(pieces), why=f"{region.why}; centres where a base can reach")]
+
+
+def simply_connected(poly: Polygon) -> list[Polygon]:
+    """``poly`` as pieces without holes, cut by vertical lines through its holes. A region is an outline
+    (:class:`Region` keeps no holes): the reachable part of a large table is a ring along its edges, and
+    its outline alone would hand the unreachable middle back to the sampler."""
+    done: list[Polygon] = []
+    todo = [poly]
+    while todo:
+        g = todo.pop()
+        if not g.interiors:
+            done.append(g)
+            continue
+        x = Polygon(g.interiors[0]).representative_point().x
+        lo_x, lo_y, hi_x, hi_y = g.bounds
+        for half in (
+            shapely.box(lo_x - 1.0, lo_y - 1.0, x, hi_y + 1.0),
+            shapely.box(x, lo_y - 1.0, hi_x + 1.0, hi_y + 1.0),
+        ):
+            cut = g.intersection(half)
+            todo.extend(c for c in getattr(cut, "geoms", [cut]) if isinstance(c, Polygon) and not c.is_empty)
+    return done
 
 
 def demo_side_reachable(
     reachable: Callable[[FloatArray, float], bool],
     contact: SourceContact,
     T_world_obj: FloatArray,
+    fan_rad: float = SIDE_FAN_RAD,
 ) -> bool:
     """Whether a base can stand (``reachable(xy, 0)``) at the source's base-object distance from the placed
-    object ``T_world_obj`` within ``SIDE_FAN_RAD`` of the bearing the source base had in the object's
+    object ``T_world_obj`` within ``fan_rad`` of the bearing the source base had in the object's
     frame (world frame, the object's yaw applied)."""
     ref = object_relative_base(contact.T_world_obj_ref, contact.base[contact.ref], T_world_obj)
     o = np.asarray(T_world_obj, dtype=float)[:2, 3]
@@ -277,7 +323,7 @@ def demo_side_reachable(
     r, phi = float(np.hypot(rel[0], rel[1])), math.atan2(rel[1], rel[0])
     return any(
         reachable(o + r * np.array([math.cos(phi + a), math.sin(phi + a)]), 0.0)
-        for a in np.linspace(-SIDE_FAN_RAD, SIDE_FAN_RAD, SIDE_FAN_RAYS)
+        for a in np.linspace(-fan_rad, fan_rad, SIDE_FAN_RAYS)
     )
 
 
@@ -327,6 +373,13 @@ def configure_world(
     bodies = {k: MeshBody.from_trimesh(source.objects[c.object].mesh) for k, c in enumerate(source.contacts)}
     # larger objects first: they are harder to fit
     order = sorted(requests, key=lambda k: -requests[k].object.radius_m)
+    # an object two hands hold is turned with the demo's side to open floor (the base must stand square
+    # to it, TWO_HAND_FAN_RAD): drawn uniformly, few yaws would leave room for the robot there
+    yaw_fields = {
+        requests[k].object.name: facing_open_floor(grid, drivable, c)
+        for k, c in enumerate(source.contacts)
+        if (c.two_handed_in or c.two_handed_out) and not source.objects[c.object].symmetric
+    }
     configs, failures = sample_configurations(
         [(requests[k].object, regions[k], bodies[k]) for k in order],
         REACH_OVERSAMPLE * n,
@@ -334,6 +387,7 @@ def configure_world(
         scene,
         cfg,
         max_attempts=2 * REACH_OVERSAMPLE * n,
+        yaw_fields=yaw_fields,
     )
     failures = dict(failures)
     failures.setdefault("no_start_pose", 0)
@@ -359,7 +413,12 @@ def configure_world(
             T[:3, 3] = p.T_world_obj[:3, 3]
             placement[k] = T
         if not all(
-            demo_side_reachable(reachable, c, placement[k])
+            demo_side_reachable(
+                reachable,
+                c,
+                placement[k],
+                TWO_HAND_FAN_RAD if c.two_handed_in or c.two_handed_out else SIDE_FAN_RAD,
+            )
             for k, c in enumerate(source.contacts)
             if not source.objects[c.object].symmetric
         ):

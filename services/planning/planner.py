@@ -87,6 +87,7 @@ from services.planning.body_path import (
     poses_clear,
 )
 from services.planning.checker import CONTACT_ACCEL_FACTOR, CheckConfig
+from services.planning.closed_chain import ChainError, chain_transition
 from services.planning.collision_world import (
     CollisionConfig,
     CollisionQuery,
@@ -152,6 +153,11 @@ REACH_SLACK_M = 0.005
 class PlannerConfig:
     policy: str = "min_cost"  # "min_cost" | "first_feasible"
     candidates: BaseCandidateConfig = BaseCandidateConfig()
+    # for a contact whose target two hands hold (the box): the hands keep the demo's grasp on either end,
+    # so the base stands square to the object as the demo's did, a few degrees and centimetres off at most
+    two_hand_candidates: BaseCandidateConfig = BaseCandidateConfig(
+        rings=7, radius_min_m=0.42, radius_max_m=0.72, rays=7, ray_spread_deg=12.0
+    )
     visibility_gate: bool = False
     fov_margin_deg: float = 5.0
     facing_cos_min: float = 0.5
@@ -299,6 +305,9 @@ class _State:
     grippers: dict[str, float]
     objects: dict[str, FloatArray]  # current T_world_obj of every object
     carried: dict[str, tuple[str, FloatArray]]  # object -> (arm, T_ee_obj)
+    # a carried object's other holding hands: object -> {arm: T_ee_obj} (the box between both hands); the
+    # object rides on its ``carried`` arm, these hands keep their pose on it (a closed chain)
+    co_held: dict[str, dict[str, FloatArray]] = field(default_factory=dict)
 
 
 class _Fail(Exception):
@@ -507,9 +516,11 @@ class TrajectoryPlanner:
         (see :meth:`CollisionWorld.query`). The last :data:`QUERY_CACHE` distinct ones are kept (a query
         answers for exactly the configuration it was built for)."""
         placed = {n: T for n, T in state.objects.items() if n not in state.carried}
+        co_holders = {n: tuple(sorted(h)) for n, h in state.co_held.items() if n in state.carried}
         key = (
             tuple((n, np.asarray(T, float).tobytes()) for n, T in sorted(placed.items())),
             tuple((n, arm, np.asarray(T, float).tobytes()) for n, (arm, T) in sorted(state.carried.items())),
+            tuple(sorted(co_holders.items())),
             margin_m,
             self_collision,
             moving,
@@ -526,6 +537,7 @@ class TrajectoryPlanner:
                 else (margin_m if scene_margin_m is None else scene_margin_m, margin_m),
                 self_collision=self_collision,
                 moving=moving,
+                co_holders=co_holders,
             ),
             QUERY_CACHE,
         )
@@ -573,6 +585,7 @@ class TrajectoryPlanner:
             "replay_limits": 0,
             "replay_collision": 0,
             "visibility": 0,
+            "chain": 0,
         }
         sweep = self._sweep_query(state)
         # along a candidate's path only the base moves: the goal test above covers self-collision
@@ -660,12 +673,27 @@ class TrajectoryPlanner:
                 tried["reach"] += 1
                 return None
             q_goal = look_at(self.robot, self.data, ik, self.robot.spec.head_camera, self._gaze(k, dv)[0])
+            bridge = None
+            if c.two_handed_in:  # the held object moves to the replay's start with both hands on it
+                try:
+                    bridge = self._chain_bridge(k, c, dv, cand, state, ik, replay_query)
+                except _Fail:
+                    tried["chain"] += 1
+                    return None
+                q_goal = self._q(cand, bridge[-1])
             try:
                 replayed = self._replay_joints(k, c, dv, cand, q_goal, replay_query)
             except _Fail as f:
                 tried[f.cause if f.cause in ("replay_ik", "replay_limits") else "replay_collision"] += 1
                 return None
-            return {**info, "variant": vi, "delta": dv, "q_ik": q_goal, "replayed": replayed}
+            return {
+                **info,
+                "variant": vi,
+                "delta": dv,
+                "q_ik": q_goal,
+                "replayed": replayed,
+                "bridge": bridge,
+            }
 
         # Candidates passing the cheap gates, then the expensive ones lazily in commit order: by cost for
         # min_cost (the first to pass them all is the argmin over the feasible set, eq. b*; by_cost), in
@@ -682,7 +710,8 @@ class TrajectoryPlanner:
                 p_targets = [(self._reach[a], (dv @ c.T_world_ee[a][s0])[:3, 3]) for a in c.arms]
                 T_obj0 = dv @ c.T_world_obj[0]
                 ref = object_relative_base(c.T_world_obj[0], c.base[0], T_obj0)
-                cands = base_candidates(p_obj[:2], ref, cfg.candidates)
+                ring_cfg = cfg.two_hand_candidates if c.two_handed_in or c.two_handed_out else cfg.candidates
+                cands = base_candidates(p_obj[:2], ref, ring_cfg)
                 if len(variants) > 1:  # each ray from the variant that puts the demo's relative pose nearest
                     cands = cands[in_bearing_sector(cands, p_obj[:2], ref, math.pi / len(variants))]
                 ok = goal_grid.free(cands[:, :2], self.radius)
@@ -764,7 +793,7 @@ class TrajectoryPlanner:
                 last = f
                 _truncate(roll, mark)
                 state.base, state.joints, state.grippers = saved.base, saved.joints, saved.grippers
-                state.objects, state.carried = saved.objects, saved.carried
+                state.objects, state.carried, state.co_held = saved.objects, saved.carried, saved.co_held
                 if cand is expanded and self._cse is not None:
                     for e in expanded["cse_events"]:
                         self._cse.reject(e["kind"], f"commit_{f.cause}")
@@ -804,6 +833,7 @@ class TrajectoryPlanner:
                 "goal_collision": "no_base_pose",
                 "path_collision": "collision",
                 "footprint": "no_base_pose",
+                "chain": "arm_plan",  # the held object's bridge stands in for the arm approach
             }.get(cause, cause)
             raise _Fail(cause, f"contact {k} ({c.label}): no feasible base candidate of {n_cand} ({tried})")
         assert last is not None
@@ -934,6 +964,50 @@ class TrajectoryPlanner:
         )
         return fine.q if fine.success else res.q
 
+    def _chain_bridge(
+        self,
+        k: int,
+        c: SourceContact,
+        delta: FloatArray,
+        base: FloatArray,
+        state: _State,
+        q_ik: FloatArray,
+        query: CollisionQuery,
+    ) -> FloatArray:
+        """Joints (N, J) at ``base`` carrying contact ``k``'s two-handed target from where the hands hold it
+        to the replay's first targets (:func:`~services.planning.closed_chain.chain_transition`), the torso
+        to the height the start IK ``q_ik`` chose, the head on the object; raises :class:`_Fail`."""
+        primary = state.carried[c.object][0]
+        arms = [primary, *state.co_held.get(c.object, {})]
+        s0 = self.windows[k][0]
+        T_end = {a: delta @ c.T_world_ee[a][s0] for a in arms}
+        torso = self.robot.joint_indices(self.robot.spec.torso)
+        head = self.robot.spec.head_camera
+        T_ee_obj = state.carried[c.object][1]
+        p_from = (ee_pose(self.robot, self.data, self._q(base, state.joints), primary) @ T_ee_obj)[:3, 3]
+        p_to = self._gaze(k, delta)[0]
+        check = CheckConfig()
+        try:
+            return chain_transition(
+                self.robot,
+                self.data,
+                base,
+                state.joints,
+                primary,
+                T_end,
+                q_ik[BASE_NQ:][torso],
+                float(self.source.fps),
+                self._replay_ik_config(c),
+                lambda q, s: look_at(self.robot, self.data, q, head, (1.0 - s) * p_from + s * p_to),
+                lambda q: not query.in_collision(q),
+                self.v_max,
+                check.acceleration_tol * self.robot.spec.joint_acceleration_limit,
+            )
+        except ChainError as e:
+            raise _Fail(
+                "arm_plan", f"contact {k}: the two-handed bridge failed ({e.cause}): {e.detail}"
+            ) from e
+
     def _head_model(
         self, base: FloatArray, joints: FloatArray, p_obj: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
@@ -984,6 +1058,12 @@ class TrajectoryPlanner:
         # the approach ends at the replayed window's first posture, itself checked for penetration only
         query = self._query(state, 0.0)
         drift = self._arm_drift(len(base), state.joints)
+        if drift is not None and state.co_held:
+            # the drift moves each arm on its own: between two hands on one object it would break the
+            # closed chain, so both hold still (coherent drift would need a closed-chain IK per frame)
+            assert self._cse is not None
+            self._cse.reject(ARM_DRIFT, "closed_chain")
+            drift = None
         nav_joints = None
         tries = 0
         while drift is not None:
@@ -1048,6 +1128,24 @@ class TrajectoryPlanner:
             jj[head_idx] = goal_j[head_idx]
             return free(self._q(state.base, jj))
 
+        if cand.get("bridge") is not None:  # both hands hold the target: its bridge is the approach
+            start = roll.n
+            bridge = cand["bridge"]
+            self._emit_many(roll, state, np.repeat(state.base[None], len(bridge), axis=0), bridge)
+            state.joints = bridge[-1].copy()
+            roll.segments.append(
+                TrajectorySegment(
+                    "approach",
+                    start,
+                    roll.n,
+                    f"approach: {c.label}",
+                    arms=list(c.arms),
+                    object=c.object,
+                    contact=k,
+                )
+            )
+            timings[f"contact{k}_approach"] = time.perf_counter() - t
+            return self._replay_and_leave(k, c, cand, state, roll, timings, events, spins, 0)
         j0[head_idx] = goal_j[head_idx]
         q_start = self._q(state.base, j0)
         if query.in_collision(q_start, ignore=ignored(q_start)):
@@ -1102,8 +1200,21 @@ class TrajectoryPlanner:
             )
         )
         timings[f"contact{k}_approach"] = time.perf_counter() - t
+        return self._replay_and_leave(k, c, cand, state, roll, timings, events, spins, len(res.path))
 
-        # replay
+    def _replay_and_leave(
+        self,
+        k: int,
+        c: SourceContact,
+        cand: dict[str, Any],
+        state: _State,
+        roll: _Rollout,
+        timings: dict[str, float],
+        events: list[dict[str, Any]],
+        spins: int,
+        approach_waypoints: int,
+    ) -> dict[str, Any]:
+        """The rest of a commit after the approach: the replay, the retreat and the back-off; the record."""
         t = time.perf_counter()
         record = self._replay(k, c, cand["delta"], state, roll, cand["replayed"])
         timings[f"contact{k}_replay"] = time.perf_counter() - t
@@ -1125,7 +1236,7 @@ class TrajectoryPlanner:
                 "cost": round(vis.cost, 4),
             },
             respins=spins,
-            approach_waypoints=len(res.path),
+            approach_waypoints=approach_waypoints,
         )
         if self._cse is not None:
             record["cse"] = events
@@ -1154,14 +1265,28 @@ class TrajectoryPlanner:
         compact tuck, else the carried posture: what the demo's arms did through free space) by joint-space
         RRT-Connect, carried objects attached, every state collision-checked for penetration, once the joints
         are at rest (:meth:`_brake`); to the carried posture where the navigation one collides here. Returns
-        the path's waypoint count (0: already there)."""
+        the path's waypoint count (0: already there). Hands holding one object together stay where the
+        replay left them, the demo's carrying posture: the next navigation drives with it. Within
+        ``APPROACH_WINDOW_M`` of where the replay left them the hands may touch the target they just let go
+        of (the box put down between them), as at the approach's end."""
         robot = self.robot
         start = roll.n
         idx = robot.joint_indices([j for a in c.arms for j in robot.spec.arms[a].joints])
         goal = robot.navigation_joints(state.joints)
-        if self._query(state, 0.0).in_collision(self._q(state.base, state.joints)):
+        q_end = self._q(state.base, state.joints)
+        ee_end = {a: ee_pose(robot, self.data, q_end, a)[:3, 3] for a in c.arms}
+        near_ignore = frozenset({c.object} - set(state.carried))
+
+        def ignored(q: FloatArray) -> frozenset[str]:
+            near = all(
+                np.linalg.norm(ee_pose(robot, self.data, q, a)[:3, 3] - ee_end[a]) <= APPROACH_WINDOW_M
+                for a in c.arms
+            )
+            return near_ignore if near else frozenset()
+
+        if self._query(state, 0.0).in_collision(q_end, ignore=near_ignore):
             raise _Fail("arm_plan", f"contact {k}: the arm retreat starts in collision")
-        self._brake(k, state, roll)
+        self._brake(k, state, roll, near_ignore)
 
         def segment() -> TrajectorySegment:
             label = f"retreat: {c.label}"
@@ -1169,7 +1294,7 @@ class TrajectoryPlanner:
                 "retreat", start, roll.n, label, arms=list(c.arms), object=c.object, contact=k
             )
 
-        if np.allclose(goal[idx], state.joints[idx], atol=1e-6):
+        if state.co_held or np.allclose(goal[idx], state.joints[idx], atol=1e-6):
             if roll.n > start:
                 roll.segments.append(segment())
             return 0
@@ -1181,7 +1306,8 @@ class TrajectoryPlanner:
         def valid(x: FloatArray) -> bool:
             jj = j0.copy()
             jj[idx] = x
-            return not query.in_collision(self._q(state.base, jj))
+            q = self._q(state.base, jj)
+            return not query.in_collision(q, ignore=ignored(q))
 
         carried = robot.carried_joints(j0)
         if not valid(goal[idx]) and valid(carried[idx]):
@@ -1207,18 +1333,20 @@ class TrajectoryPlanner:
         samples = time_parameterize(res.path, self.v_max[idx], self.a_max[idx], self.source.fps)
         seq = np.repeat(j0[None], len(samples), axis=0)
         seq[:, idx] = samples
-        self._emit_many(roll, state, np.repeat(state.base[None], len(seq) - 1, axis=0), seq[1:])
+        touching = [set(ignored(self._q(state.base, jj))) for jj in seq[1:]]
+        self._emit_many(roll, state, np.repeat(state.base[None], len(seq) - 1, axis=0), seq[1:], touching)
         state.joints = seq[-1].copy()
         roll.segments.append(segment())
         return len(res.path)
 
-    def _brake(self, k: int, state: _State, roll: _Rollout) -> None:
+    def _brake(self, k: int, state: _State, roll: _Rollout, touching: frozenset[str] = frozenset()) -> None:
         """Bring the joints to rest after the replayed window, which may end with them moving (the demo's
         hand already leaving the contact), before the retreat starts from rest: along their last velocity
         ``v``, decelerating uniformly at no more than half the planner's acceleration limits (frames
         ``q + v (t - t^2 / 2T)``), so the junctions stay within the limits at any frame rate (a stop within
         one frame is a jump of ``|v| fps`` in acceleration: 3x larger at 30 fps than at 10). Every frame
-        collision-checked (penetration only, as the retreat); none when the stop fits in one frame."""
+        collision-checked (penetration only, as the retreat; ``touching`` excepted: the hands stay on what
+        they just let go of); none when the stop fits in one frame."""
         if roll.n < 2:
             return
         fps = float(self.source.fps)
@@ -1234,9 +1362,13 @@ class TrajectoryPlanner:
         lo, hi = self.robot.lower_limits, self.robot.upper_limits
         query = self._query(state, 0.0)
         for q in frames:
-            if np.any(q < lo) or np.any(q > hi) or query.in_collision(self._q(state.base, q)):
+            if (
+                np.any(q < lo)
+                or np.any(q > hi)
+                or query.in_collision(self._q(state.base, q), ignore=touching)
+            ):
                 raise _Fail("arm_plan", f"contact {k}: the arms cannot come to rest after the replay")
-        self._emit_many(roll, state, np.repeat(state.base[None], n, axis=0), frames)
+        self._emit_many(roll, state, np.repeat(state.base[None], n, axis=0), frames, [set(touching)] * n)
         state.joints = frames[-1].copy()
 
     def _backoff(self, c: SourceContact, state: _State, roll: _Rollout) -> float:
@@ -1481,8 +1613,9 @@ class TrajectoryPlanner:
                         T_rel = ee_pose(robot, self.data, q, arm) @ T_ee_obj
                         falling[o] = (T_rel, self._drop_height(o, T_rel, objects), i)
                     continue
-                if o != c.object:
-                    objects[o] = ee_pose(robot, self.data, q, arm) @ T_ee_obj
+                # in the hand until released, the target too: its track would jump from the hand by the
+                # track's error where the replay takes over from the planned motion carrying it
+                objects[o] = ee_pose(robot, self.data, q, arm) @ T_ee_obj
             for o, (T_rel, drop, i0) in falling.items():
                 dt = (i - i0) / self.source.fps
                 fall = min(0.5 * GRAVITY * dt * dt, drop)
@@ -1492,10 +1625,15 @@ class TrajectoryPlanner:
                 contact_now.add(o)
             self._emit(roll, state.base, joints, grippers, objects, contact_now)
             state.joints, state.grippers, state.objects = joints, grippers, objects
-        state.carried = {}
+        state.carried, state.co_held = {}, {}
         for o, arm in c.carried_out.items():
             T_ee = ee_pose(robot, self.data, q, arm)
             state.carried[o] = (arm, invert(T_ee) @ state.objects[o])
+        if c.two_handed_out:
+            others = [a for a in c.holding_arms(c.n_frames - 1) if a != c.carried_out[c.object]]
+            state.co_held[c.object] = {
+                a: invert(ee_pose(robot, self.data, q, a)) @ state.objects[c.object] for a in others
+            }
         roll.segments.append(
             TrajectorySegment(
                 "contact",
@@ -1926,7 +2064,9 @@ class TrajectoryPlanner:
 
 
 def _copy_state(s: _State) -> _State:
-    return _State(s.base.copy(), s.joints.copy(), dict(s.grippers), dict(s.objects), dict(s.carried))
+    return _State(
+        s.base.copy(), s.joints.copy(), dict(s.grippers), dict(s.objects), dict(s.carried), dict(s.co_held)
+    )
 
 
 def _truncate(roll: _Rollout, n: int) -> None:

@@ -86,6 +86,29 @@ class SourceContact:
     def T_world_obj_ref(self) -> FloatArray:
         return np.asarray(self.T_world_obj[self.ref])
 
+    def holding_arms(self, i: int) -> list[str]:
+        """The segment's arms holding its target at frame ``i``: gripper closed and the end effector within
+        ``CARRY_MAX_EE_DISTANCE_M`` of the object's centre."""
+        p = self.T_world_obj[i, :3, 3]
+        return [
+            a
+            for a in self.arms
+            if a in self.gripper
+            and a in self.T_world_ee
+            and self.gripper[a][i] >= GRIPPER_CLOSED
+            and float(np.linalg.norm(self.T_world_ee[a][i, :3, 3] - p)) <= CARRY_MAX_EE_DISTANCE_M
+        ]
+
+    @property
+    def two_handed_out(self) -> bool:
+        """The target leaves the segment carried by two or more hands (a box lifted with both)."""
+        return self.object in self.carried_out and len(self.holding_arms(self.n_frames - 1)) >= 2
+
+    @property
+    def two_handed_in(self) -> bool:
+        """The target enters the segment carried by two or more hands (the box carried to be put down)."""
+        return self.object in self.carried_in and len(self.holding_arms(0)) >= 2
+
 
 @dataclass
 class SourceSegment:
@@ -243,6 +266,18 @@ def contact_window(c: SourceContact, reach_m: float = APPROACH_WINDOW_M) -> tupl
     arms = [a for a in c.arms if a in c.gripper and a in c.T_world_ee]
     if not arms:
         return 0, n
+    if c.two_handed_in or c.two_handed_out:
+        # two hands on one object form a closed chain: the demo's own motion keeps them on it, from the
+        # grasp to the segment's end (the lift, into the demo's carrying posture) and from the segment's
+        # start to the release (the place); the planner drives and bridges with the hands held rigidly
+        s0, s1 = _free_hand_window(c, arms, reach_m)
+        return (0 if c.two_handed_in else s0), (n if c.two_handed_out else s1)
+    return _free_hand_window(c, arms, reach_m)
+
+
+def _free_hand_window(c: SourceContact, arms: list[str], reach_m: float) -> tuple[int, int]:
+    """:func:`contact_window` for hands that move through free space before and after the contact."""
+    n = c.n_frames
     g = np.stack([c.gripper[a] for a in arms])  # (A, N)
     changed_from_start = np.flatnonzero(np.any(np.abs(g - g[:, :1]) > 0.1, axis=0))
     changed_from_end = np.flatnonzero(np.any(np.abs(g - g[:, -1:]) > 0.1, axis=0))

@@ -29,7 +29,7 @@ result equals one-at-a-time rejection sampling with ``max_tries`` tries.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,6 +44,9 @@ from shapely.geometry.base import BaseGeometry
 from services.scenes.mesh_collision import MeshBody, coal_transform
 from services.scenes.regions import ObjectFootprint, Region
 from services.scenes.support import SupportSurface
+
+# (n, 2) world xy -> (n,) yaw (rad): the yaw an object should have there (sample_placement)
+YawField = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 
 FloatArray = NDArray[np.float64]
 
@@ -73,6 +76,7 @@ class PlacementConfig:
     scene_margin_m: float = 0.005  # gap to scene geometry beside and above the object
     lift_m: float = 0.002  # placed this far above the surface so the resting contact is not a collision
     max_tries: int = 200  # candidate poses per placement
+    yaw_field_jitter_rad: float = 0.17  # +- about a yaw field's yaw (sample_placement)
     support_tol_m: float = 0.02  # the surface under the object's origin is this close to the region height
 
     def __post_init__(self) -> None:
@@ -122,6 +126,8 @@ def _sites(footprint: ObjectFootprint, regions: Sequence[Region], cfg: Placement
     for region in regions:
         allowed = Polygon(region.polygon).buffer(-cfg.edge_margin_m)
         centres = allowed.buffer(-r_in) if r_in > 0 else allowed
+        if region.centres:
+            centres = centres.intersection(shapely.union_all([Polygon(c) for c in region.centres]))
         if allowed.is_empty or centres.is_empty or centres.area <= 0:
             continue
         parts = shapely.get_parts(shapely.constrained_delaunay_triangles(centres))
@@ -231,11 +237,14 @@ def sample_placement(
     object_mesh: MeshBody | None,
     others: Sequence[tuple[ObjectFootprint, FloatArray]] = (),
     cfg: PlacementConfig | None = None,
+    yaw_field: YawField | None = None,
 ) -> Placement | None:
     """A resting pose (world frame) for ``request_object`` on one of ``regions``, or ``None``.
 
     The region is drawn with weight ``score * area where its centre can stand``; the centre uniformly in
-    that area; yaw uniformly in [-pi, pi) (symmetric objects: yaw = 0, as yaw is irrelevant). The
+    that area; yaw uniformly in [-pi, pi) (symmetric objects: yaw = 0, as yaw is irrelevant), or with a
+    ``yaw_field`` its yaw at the centre give or take ``cfg.yaw_field_jitter_rad`` (an object the robot
+    must face from one side, turned with that side to open floor). The
     acceptance tests are in the module docstring; ``others`` are already placed objects as
     ``(footprint, T_world_obj)``; ``scene`` ``None`` skips the scene tests, ``object_mesh`` ``None`` the
     mesh and hull ones (the ray tests still run with a scene). Returns
@@ -260,6 +269,8 @@ def sample_placement(
         xy = np.empty((n, 2))
         for j in np.unique(which):
             xy[which == j] = _draw_centres(sites[j], int((which == j).sum()), rng)
+        if yaw_field is not None:  # the uniform draw kept (the stream unchanged), scaled to the jitter
+            yaw = np.asarray(yaw_field(xy)) + yaw / np.pi * cfg.yaw_field_jitter_rad
         c, s = np.cos(yaw), np.sin(yaw)
         R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2)
         ring = np.einsum("nij,kj->nki", R, request_object.polygon_obj) + xy[:, None, :]
@@ -288,6 +299,7 @@ def sample_configurations(
     scene: MeshBody | None,
     cfg: PlacementConfig | None = None,
     max_attempts: int | None = None,
+    yaw_fields: Mapping[str, YawField] | None = None,
 ) -> tuple[list[dict[str, Placement]], dict[str, int]]:
     """Up to ``n`` joint configurations (world frame): every object placed, each avoiding those before it.
 
@@ -314,7 +326,7 @@ def sample_configurations(
         placed: dict[str, Placement] = {}
         others: list[tuple[ObjectFootprint, FloatArray]] = []
         for fp, regions, mesh in objects:
-            p = sample_placement(fp, regions, rng, scene, mesh, others, cfg)
+            p = sample_placement(fp, regions, rng, scene, mesh, others, cfg, (yaw_fields or {}).get(fp.name))
             if p is None:
                 failures["no_free_spot"] += 1
                 break

@@ -89,6 +89,8 @@ class Region:
     is_floor: bool
     score: float  # rank weight, 1 / (1 + rank): 1 for the best region
     why: str  # human-readable reason, shown in reports
+    # hole-free outlines (K, 2) the object's centre must stay in; empty: wherever its footprint fits
+    centres: tuple[FloatArray, ...] = ()
 
 
 @dataclass(frozen=True)
