@@ -20,6 +20,10 @@ Checks (:meth:`TrajectoryChecker.check`), each counted by kind in :class:`CheckR
   registry's ``joint_velocity_scale``) and the registry's acceleration limit, by finite differences at the
   trajectory's fps; ``base_limits``: base speed, yaw rate and their accelerations against the registry.
 * ``replay_ee``: on contact segments the end effector (pybullet FK) against ``T_delta @ T_world_ee_src``.
+* ``closed_chain``: while two or more hands hold one object (it is in contact, their grippers closed at
+  ``GRIPPER_CLOSED`` or more, their end effectors within ``CARRY_MAX_EE_DISTANCE_M`` of its centre), the
+  hands' relative pose (pybullet FK) stays within ``ee_pos_tol_m`` / ``ee_rot_tol_deg`` of the one at the
+  hold's first frame: the object is rigid between them.
 * ``camera``: the trajectory's camera poses against pybullet FK of the camera frame and the mount offset.
 * ``visibility``: per navigation segment, the fraction of frames whose head camera sees the target object's
   centre (inside the pinhole image, in front, line of sight not blocked by the scene).
@@ -42,7 +46,7 @@ import pybullet as p
 import trimesh
 from numpy.typing import ArrayLike, NDArray
 
-from services.planning.source_task import SourceTask
+from services.planning.source_task import CARRY_MAX_EE_DISTANCE_M, GRIPPER_CLOSED, SourceTask
 from services.planning.trajectory import Trajectory, TrajectorySegment
 from services.robots.model import Robot
 from services.robots.pybullet_urdf import PLANAR_BASE_JOINTS, pybullet_urdf
@@ -61,6 +65,7 @@ KINDS: tuple[str, ...] = (
     "acceleration",
     "base_limits",
     "replay_ee",
+    "closed_chain",
     "camera",
     "visibility",
 )
@@ -160,6 +165,11 @@ class CheckReport:
     frames: dict[str, list[int]] = field(default_factory=dict)
     dense_between: dict[str, list[int]] = field(default_factory=dict)
     nav_visibility: dict[str, float] = field(default_factory=dict)  # navigation segment label -> fraction
+    # the hands' relative pose over two-handed holds: the largest drift from each hold's first frame, and
+    # how many frames were held so
+    max_chain_pos_err_m: float = 0.0
+    max_chain_rot_err_deg: float = 0.0
+    chain_frames: int = 0
 
     @property
     def ms_per_state(self) -> float:
@@ -676,6 +686,7 @@ class TrajectoryChecker:
 
         T_ee = {arm: T_links[:, fk_pos[link]] for arm, link in ee_links.items()}
         max_pos, max_rot = self._check_replay(traj, source, T_ee, msgs)
+        chain = self._check_closed_chain(traj, T_ee, msgs)
         T_cam = {
             cam: T_links[:, fk_pos[link]] @ self.robot.T_frame_cam(cam) for cam, link in cam_links.items()
         }
@@ -699,6 +710,9 @@ class TrajectoryChecker:
             frames={k: sorted(v) for k, v in msgs.frames.items()},
             dense_between={k: sorted(v) for k, v in msgs.dense.items()},
             nav_visibility=nav,
+            max_chain_pos_err_m=chain[0],
+            max_chain_rot_err_deg=chain[1],
+            chain_frames=chain[2],
         )
 
     def _validate(self, traj: Trajectory, visibility_target: dict[str, str] | None) -> None:
@@ -862,6 +876,52 @@ class TrajectoryChecker:
                         frame=int(seg.start + k),
                     )
         return max_pos, max_rot
+
+    def _check_closed_chain(
+        self, traj: Trajectory, T_ee: dict[str, FloatArray], msgs: _Messages
+    ) -> tuple[float, float, int]:
+        """The ``closed_chain`` check (module doc); returns the largest position (m) and rotation (deg)
+        drift of the hands' relative pose and the number of two-handed frames."""
+        cfg = self.cfg
+        arms = sorted(a for a in traj.grippers if a in T_ee)
+        worst_p = worst_r = 0.0
+        held_frames = 0
+        for name, T_obj in traj.objects.items():
+            p_obj = np.asarray(T_obj, dtype=float)[:, :3, 3]
+            holding = np.stack(
+                [
+                    (np.asarray(traj.grippers[a]) >= GRIPPER_CLOSED)
+                    & (np.linalg.norm(T_ee[a][:, :3, 3] - p_obj, axis=1) <= CARRY_MAX_EE_DISTANCE_M)
+                    & np.asarray(traj.object_contact[name], dtype=bool)
+                    for a in arms
+                ]
+            )  # (A, N)
+            held = holding.sum(axis=0) >= 2
+            i = 0
+            while i < len(held):
+                if not held[i]:
+                    i += 1
+                    continue
+                who = holding[:, i]
+                j = i
+                while j < len(held) and held[j] and np.array_equal(holding[:, j], who):
+                    j += 1
+                hands = [a for a, w in zip(arms, who, strict=True) if w]
+                first = hands[0]
+                for other in hands[1:]:
+                    rel = np.linalg.inv(T_ee[first][i:j]) @ T_ee[other][i:j]
+                    pos, rot = pose_distance(rel, np.broadcast_to(rel[0], rel.shape))
+                    worst_p, worst_r = max(worst_p, float(pos.max())), max(worst_r, float(rot.max()))
+                    for k in np.flatnonzero((pos > cfg.ee_pos_tol_m) | (rot > cfg.ee_rot_tol_deg)):
+                        msgs.add(
+                            "closed_chain",
+                            f"frame {i + k}: {other} hand is {1e3 * pos[k]:.2f} mm / {rot[k]:.2f} deg off "
+                            f"its pose relative to the {first} hand at frame {i}, both holding {name}",
+                            frame=int(i + k),
+                        )
+                held_frames += j - i
+                i = j
+        return worst_p, worst_r, held_frames
 
     def _check_cameras(self, traj: Trajectory, T_cam: dict[str, FloatArray], msgs: _Messages) -> None:
         cfg = self.cfg

@@ -211,6 +211,7 @@ class ScriptBuilder:
         table while putting something down on it.
         """
         elbows = tuple(e for a in targets if (e := self.robot.spec.arms[a].elbow_link)) if elbows_up else ()
+        together = self._held_together(targets)
         cfg = IKConfig(
             use_torso=use_torso and not elbows,  # the torso would absorb the lift at its slow speed limit
             max_iters=40,
@@ -219,6 +220,9 @@ class ScriptBuilder:
             lift_gain=0.06 * 30.0 / self.fps,  # the same lift per second at any frame rate
             lift_max_step=0.8 / self.fps,  # rad per frame: well inside every joint's velocity limit
             min_iters=1 if elbows else 0,
+            # hands on one rigid object keep their relative pose: each hand's IK residual is the slack
+            pos_tol_m=2e-4 if together else IKConfig.pos_tol_m,
+            rot_tol_rad=2e-3 if together else IKConfig.rot_tol_rad,
         )
         n = max(1, int(round(seconds * self.fps)))
         for _ in range(4):
@@ -246,6 +250,9 @@ class ScriptBuilder:
             * np.sin(np.pi * np.arange(1, n + 1) / n)[:, None]
             for arm in targets
         }
+        if self._held_together(targets):  # the hands tremble together: the object between them is rigid
+            first = next(iter(targets))
+            noise = {arm: noise[first] for arm in targets}
         out = np.empty((n, self.robot.n_joints))
         current = self.joints.copy()
         for k in range(n):
@@ -262,6 +269,16 @@ class ScriptBuilder:
             current = res.q[BASE_NQ:].copy()
             out[k] = current
         return out
+
+    def _held_together(self, targets: dict[str, FloatArray]) -> bool:
+        """Whether the arms in ``targets`` (two or more) all hold one attached object: grippers closed and
+        the object attached to one of them."""
+        arms = set(targets)
+        return (
+            len(arms) >= 2
+            and all(self.grip[a] >= 0.5 for a in arms)
+            and any(arm in arms for arm, _ in self.attached.values())
+        )
 
     def set_gripper(self, arm: str, closure: float, seconds: float) -> None:
         n = max(1, int(round(seconds * self.fps)))
