@@ -10,9 +10,15 @@ camera saw (``spec.planning.unobserved_obstacles = false``: unknown space counts
 configuration (one attempt, so yield = valid trajectories / placements), re-verifies each with the independent
 checker, then plans the same configurations with the visibility cost off (first-feasible policy, zero
 weights, no re-spin) to compare the visible fraction of navigation. Last line: one JSON object with keys
-``yield``, ``failures``, ``collisions``, ``data_s_per_core_s``, ``visibility_on``, ``visibility_off``,
-``truth`` and ``reference_ms``: the machine's speed on a fixed workload (:func:`reference_ms`), for
-comparing runs made on different days.
+``yield``, ``failures``, ``collisions``, ``data_s_per_core_s``, ``hands``, ``visibility_on``,
+``visibility_off``, ``truth`` and ``reference_ms``: the machine's speed on a fixed workload
+(:func:`reference_ms`), for comparing runs made on different days.
+
+``hands``: over the accepted trajectories, the largest replay error of an end effector against the demo's
+pose relative to the relocated object (``replay_max_pos_mm``, ``replay_max_rot_deg``) and, where two
+hands hold one object (the bimanual box), the largest drift of their relative pose from the hold's first
+frame (``chain_max_pos_mm``, ``chain_max_rot_deg``) over ``chain_frames`` held frames
+(:class:`~services.planning.checker.CheckReport`).
 
 ``truth``: in the source world of a simulated demo, every trajectory accepted with the visibility cost on
 is re-checked against the simulator's true scene (:class:`services.demo.sim.truth_check.TruthChecker`;
@@ -260,6 +266,10 @@ def main() -> None:
         raise SystemExit(f"--truth {args.truth}: no ground_truth.json there, or planning in a sim layout")
     truth_reports: dict[int, Any] = {}
     truth_cpu = 0.0
+    # over the accepted trajectories (visibility on): the hands' replay error against the demo's relocated
+    # poses (relative to the object) and their relative pose's drift while two hold one object
+    hands = {"replay_max_pos_mm": 0.0, "replay_max_rot_deg": 0.0, "chain_max_pos_mm": 0.0}
+    hands |= {"chain_max_rot_deg": 0.0, "chain_frames": 0}
 
     def detail(**row: Any) -> None:
         if details is not None:
@@ -305,6 +315,12 @@ def main() -> None:
                 )
                 continue
             cpu_one = time.process_time() - t_one
+            if label == "on":
+                hands["replay_max_pos_mm"] = max(hands["replay_max_pos_mm"], 1e3 * rep.max_ee_pos_err_m)
+                hands["replay_max_rot_deg"] = max(hands["replay_max_rot_deg"], rep.max_ee_rot_err_deg)
+                hands["chain_max_pos_mm"] = max(hands["chain_max_pos_mm"], 1e3 * rep.max_chain_pos_err_m)
+                hands["chain_max_rot_deg"] = max(hands["chain_max_rot_deg"], rep.max_chain_rot_err_deg)
+                hands["chain_frames"] += rep.chain_frames
             truth_row = None
             if truth is not None and label == "on":
                 t_truth = time.process_time()
@@ -348,6 +364,7 @@ def main() -> None:
                     "data_s": round(data_s, 2),
                     "cpu_s": round(cpu, 2),
                     "data_s_per_core_s": round(data_s / cpu, 4) if cpu else None,
+                    "hands": {k: round(v, 3) for k, v in hands.items()},
                 }
             )
     checker.close()

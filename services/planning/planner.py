@@ -25,6 +25,11 @@ task, in order:
 
 The head camera looks at the current target object on every frame (within the head's joint limits).
 
+Two hands holding one object (the bimanual box) form a closed chain: the lift is replayed into the demo's
+carrying posture and the place from it, the robot drives with the arms held (no retreat, no arm drift),
+and the place's approach is the held object's rigid bridge (:mod:`services.planning.closed_chain`); base
+candidates stand square to the object (``PlannerConfig.two_hand_candidates``).
+
 Corrective State Expansion (``PlannerConfig.cse``, :mod:`services.expansion`; draws from its own stream of
 the trajectory seed, so with every expansion off or at probability 0 the plan is the plain one): a
 feasible candidate is expanded before it is committed -- the navigation start cone with the co-rotation
