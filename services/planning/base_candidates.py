@@ -20,6 +20,9 @@ from services.planning.transforms import relocation, rot_z, wrap_angle, yaw_of
 FloatArray = NDArray[np.float64]
 
 
+MIN_RING_RADIUS_M = 0.2  # no ring of ring_offsets_m comes closer to the object
+
+
 class BaseCandidateError(ValueError):
     """Bad base-candidate configuration or input shapes."""
 
@@ -28,7 +31,9 @@ class BaseCandidateError(ValueError):
 class BaseCandidateConfig:
     """Rings x rays of base candidates: ``rings`` radii evenly spaced over [radius_min_m, radius_max_m]
     (planar object-to-base distance, m), ``rays`` bearings fanned over +-``ray_spread_deg`` about the
-    reference pose's bearing from the object; ``include_source`` puts the reference pose itself first."""
+    reference pose's bearing from the object; ``include_source`` puts the reference pose itself first.
+    ``ring_offsets_m``, when given, replaces the rings: radii at these offsets from the reference pose's own
+    distance (a contact whose feasible bases lie close to the demo's, as two hands on one box)."""
 
     rings: int = 6
     radius_min_m: float = 0.45
@@ -36,6 +41,7 @@ class BaseCandidateConfig:
     rays: int = 16
     ray_spread_deg: float = 180.0
     include_source: bool = True
+    ring_offsets_m: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.rings < 1 or self.rays < 1:
@@ -84,7 +90,8 @@ def base_candidates(
     With ``phi_src`` the bearing of ``base_ref`` from the object and ``beta`` the object's bearing in the
     ``base_ref`` frame: ``base_ref`` first (if ``include_source``), then, ray by ray in order of angular
     distance from ``phi_src`` and ring by ring in order of distance from the reference radius, the pose
-    at ``p_obj + r (cos phi, sin phi)`` with yaw ``phi + pi - beta``. K = rings * rays (+ 1). A full fan
+    at ``p_obj + r (cos phi, sin phi)`` with yaw ``phi + pi - beta``. K = rings * rays (+ 1), rings the
+    number of ``ring_offsets_m`` when given. A full fan
     (spread 180 deg) spaces the rays over the circle without repeating -180/180.
     """
     cfg = BaseCandidateConfig() if cfg is None else cfg
@@ -100,10 +107,13 @@ def base_candidates(
     spread = math.radians(cfg.ray_spread_deg)
     offsets = np.linspace(-spread, spread, cfg.rays, endpoint=cfg.ray_spread_deg < 180.0)
     offsets = offsets[np.argsort(np.abs(offsets), kind="stable")]
-    radii = np.linspace(cfg.radius_min_m, cfg.radius_max_m, cfg.rings)
+    if cfg.ring_offsets_m is not None:
+        radii = np.maximum(r_src + np.asarray(cfg.ring_offsets_m, dtype=np.float64), MIN_RING_RADIUS_M)
+    else:
+        radii = np.linspace(cfg.radius_min_m, cfg.radius_max_m, cfg.rings)
     radii = radii[np.argsort(np.abs(radii - r_src), kind="stable")]
 
-    phi = np.repeat(phi_src + offsets, cfg.rings)
+    phi = np.repeat(phi_src + offsets, len(radii))
     r = np.tile(radii, cfg.rays)
     ring_poses = np.stack(
         [o[0] + r * np.cos(phi), o[1] + r * np.sin(phi), _wrap_pi(phi + np.pi - beta)], axis=1

@@ -161,7 +161,7 @@ class PlannerConfig:
     # for a contact whose target two hands hold (the box): the hands keep the demo's grasp on either end,
     # so the base stands square to the object as the demo's did, a few degrees and centimetres off at most
     two_hand_candidates: BaseCandidateConfig = BaseCandidateConfig(
-        rings=7, radius_min_m=0.42, radius_max_m=0.72, rays=7, ray_spread_deg=12.0
+        rays=9, ray_spread_deg=16.0, ring_offsets_m=(0.0, -0.03, 0.03, -0.06, 0.06, -0.1, 0.1)
     )
     visibility_gate: bool = False
     fov_margin_deg: float = 5.0
@@ -981,16 +981,26 @@ class TrajectoryPlanner:
     ) -> FloatArray:
         """Joints (N, J) at ``base`` carrying contact ``k``'s two-handed target from where the hands hold it
         to the replay's first targets (:func:`~services.planning.closed_chain.chain_transition`), the torso
-        to the height the start IK ``q_ik`` chose, the head on the object; raises :class:`_Fail`."""
+        to the height the start IK ``q_ik`` chose, the head to the replay's first gaze; raises
+        :class:`_Fail`."""
         primary = state.carried[c.object][0]
         arms = [primary, *state.co_held.get(c.object, {})]
         s0 = self.windows[k][0]
         T_end = {a: delta @ c.T_world_ee[a][s0] for a in arms}
         torso = self.robot.joint_indices(self.robot.spec.torso)
-        head = self.robot.spec.head_camera
-        T_ee_obj = state.carried[c.object][1]
-        p_from = (ee_pose(self.robot, self.data, self._q(base, state.joints), primary) @ T_ee_obj)[:3, 3]
-        p_to = self._gaze(k, delta)[0]
+        # the head turns smoothly from where it looks to where the replay's first frame will look (the
+        # camera rides on the torso, which ends at q_ik's height): tracking the box half a metre in front
+        # of it, the tilt's acceleration ran to 3x its limit
+        head_idx = self._head_idx
+        h0 = state.joints[head_idx]
+        q_end = look_at(self.robot, self.data, q_ik, self.robot.spec.head_camera, self._gaze(k, delta)[0])
+        h1 = q_end[BASE_NQ:][head_idx]
+
+        def look(q: FloatArray, s: float) -> FloatArray:
+            out = q.copy()
+            out[BASE_NQ:][head_idx] = (1.0 - s) * h0 + s * h1
+            return out
+
         check = CheckConfig()
         try:
             return chain_transition(
@@ -1003,7 +1013,7 @@ class TrajectoryPlanner:
                 q_ik[BASE_NQ:][torso],
                 float(self.source.fps),
                 self._replay_ik_config(c),
-                lambda q, s: look_at(self.robot, self.data, q, head, (1.0 - s) * p_from + s * p_to),
+                look,
                 lambda q: not query.in_collision(q),
                 self.v_max,
                 check.acceleration_tol * self.robot.spec.joint_acceleration_limit,
