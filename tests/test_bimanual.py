@@ -162,3 +162,15 @@ def test_source_task_without_a_two_handed_hold_is_single_armed(planned: dict) ->
     lift.gripper["left"] = np.zeros_like(lift.gripper["left"])
     assert not lift.two_handed_out
     assert lift.holding_arms(lift.n_frames - 1) == ["right"]
+
+
+def test_two_handed_approach_points_follow_the_carried_box(planned: dict) -> None:
+    from services.planning.configure import approach_points
+
+    robot, (lift, place) = planned["robot"], planned["source"].contacts
+    up = approach_points(robot, lift)
+    # the lift's window raises the box out of its support: the hands' points rise with it, relative to
+    # where it stood; the place's come down to where it is put
+    assert up[:, 2].max() > 0.1 and up[:, 2].min() > -0.1
+    down = approach_points(robot, place)
+    assert len(down) == len(up) and down[:, 2].max() > 0.1 and abs(down[:, 2].min() - up[:, 2].min()) < 0.03

@@ -26,7 +26,7 @@ from shapely import Polygon, contains_xy
 from services.planning.base_candidates import object_relative_base
 from services.planning.collision_world import scene_collider
 from services.planning.occupancy import OccupancyGrid2D, with_obstacles
-from services.planning.source_task import SourceContact, SourceTask
+from services.planning.source_task import SourceContact, SourceTask, contact_window
 from services.planning.transforms import rot_z, yaw_of
 from services.robots.model import Robot
 from services.scenes.mesh_collision import MeshBody, spheres_collide
@@ -157,12 +157,21 @@ def approach_points(robot: Robot, contact: SourceContact, samples: int = APPROAC
     """Points (M, 3) in the contact's object frame (its pose at the reference frame) that the source hands
     pass through while the object stands at its reference pose: each arm's grasp frame, wrist link and
     their midpoint at ``samples`` frames of that stretch, by forward kinematics of the source robot (the
-    source task's own; the replay keeps these poses relative to the object wherever it is placed)."""
+    source task's own; the replay keeps these poses relative to the object wherever it is placed).
+    A two-handed contact (the box) takes its replayed window (:func:`contact_window`), ``2 samples``
+    frames, relative to the reference pose: the hands carry the object over the support, the whole
+    relocated motion counts (the free-space motions around it are planned anew)."""
     p_ref = contact.T_world_obj_ref[:3, 3]
-    still = np.flatnonzero(np.linalg.norm(contact.T_world_obj[:, :3, 3] - p_ref, axis=1) < APPROACH_STILL_M)
+    two_handed = contact.two_handed_in or contact.two_handed_out
+    still = (
+        np.arange(*contact_window(contact))
+        if two_handed
+        else np.flatnonzero(np.linalg.norm(contact.T_world_obj[:, :3, 3] - p_ref, axis=1) < APPROACH_STILL_M)
+    )
     if not len(still):
         return np.zeros((0, 3))
-    picks = still[np.unique(np.linspace(0, len(still) - 1, samples).round().astype(int))]
+    n_picks = 2 * samples if two_handed else samples
+    picks = still[np.unique(np.linspace(0, len(still) - 1, n_picks).round().astype(int))]
     data = robot.new_data()
     frames = [
         robot.frame_id(f)
@@ -174,7 +183,7 @@ def approach_points(robot: Robot, contact: SourceContact, samples: int = APPROAC
         pin.framesForwardKinematics(robot.model, data, robot.q(contact.base[t], contact.joints[t]))
         p = np.array([data.oMf[f].translation for f in frames]).reshape(-1, 2, 3)
         pts = np.concatenate([p[:, 0], p[:, 1], 0.5 * (p[:, 0] + p[:, 1])])
-        T_obj_world = np.linalg.inv(contact.T_world_obj[t])
+        T_obj_world = np.linalg.inv(contact.T_world_obj_ref if two_handed else contact.T_world_obj[t])
         out.append(pts @ T_obj_world[:3, :3].T + T_obj_world[:3, 3])
     return np.concatenate(out)
 
@@ -434,6 +443,15 @@ def configure_world(
             )
         ):
             failures["unobserved_approach"] += 1
+            continue
+        # two hands carry the object over the support at the demo's height above it: their whole path
+        # must clear the scene (the can standing next to the box's spot on the table)
+        if approach and any(
+            spheres_collide(scene, np.eye(4), approach[k] @ T[:3, :3].T + T[:3, 3], APPROACH_RADIUS_M)
+            for k, T in placement.items()
+            if k in approach and (source.contacts[k].two_handed_in or source.contacts[k].two_handed_out)
+        ):
+            failures["approach_blocked"] += 1
             continue
         # the robot starts clear of the placed objects too (the planner's grids mark them: a bin placed on
         # the demo's path would otherwise stand where the robot starts)
