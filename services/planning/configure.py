@@ -162,7 +162,7 @@ def approach_points(robot: Robot, contact: SourceContact, samples: int = APPROAC
     frames, relative to the reference pose: the hands carry the object over the support, the whole
     relocated motion counts (the free-space motions around it are planned anew)."""
     p_ref = contact.T_world_obj_ref[:3, 3]
-    two_handed = contact.two_handed_in or contact.two_handed_out
+    two_handed = contact.two_handed
     still = (
         np.arange(*contact_window(contact))
         if two_handed
@@ -387,7 +387,7 @@ def configure_world(
     yaw_fields = {
         requests[k].object.name: facing_open_floor(grid, drivable, c)
         for k, c in enumerate(source.contacts)
-        if (c.two_handed_in or c.two_handed_out) and not source.objects[c.object].symmetric
+        if c.two_handed and not source.objects[c.object].symmetric
     }
     configs, failures = sample_configurations(
         [(requests[k].object, regions[k], bodies[k]) for k in order],
@@ -426,7 +426,7 @@ def configure_world(
                 reachable,
                 c,
                 placement[k],
-                TWO_HAND_FAN_RAD if c.two_handed_in or c.two_handed_out else SIDE_FAN_RAD,
+                TWO_HAND_FAN_RAD if c.two_handed else SIDE_FAN_RAD,
             )
             for k, c in enumerate(source.contacts)
             if not source.objects[c.object].symmetric
@@ -449,7 +449,7 @@ def configure_world(
         if approach and any(
             spheres_collide(scene, np.eye(4), approach[k] @ T[:3, :3].T + T[:3, 3], APPROACH_RADIUS_M)
             for k, T in placement.items()
-            if k in approach and (source.contacts[k].two_handed_in or source.contacts[k].two_handed_out)
+            if k in approach and source.contacts[k].two_handed
         ):
             failures["approach_blocked"] += 1
             continue

@@ -715,7 +715,7 @@ class TrajectoryPlanner:
                 p_targets = [(self._reach[a], (dv @ c.T_world_ee[a][s0])[:3, 3]) for a in c.arms]
                 T_obj0 = dv @ c.T_world_obj[0]
                 ref = object_relative_base(c.T_world_obj[0], c.base[0], T_obj0)
-                ring_cfg = cfg.two_hand_candidates if c.two_handed_in or c.two_handed_out else cfg.candidates
+                ring_cfg = cfg.two_hand_candidates if c.two_handed else cfg.candidates
                 cands = base_candidates(p_obj[:2], ref, ring_cfg)
                 if len(variants) > 1:  # each ray from the variant that puts the demo's relative pose nearest
                     cands = cands[in_bearing_sector(cands, p_obj[:2], ref, math.pi / len(variants))]
@@ -1144,21 +1144,7 @@ class TrajectoryPlanner:
             return free(self._q(state.base, jj))
 
         if cand.get("bridge") is not None:  # both hands hold the target: its bridge is the approach
-            start = roll.n
-            bridge = cand["bridge"]
-            self._emit_many(roll, state, np.repeat(state.base[None], len(bridge), axis=0), bridge)
-            state.joints = bridge[-1].copy()
-            roll.segments.append(
-                TrajectorySegment(
-                    "approach",
-                    start,
-                    roll.n,
-                    f"approach: {c.label}",
-                    arms=list(c.arms),
-                    object=c.object,
-                    contact=k,
-                )
-            )
+            self._emit_approach(k, c, state, roll, cand["bridge"], None)
             timings[f"contact{k}_approach"] = time.perf_counter() - t
             return self._replay_and_leave(k, c, cand, state, roll, timings, events, spins, 0)
         j0[head_idx] = goal_j[head_idx]
@@ -1197,10 +1183,24 @@ class TrajectoryPlanner:
         seq[:, head_idx] = goal_j[head_idx]
         if len(tail):
             seq = np.vstack([seq, tail])
-        start = roll.n
         touching = [
             {c.object} if approach_near(self._q(state.base, jj)) else set() for jj in seq
         ]  # the last centimetres before the replayed window, where the demo's hand may touch the target
+        self._emit_approach(k, c, state, roll, seq, touching)
+        timings[f"contact{k}_approach"] = time.perf_counter() - t
+        return self._replay_and_leave(k, c, cand, state, roll, timings, events, spins, len(res.path))
+
+    def _emit_approach(
+        self,
+        k: int,
+        c: SourceContact,
+        state: _State,
+        roll: _Rollout,
+        seq: FloatArray,
+        touching: list[set[str]] | None,
+    ) -> None:
+        """Emit the arm approach ``seq`` (N, J) of contact ``k`` at the parked base as its segment."""
+        start = roll.n
         self._emit_many(roll, state, np.repeat(state.base[None], len(seq), axis=0), seq, touching)
         state.joints = seq[-1].copy()
         roll.segments.append(
@@ -1214,8 +1214,6 @@ class TrajectoryPlanner:
                 contact=k,
             )
         )
-        timings[f"contact{k}_approach"] = time.perf_counter() - t
-        return self._replay_and_leave(k, c, cand, state, roll, timings, events, spins, len(res.path))
 
     def _replay_and_leave(
         self,

@@ -109,6 +109,11 @@ class SourceContact:
         """The target enters the segment carried by two or more hands (the box carried to be put down)."""
         return self.object in self.carried_in and len(self.holding_arms(0)) >= 2
 
+    @property
+    def two_handed(self) -> bool:
+        """Two hands hold the target together in this segment (a closed chain: see ``contact_window``)."""
+        return self.two_handed_in or self.two_handed_out
+
 
 @dataclass
 class SourceSegment:
@@ -266,7 +271,7 @@ def contact_window(c: SourceContact, reach_m: float = APPROACH_WINDOW_M) -> tupl
     arms = [a for a in c.arms if a in c.gripper and a in c.T_world_ee]
     if not arms:
         return 0, n
-    if c.two_handed_in or c.two_handed_out:
+    if c.two_handed:
         # two hands on one object form a closed chain: the demo's own motion keeps them on it, from the
         # grasp to the segment's end (the lift, into the demo's carrying posture) and from the segment's
         # start to the release (the place); the planner drives and bridges with the hands held rigidly
