@@ -152,6 +152,7 @@ REPLAY_ROT_TOL_RAD = 1e-3
 
 # beyond an arm's reach bound by this much a start target is skipped (IK converges within 1 mm)
 REACH_SLACK_M = 0.005
+RETREAT_RELEASED_MARGIN_M = 0.01  # the retreat's clearance from the object just let go of (_retreat)
 
 
 @dataclass(frozen=True)
@@ -1314,7 +1315,11 @@ class TrajectoryPlanner:
         j0 = state.joints.copy()
         # only the acting arms move, the base parked: the pairs they do not move were checked just now
         arms = frozenset(j for a in c.arms for j in robot.spec.arms[a].joints)
-        query = self._query(state, 0.0, moving=arms)
+        # past the zone where the hands may touch what they let go of, they keep RETREAT_RELEASED_MARGIN_M
+        # from it (penetration only left a finger's convex hull, what the checker collides, 3 mm in the box)
+        query = self._query(
+            state, RETREAT_RELEASED_MARGIN_M if near_ignore else 0.0, moving=arms, scene_margin_m=0.0
+        )
 
         def valid(x: FloatArray) -> bool:
             jj = j0.copy()
