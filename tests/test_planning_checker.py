@@ -272,10 +272,12 @@ def test_valid_trajectory_passes(
         "acceleration",
         "base_limits",
         "replay_ee",
+        "closed_chain",
         "camera",
         "visibility",
     }
     assert not any(report.counts.values())
+    assert report.chain_frames == 0  # one hand acts: no closed chain
     assert report.max_ee_pos_err_m < 1e-4 and report.max_ee_rot_err_deg < 0.01
     # the box's centre seen by the pinhole model in pinocchio's head camera poses: all but the last frames
     nav = valid.segments[0]
