@@ -9,8 +9,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from api.demos import DemoInvalid
 from services.demo.problems import format_loc
-from shared.demos import DemoInvalid
 from shared.jobs import JobConflict, JobNotFound
 from shared.storage import StorageUnavailable
 

@@ -16,7 +16,7 @@ from typing import Any
 from fastapi import HTTPException
 from fastapi.concurrency import run_in_threadpool
 
-from shared.demos import inspect_archive
+from api.demos import inspect_archive
 
 _lock = threading.Lock()
 _pool: tuple[int, ProcessPoolExecutor] | None = None
@@ -50,7 +50,7 @@ atexit.register(shutdown)
 
 
 async def inspect(archive: Path, scratch: Path, processes: int) -> tuple[str, dict[str, Any]]:
-    """:func:`shared.demos.inspect_archive` in the pool (``processes`` > 0) or in a thread (0)."""
+    """:func:`api.demos.inspect_archive` in the pool (``processes`` > 0) or in a thread (0)."""
     if processes <= 0:
         return await run_in_threadpool(inspect_archive, archive, scratch)
     loop = asyncio.get_running_loop()

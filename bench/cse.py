@@ -69,12 +69,17 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
     into ``traj_dir`` and returns ``planning.json``'s content."""
     from services.planning.checker import TrajectoryChecker
     from services.planning.configure import configure_world, source_approaches, torso_height_windows
-    from services.planning.planner import TrajectoryPlanner, base_radius, build_planning_world, swept_radius
+    from services.planning.planner import (
+        PlannerConfig,
+        TrajectoryPlanner,
+        base_radius,
+        build_planning_world,
+        swept_radius,
+    )
     from services.planning.source_task import SourceTask
     from services.planning.trajectory import PlanFailure
     from services.robots.model import load_robot
-    from shared.spec import CSESpec, PlanningSpec
-    from workers.stages.plan import planner_config
+    from services.spec import CSESpec, PlanningSpec
 
     root = args.demo
     if not (root / "recon" / "source_task" / "source_task.json").exists():
@@ -82,8 +87,8 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
     source = SourceTask.load(root / "recon" / "source_task")
     robot = load_robot(args.robot)
     planning = PlanningSpec() if args.policy is None else PlanningSpec(policy=args.policy)
-    cfg_on = planner_config(planning, CSESpec())
-    cfg_off = planner_config(planning)
+    cfg_on = PlannerConfig.from_spec(planning, CSESpec())
+    cfg_off = PlannerConfig.from_spec(planning)
     if args.layout == 0:
         world, mesh, frontier = source_world(root / "recon", robot, cfg_off)
         start_near = source.driven_base

@@ -41,7 +41,7 @@ def main() -> int:
     from rich.console import Console
 
     from services.demo.sim.record import RecordConfig, record_demo
-    from shared.spec import TaskSpec, example_spec
+    from services.spec import TaskSpec, example_spec
     from wanda.local_run import run_job
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -51,7 +51,7 @@ def reconstruct(bundle_dir: Path, overrides: dict[str, Any], out: Path) -> Path:
     spec); returns ``out``."""
     from services.demo.reader import open_bundle
     from services.robots.model import load_robot
-    from shared.spec import ReconstructionSpec
+    from services.spec import ReconstructionSpec
     from workers.stages.reconstruct import reconstruct_source_world
 
     spec = ReconstructionSpec.model_validate(overrides)
@@ -160,7 +160,7 @@ def main() -> None:
     from services.rendering.image_metrics import ViewStats, ssim_map
     from services.rendering.splats import load_splat_scene
     from services.robots.model import load_robot
-    from shared.spec import RenderSpec
+    from services.spec import RenderSpec
     from workers.stages.render import render_config
 
     gt_dir = args.ground_truth or args.bundle.with_name(args.bundle.name + ".groundtruth")

@@ -49,7 +49,7 @@ def _reconstruct(root: Path) -> None:
     """The reconstruct stage's source-world files for ``root/bundle`` into ``root/recon``."""
     from services.demo.reader import open_bundle
     from services.robots.model import load_robot
-    from shared.spec import ReconstructionSpec
+    from services.spec import ReconstructionSpec
     from workers.stages.reconstruct import reconstruct_source_world
 
     with open_bundle(root / "bundle") as b:
@@ -110,7 +110,8 @@ def nav_visible_fraction(traj: Any, planner: Any) -> float:
             continue
         T = traj.cameras[cam][s.start : s.end]
         p_obj = traj.objects[s.object][s.end - 1, :3, 3]
-        vis, _ = step_visibility(T[:, :3, 3], T[:, :3, 2], p_obj, planner.vis_cfg, planner.world.raycaster)
+        vis_cfg = planner.ctx.vis_cfg
+        vis, _ = step_visibility(T[:, :3, 3], T[:, :3, 2], p_obj, vis_cfg, planner.world.raycaster)
         seen += int(vis.sum())
         total += len(vis)
     return seen / total if total else float("nan")

@@ -63,7 +63,7 @@ def _mode(
     from services.rendering.foreground import Light
     from services.rendering.trajectory_render import TrajectoryRenderer
     from services.rendering.video import CameraVideoWriter
-    from shared.spec import RenderSpec
+    from services.spec import RenderSpec
     from workers.stages.render import render_config
 
     rs = RenderSpec(resolution=mode)
@@ -138,7 +138,7 @@ def main() -> None:
     from services.planning.trajectory import Trajectory, resample
     from services.rendering.splats import load_splat_scene
     from services.robots.model import load_robot
-    from shared.spec import RenderSpec, TaskSpec
+    from services.spec import RenderSpec, TaskSpec
     from workers.stages.plan import world_ids
 
     if args.trajectory is not None:

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from shared.models import Base
+
+T = TypeVar("T")
+U = TypeVar("U")
 
 
 def make_engine(url: str, **kwargs: Any) -> Engine:
@@ -60,3 +64,19 @@ def transaction(factory: sessionmaker[Session]) -> Iterator[Session]:
     with factory() as session, session.begin():
         session.connection(execution_options={"wanda_write": True})
         yield session
+
+
+def insert_or_get(
+    factory: sessionmaker[Session], insert: Callable[[Session], T], find: Callable[[], U | None]
+) -> tuple[T | U, bool]:
+    """``(insert(session), True)`` in one :func:`transaction`, or, when a unique constraint refuses the
+    insert (a parallel request with the same key won the race), ``(find(), False)``: the row that won.
+    Re-raises the integrity error when ``find`` finds nothing (the insert broke some other constraint)."""
+    try:
+        with transaction(factory) as s:
+            return insert(s), True
+    except IntegrityError:
+        found = find()
+        if found is None:
+            raise
+        return found, False

@@ -12,11 +12,10 @@ from typing import Any
 
 from sqlalchemy import bindparam, func, select, update
 from sqlalchemy.engine import Connection
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from shared import states
-from shared.db import transaction
+from shared.db import insert_or_get, transaction
 from shared.dispatch import Dispatcher, flush_outbox
 from shared.models import Artifact, Event, Job, Outbox, Shard, ShardExecution, Stage, utcnow
 from shared.pipeline import stages_of
@@ -75,31 +74,34 @@ def create_job(
         existing = _by_idempotency_key(factory, tenant_id, idempotency_key)
         if existing is not None:
             return _same_request(existing, demo_id, spec, pipeline)
-    try:
-        with transaction(factory) as s:
-            job = Job(
-                tenant_id=tenant_id,
-                demo_id=demo_id,
-                spec=spec,
-                pipeline=pipeline,
-                idempotency_key=idempotency_key,
-            )
-            s.add(job)
-            s.flush()
-            for i, d in enumerate(defs):
-                s.add(Stage(job_id=job.id, name=d.name, position=i, queue=d.queue))
-            box = Outbox(kind="advance", ref_id=job.id, queue=defs[0].queue)
-            s.add(box)
-            emit(s, job.id, "job", status="queued")
-            s.flush()
-            job_id, box_id = job.id, box.id
-    except IntegrityError:
-        if idempotency_key is None:
-            raise
-        existing = _by_idempotency_key(factory, tenant_id, idempotency_key)
-        if existing is None:
-            raise
-        return _same_request(existing, demo_id, spec, pipeline)
+
+    def insert(s: Session) -> tuple[str, int]:
+        job = Job(
+            tenant_id=tenant_id,
+            demo_id=demo_id,
+            spec=spec,
+            pipeline=pipeline,
+            idempotency_key=idempotency_key,
+        )
+        s.add(job)
+        s.flush()
+        for i, d in enumerate(defs):
+            s.add(Stage(job_id=job.id, name=d.name, position=i, queue=d.queue))
+        box = Outbox(kind="advance", ref_id=job.id, queue=defs[0].queue)
+        s.add(box)
+        emit(s, job.id, "job", status="queued")
+        s.flush()
+        return job.id, box.id
+
+    def raced() -> Job | None:  # the same key raced in from a parallel request
+        return None if idempotency_key is None else _by_idempotency_key(factory, tenant_id, idempotency_key)
+
+    inserted, created = insert_or_get(factory, insert, raced)
+    if not created:
+        assert isinstance(inserted, Job)
+        return _same_request(inserted, demo_id, spec, pipeline)
+    assert isinstance(inserted, tuple)
+    job_id, box_id = inserted
     flush_outbox(factory, dispatcher, [box_id])
     return Created(job_id, True)
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from shared.spec import STAGE_ORDER
+from services.spec import STAGE_ORDER
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,7 @@ class UnknownPipelineError(ValueError):
 
 
 def stages_of(pipeline: str, stop_after: str | None = None) -> tuple[StageDef, ...]:
-    """The stages of ``pipeline``, cut after ``stop_after`` (a name of :data:`shared.spec.STAGE_ORDER`);
+    """The stages of ``pipeline``, cut after ``stop_after`` (a name of :data:`services.spec.STAGE_ORDER`);
     a stage that has not landed yet cuts after the last landed stage before it."""
     try:
         defs = PIPELINES[pipeline]

@@ -179,7 +179,7 @@ def planned_job(recorded_demo: tuple[Path, Path], tmp_path_factory: pytest.TempP
     Rendering is kept small: 2 fps, two cameras, policy resolution, depth on."""
     from rich.console import Console
 
-    from shared.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
+    from services.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
     from wanda.local_run import run_job
 
     bundle_dir, _ = recorded_demo

@@ -99,7 +99,7 @@ def test_record_rejects_nonpositive_numbers(argv: list[str], tmp_path: Path) -> 
 
 
 def test_spec_example_scales_with_flags() -> None:
-    from shared.spec import TaskSpec, example_spec
+    from services.spec import TaskSpec, example_spec
 
     res = wanda(
         "spec", "example", "--trajectories-per-scene", "3", "--resolution", "full", "--render-fps", "10"

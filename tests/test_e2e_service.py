@@ -18,7 +18,7 @@ import pytest
 
 from services.demo.lerobot_dataset import open_episode
 from services.demo.media import probe_video
-from shared.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
+from services.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
 from tests.distributed import Cluster
 from tests.live import ROOT, Server
 

@@ -41,7 +41,7 @@ from services.expansion.geometry import (
     start_yaw,
     stratified_cone_starts,
 )
-from services.planning.transforms import base_matrix, invert, pose, pose_error, yaw_pose
+from services.geometry.transforms import base_matrix, invert, pose, pose_error, yaw_pose
 
 FAST = settings(max_examples=60, deadline=None)
 

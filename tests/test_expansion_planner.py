@@ -26,18 +26,17 @@ from services.expansion.config import (
     NavStartConeConfig,
     ObjectStateConfig,
 )
-from services.expansion.drift import min_jerk
 from services.expansion.robot_state import graduated_arm_sigmas
+from services.geometry.motion import min_jerk
+from services.geometry.transforms import base_matrix, invert, pose_error, wrap_angle, yaw_pose
 from services.planning.checker import TrajectoryChecker
 from services.planning.planner import PlannerConfig, PlanningWorld, TrajectoryPlanner, build_planning_world
 from services.planning.source_task import ContactInput, SourceSegment, SourceTask, assemble_source_task
 from services.planning.trajectory import Trajectory, TrajectorySegment
-from services.planning.transforms import base_matrix, invert, pose_error, wrap_angle, yaw_pose
 from services.robots.ik import IKConfig, solve_ik
 from services.robots.kinematics import ee_pose
 from services.robots.model import Robot, load_robot
-from shared.spec import CSESpec, ObjectStateExpansionSpec, PlanningSpec, Range
-from workers.stages.plan import planner_config
+from services.spec import CSESpec, ObjectStateExpansionSpec, PlanningSpec, Range
 
 FPS = 10.0
 TABLE_TOP_Z = 0.75
@@ -371,20 +370,20 @@ def test_same_seed_same_trajectory(plan: Plan) -> None:
 
 
 def test_spec_maps_onto_the_planner_config() -> None:
-    cfg = planner_config(PlanningSpec(), CSESpec())
+    cfg = PlannerConfig.from_spec(PlanningSpec(), CSESpec())
     assert cfg.cse is not None and cfg.cse.object_state is not None
     assert cfg.cse.object_state.yaw_range_rad == pytest.approx((math.radians(-20.0), math.radians(20.0)))
     assert cfg.cse.nav_start_cone is not None and cfg.cse.nav_start_cone.half_angle_rad == pytest.approx(
         math.radians(30.0)
     )
-    assert planner_config(PlanningSpec(), CSESpec(enabled=False)).cse is None
-    assert planner_config(PlanningSpec()).cse is None
+    assert PlannerConfig.from_spec(PlanningSpec(), CSESpec(enabled=False)).cse is None
+    assert PlannerConfig.from_spec(PlanningSpec()).cse is None
     spec = CSESpec(
         object_state_expansion=ObjectStateExpansionSpec(enabled=False, x_range_m=Range(min=-0.2, max=0.1))
     )
-    mapped = planner_config(PlanningSpec(), spec).cse
+    mapped = PlannerConfig.from_spec(PlanningSpec(), spec).cse
     assert mapped is not None and mapped.object_state is None and mapped.arm_drift is not None
-    ose = planner_config(
+    ose = PlannerConfig.from_spec(
         PlanningSpec(),
         CSESpec(object_state_expansion=ObjectStateExpansionSpec(x_range_m=Range(min=-0.2, max=0.1))),
     ).cse

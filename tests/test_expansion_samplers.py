@@ -21,7 +21,7 @@ from services.expansion.config import (
     expansion_type,
 )
 from services.expansion.cycloid import cone_cycloid_at, cone_cycloid_path, sample_cone_cycloid_start
-from services.expansion.drift import drift_envelope, drift_frames, min_jerk, smooth_ease_out
+from services.expansion.drift import drift_envelope, drift_frames, smooth_ease_out
 from services.expansion.geometry import ExpansionError
 from services.expansion.object_state import ObjectPoseCheck, expand_object_state, replay_check_indices
 from services.expansion.robot_state import (
@@ -31,7 +31,8 @@ from services.expansion.robot_state import (
     graduated_arm_sigmas,
     start_yaw_candidates,
 )
-from services.planning.transforms import pose_error, yaw_pose
+from services.geometry.motion import min_jerk
+from services.geometry.transforms import pose_error, yaw_pose
 from services.robots.ik import IKConfig
 from services.robots.kinematics import ee_pose
 from services.robots.model import load_robot

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 from services.demo.lerobot_dataset import open_episode
 from services.demo.media import probe_video
 from services.planning.trajectory import Trajectory, resample
-from shared.spec import TaskSpec
+from services.spec import TaskSpec
 
 
 def _datasets(job: dict) -> dict[tuple[str, str], Path]:

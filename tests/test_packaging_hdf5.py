@@ -23,7 +23,7 @@ from services.packaging.hdf5 import HDF5_FILE, Hdf5Writer, obs_key
 from services.planning.source_task import SourceTask
 from services.planning.trajectory import Trajectory, TrajectorySegment
 from services.rendering.video import CameraVideoWriter
-from shared.spec import TaskSpec
+from services.spec import TaskSpec
 from shared.storage import LocalStorage
 from workers.stages.base import ShardContext, artifact_key
 from workers.stages.package import PackageStage

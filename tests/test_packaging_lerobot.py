@@ -15,6 +15,7 @@ from bundle_factory import smooth_rgb
 
 from services.demo.lerobot_dataset import open_episode
 from services.demo.media import iter_video
+from services.geometry.transforms import base_velocities
 from services.packaging.dataset import LeRobotVersion, create_writer
 from services.packaging.episodes import Episode, action_names, episode_from_trajectory, state_names
 from services.packaging.features import (
@@ -28,7 +29,6 @@ from services.packaging.lerobot_v2 import LeRobotV2Writer
 from services.packaging.lerobot_v3 import LeRobotV3Writer
 from services.packaging.stats import PixelHistogram, sample_indices, vector_stats
 from services.planning.trajectory import Trajectory, TrajectorySegment
-from services.planning.transforms import base_velocities
 from services.rendering.video import CameraVideoWriter, DepthVideoWriter, read_depth_video
 
 FPS = 10

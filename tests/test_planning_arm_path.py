@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from services.demo.sim.motion import trapezoid_duration
+from services.geometry.motion import trapezoid_duration
 from services.planning.arm_path import (
     FloatArray,
     JointPathConfig,

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from services.demo.sim.motion import trapezoid_duration, wrap_angle
+from services.geometry.motion import trapezoid_duration, wrap_angle
+from services.geometry.transforms import base_velocities, cumulative_yaw, path_length_xy
 from services.planning.base_path import BasePathConfig, plan_base_path, retime_base_path
 from services.planning.occupancy import OccupancyGrid2D, PlanningInputError, occupancy_from_mesh
-from services.planning.transforms import base_velocities, cumulative_yaw, path_length_xy
 
 RES = 0.05
 ORIGIN = -3.5

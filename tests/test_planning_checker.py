@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from services.demo.sim.motion import min_jerk, trapezoid_duration, trapezoid_progress
+from services.geometry.motion import min_jerk, trapezoid_duration, trapezoid_progress
 from services.planning.checker import (
     CheckConfig,
     CheckReport,

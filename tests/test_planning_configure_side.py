@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from services.geometry.transforms import yaw_pose
 from services.planning.configure import SIDE_FAN_RAD, demo_side_reachable, drivable_region, reachable_from
 from services.planning.occupancy import OccupancyGrid2D, _clearance
-from services.planning.transforms import yaw_pose
 
 RES = 0.05
 ROBOT_R = 0.3

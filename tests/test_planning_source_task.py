@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from services.geometry.transforms import yaw_pose
 from services.planning.source_task import (
     ContactInput,
     SourceSegment,
@@ -12,7 +13,6 @@ from services.planning.source_task import (
     assemble_source_task,
     contact_window,
 )
-from services.planning.transforms import yaw_pose
 
 
 def _contact(

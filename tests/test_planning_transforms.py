@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from services.planning.transforms import (
+from services.geometry.transforms import (
     base_matrix,
     base_of_matrix,
     contact_transform,

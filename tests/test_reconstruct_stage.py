@@ -16,7 +16,7 @@ from services.reconstruction.completion import planning_meshes
 from services.reconstruction.metrics import mesh_surface_distance
 from services.reconstruction.objects import object_pose_errors
 from services.rendering.splat_ply import read_splats_ply
-from shared.spec import ReconstructionSpec, ScenesSpec, TaskSpec
+from services.spec import ReconstructionSpec, ScenesSpec, TaskSpec
 from wanda.local_run import run_job
 
 

@@ -26,7 +26,7 @@ from services.rendering.image_metrics import ViewStats
 from services.rendering.splat_ply import read_splats_ply
 from services.rendering.splats import load_splat_scene, scene_from_ply_dict
 from services.robots.model import load_robot
-from shared.spec import ReconstructionSpec, RenderSpec
+from services.spec import ReconstructionSpec, RenderSpec
 from workers.stages.reconstruct import reconstruct_source_world
 from workers.stages.render import render_config
 

@@ -32,11 +32,11 @@ import trimesh
 
 from services.demo.reader import open_bundle
 from services.demo.sim.record import load_ground_truth
+from services.geometry.transforms import invert
 from services.reconstruction.camera_poses import camera_trajectories
 from services.reconstruction.icp import (
     estimate_normals,
     point_to_plane_icp,
-    rigid_inverse,
     rotation_angle_deg,
     rotation_from_rotvec,
     transform_points,
@@ -103,10 +103,10 @@ def test_icp_recovers_a_known_transform_of_a_box() -> None:
     target = box_surface(6000, rng)
     normals = estimate_normals(target, viewpoints=target * 3.0)  # viewpoints outside: outward normals
     T_target_source = pose((0.06, -0.09, 0.11), (0.02, -0.015, 0.01))
-    source = transform_points(rigid_inverse(T_target_source), box_surface(2500, rng))
+    source = transform_points(invert(T_target_source), box_surface(2500, rng))
     source += rng.normal(0.0, 0.001, source.shape)
     res = point_to_plane_icp(source, target, normals)
-    E = res.T_target_source @ rigid_inverse(T_target_source)
+    E = res.T_target_source @ invert(T_target_source)
     assert float(rotation_angle_deg(E[:3, :3])) < 0.1
     assert np.linalg.norm(E[:3, 3]) < 0.001
     assert res.fitness > 0.95 and res.degenerate_directions == 0 and res.converged
@@ -138,7 +138,7 @@ def test_icp_locked_axis_keeps_a_cylinders_spin_and_solves_the_rest() -> None:
     target, normals = cylinder_surface(6000, rng)
     T_target_source = pose((0.04, -0.03, 0.35), (0.006, -0.004, 0.003))  # 20 deg spin, 2.9 deg tilt
     src, _ = cylinder_surface(2000, rng)
-    source = transform_points(rigid_inverse(T_target_source), src) + rng.normal(0.0, 0.0005, src.shape)
+    source = transform_points(invert(T_target_source), src) + rng.normal(0.0, 0.0005, src.shape)
     free = point_to_plane_icp(source, target, normals)
     assert free.degenerate_directions >= 1  # the spin is unobservable
     locked = point_to_plane_icp(source, target, normals, locked_rotation_axes=[(0.0, 0.0, 1.0)])
@@ -148,7 +148,7 @@ def test_icp_locked_axis_keeps_a_cylinders_spin_and_solves_the_rest() -> None:
     axis_true = T_target_source[:3, :3].T @ np.array([0.0, 0.0, 1.0])  # the source's axis, source frame
     assert np.degrees(np.arccos(np.clip((R @ axis_true)[2], -1, 1))) < 0.2
     # ... the axis position too (the source axis passes through the target's axis) ...
-    c_src = transform_points(rigid_inverse(T_target_source), [[0.0, 0.0, 0.0]])
+    c_src = transform_points(invert(T_target_source), [[0.0, 0.0, 0.0]])
     assert np.linalg.norm(transform_points(locked.T_target_source, c_src)[0, :2]) < 0.001
     # ... and there is no spin about the axis
     x = R @ (T_target_source[:3, :3].T @ np.array([1.0, 0.0, 0.0]))
@@ -296,7 +296,7 @@ def test_recorded_can_mesh_matches_ground_truth(can: tuple[ObjectTrack, Any, dic
     seen = np.zeros(len(gt_world), dtype=bool)
     for i in range(0, len(track.frames), 5):
         k = int(track.frames[i])
-        T_gt_k = gt["T_world_obj/cola_can"][k] @ rigid_inverse(T_world_obj_gt)
+        T_gt_k = gt["T_world_obj/cola_can"][k] @ invert(T_world_obj_gt)
         for cam, info in bundle.manifest.cameras.items():
             mask = bundle.mask(cam, "cola_can", k)
             if mask is not None and mask.any():

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from services.demo.reader import Bundle, open_bundle
-from services.demo.sim.motion import wrap_angle
 from services.demo.sim.record import ENCODER_NOISE_RAD, load_ground_truth
 from services.demo.sim.sensors import OdometryNoise
 from services.demo.states import StatesTable
+from services.geometry.motion import wrap_angle
 from services.reconstruction.camera_poses import (
     ReconstructionInputError,
     base_poses,

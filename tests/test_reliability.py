@@ -20,9 +20,9 @@ import redis
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from api.demos import register_demo
 from shared.celery_dispatch import CeleryDispatcher
 from shared.context import AppContext
-from shared.demos import register_demo
 from shared.jobs import cancel_job, create_job, retry_job
 from shared.models import Artifact, Event, Job, Shard, ShardExecution, Tenant
 from tests.distributed import Cluster, wait_for
@@ -453,7 +453,7 @@ def test_real_plan_and_render_shards_survive_killed_workers(
     replacement mid render shard. Each killed shard runs exactly once more, on another worker; nothing
     under the job changes after it succeeded; storage and artifact rows agree byte for byte. Heartbeat
     timeout 20 s: the engine's numeric kernels may hold the GIL for seconds."""
-    from shared.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
+    from services.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
     from wanda.local_run import archive_folder
 
     redis.Redis.from_url(redis_url).flushdb()

@@ -19,7 +19,7 @@ from services.rendering.splats import load_splat_scene
 from services.rendering.trajectory_render import TrajectoryRenderer
 from services.rendering.video import concat_videos, read_depth_video
 from services.robots.model import load_robot
-from shared.spec import TaskSpec
+from services.spec import TaskSpec
 from workers.stages.plan import world_ids
 from workers.stages.render import randomization_seed, render_config
 

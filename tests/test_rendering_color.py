@@ -20,7 +20,7 @@ from services.rendering.color import (
     light_direction_world,
     sample_domain_randomization,
 )
-from shared.spec import DomainRandomizationSpec, Range
+from services.spec import DomainRandomizationSpec, Range
 
 
 def _random_rgb(shape: tuple[int, ...], seed: int = 0) -> np.ndarray:

@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from shared.spec import (
+from services.spec import (
     EXAMPLE_TASKS,
     FULL_HEAD_RESOLUTION,
     FULL_WRIST_RESOLUTION,

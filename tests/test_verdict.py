@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
+from services.spec import TaskSpec
 from shared.context import AppContext
 from shared.jobs import JobConflict, create_job, get_job, job_status, retry_job
-from shared.spec import TaskSpec
 from tests import test_jobs
 from tests.test_jobs import _run
 from workers.embedded import InProcessExecutor

@@ -17,7 +17,6 @@ from services.demo.sim.layout import (
     DINING_TABLE,
     SIDE_TABLE,
     LayoutError,
-    Material,
     Part,
     WorldLayout,
     house_layout,
@@ -28,7 +27,6 @@ from services.demo.sim.meshes import (
     object_mesh,
     object_textured_mesh,
     scene_arrays,
-    write_obj,
 )
 from services.demo.sim.textures import (
     TEXTURE_SPECS,
@@ -38,6 +36,7 @@ from services.demo.sim.textures import (
     sample_texture,
     texture_dir,
 )
+from services.scenes.textured_mesh import Material, write_obj
 
 LAYOUTS = (0, 1, 2, 3, 4, 5)
 

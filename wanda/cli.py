@@ -178,7 +178,7 @@ def _admin_create_key(args: argparse.Namespace) -> int:
 def _load_spec(path: str | None) -> dict:
     from pydantic import ValidationError
 
-    from shared.spec import TaskSpec
+    from services.spec import TaskSpec
 
     if path is None:
         return TaskSpec().model_dump(mode="json")
@@ -204,7 +204,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _spec_example(args: argparse.Namespace) -> int:
-    from shared.spec import example_spec
+    from services.spec import example_spec
 
     try:
         spec = example_spec(args.task)
@@ -277,7 +277,7 @@ def _read_spec_file(path: str | None) -> dict | None:
     from pydantic import ValidationError
 
     from services.demo.problems import format_loc
-    from shared.spec import TaskSpec
+    from services.spec import TaskSpec
 
     try:
         raw = json.loads(Path(path).read_text())

@@ -18,8 +18,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from sqlalchemy import select
 
+from api.demos import register_demo
 from shared.db import transaction
-from shared.demos import register_demo
 from shared.jobs import create_job, get_job, job_view, list_artifacts
 from shared.models import Tenant
 from shared.settings import Settings

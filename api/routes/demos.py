@@ -13,9 +13,9 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 
 from api import inspect_pool
+from api.demos import demo_view, find_demo, register_demo
 from api.deps import DB, Ctx, TenantId
 from api.upload import receive_archive
-from shared.demos import demo_view, find_demo, register_demo
 from shared.models import Demo
 
 router = APIRouter(prefix="/v1/demos", tags=["demos"])

@@ -21,6 +21,7 @@ from sqlalchemy.orm import selectinload
 from sse_starlette import EventSourceResponse
 
 from api.deps import DB, Ctx, TenantId
+from services.spec import TaskSpec, check_robots
 from shared.jobs import (
     JobNotFound,
     cancel_job,
@@ -33,7 +34,6 @@ from shared.jobs import (
     retry_job,
 )
 from shared.models import Demo, Event, Job
-from shared.spec import TaskSpec, check_robots
 from shared.states import TERMINAL
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])

@@ -17,11 +17,14 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from services.expansion.geometry import ExpansionError
+
+if TYPE_CHECKING:
+    from services.spec import CSESpec
 
 OBJECT_STATE = "object_state"
 NAV_START_CONE = "nav_start_cone"
@@ -149,6 +152,58 @@ class CSEConfig:
             APPROACH_CYCLOID: self.approach_cycloid,
         }[kind]
         return 0.0 if sub is None else float(sub.probability)
+
+    @classmethod
+    def from_spec(cls, cse: CSESpec) -> CSEConfig:
+        """The expansions the task spec's ``cse`` section asks for (one disabled there: None here),
+        field by field; angles given in degrees there are radians here."""
+        o = cse.object_state_expansion
+        r = cse.robot_state_expansion
+        n, d, a = r.nav_start_cone, r.arm_drift, r.approach_cycloid
+        return cls(
+            object_state=ObjectStateConfig(
+                probability=o.probability,
+                x_range_m=(o.x_range_m.min, o.x_range_m.max),
+                y_range_m=(o.y_range_m.min, o.y_range_m.max),
+                z_range_m=(o.z_range_m.min, o.z_range_m.max),
+                yaw_range_rad=(math.radians(o.yaw_range_deg.min), math.radians(o.yaw_range_deg.max)),
+                frame=o.frame,
+                candidates=o.candidates,
+                ik_seeds=o.ik_seeds,
+                eps_p_m=o.eps_p_m,
+                eps_R_rad=math.radians(o.eps_R_deg),
+                replay_check_frames=o.replay_check_frames,
+            )
+            if o.enabled
+            else None,
+            nav_start_cone=NavStartConeConfig(
+                probability=n.probability,
+                radius_m=n.radius_m,
+                half_angle_rad=math.radians(n.half_angle_deg),
+                attempts=n.attempts,
+            )
+            if n.enabled
+            else None,
+            arm_drift=ArmDriftConfig(
+                probability=d.probability,
+                sigma_rad=tuple(d.sigma_rad),
+                max_rad=d.max_rad,
+                recovery_s=d.recovery_s,
+                attempts=d.attempts,
+            )
+            if d.enabled
+            else None,
+            approach_cycloid=ApproachCycloidConfig(
+                probability=a.probability,
+                half_angle_rad=math.radians(a.half_angle_deg),
+                start_distance_m=(a.start_distance_m.min, a.start_distance_m.max),
+                eps_p_m=a.eps_p_m,
+                eps_R_rad=math.radians(a.eps_R_deg),
+                attempts=a.attempts,
+            )
+            if a.enabled
+            else None,
+        )
 
 
 class CSERun:

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
 from services.expansion.geometry import ExpansionError
-from services.planning.transforms import pose
+from services.geometry.transforms import pose
 
 FloatArray = NDArray[np.float64]
 

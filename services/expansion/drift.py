@@ -18,7 +18,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from services.expansion.geometry import ExpansionError
-from services.planning.transforms import invert
+from services.geometry.motion import MIN_JERK_PEAK, min_jerk
+from services.geometry.transforms import invert
 
 FloatArray = NDArray[np.float64]
 
@@ -136,14 +137,8 @@ def carried_object_pose(
 # --------------------------------------------------------------------------------------------------
 
 # peak |w'| and |w''| of the unit profiles below, per unit amplitude and unit duration
-_MIN_JERK_PEAK_V, _MIN_JERK_PEAK_A = 1.875, 10.0 / math.sqrt(3.0)
+_MIN_JERK_PEAK_V, _MIN_JERK_PEAK_A = MIN_JERK_PEAK, 10.0 / math.sqrt(3.0)
 _EASE_OUT_PEAK_V, _EASE_OUT_PEAK_A = 16.0 / 9.0, 12.0
-
-
-def min_jerk(s: ArrayLike) -> FloatArray:
-    """``10 s^3 - 15 s^4 + 6 s^5`` on s in [0, 1] (clipped): rest to rest, zero acceleration at both ends."""
-    x = np.clip(np.asarray(s, dtype=np.float64), 0.0, 1.0)
-    return np.asarray(x**3 * (10.0 - 15.0 * x + 6.0 * x * x))
 
 
 def smooth_ease_out(s: ArrayLike) -> FloatArray:

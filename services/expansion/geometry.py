@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from services.planning.transforms import invert, pose, rot_z, wrap_angle
+from services.geometry.transforms import invert, pose, rot_z, wrap_angle
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -171,7 +171,7 @@ def ose_accepted(
     ``position_errors`` (..., K) are ``||p^{E_k,*}_W - p^{E_k}_W||`` (m) and ``rotation_errors`` (..., K)
     the angles ``arccos((tr(R^{E_k,*T}_W R^{E_k}_W) - 1) / 2)`` (rad) of the IK-achieved versus target
     EE poses, one column per tracked arm ``k in K`` (compute both with
-    :func:`services.planning.transforms.pose_error`); leading axes index candidates. ``collision_free``
+    :func:`services.geometry.transforms.pose_error`); leading axes index candidates. ``collision_free``
     (...) is the collision flag. ``eps_p``/``eps_R`` are scalars or per-arm (K,) thresholds. A NaN error
     (IK gave nothing) rejects; an empty arm set ``K`` leaves only the collision test (an empty product
     is 1). Returns a bool array of the leading shape.

@@ -32,7 +32,7 @@ from services.expansion.geometry import (
     sample_object_perturbation,
     select_ose_candidate,
 )
-from services.planning.transforms import invert, pose_error
+from services.geometry.transforms import invert, pose_error
 from services.robots.ik import IKConfig, solve_ik, solve_ik_multiseed
 from services.robots.kinematics import ee_pose
 from services.robots.model import FloatArray, Robot

@@ -41,14 +41,15 @@ from services.expansion.config import (
     NavStartConeConfig,
 )
 from services.expansion.cycloid import cone_cycloid_at, sample_cone_cycloid_start
-from services.expansion.drift import drift_envelope, drift_frames, min_jerk, sample_drift_offset
+from services.expansion.drift import drift_envelope, drift_frames, sample_drift_offset
 from services.expansion.geometry import (
     co_rotation_yaw,
     rotate_base_about,
     sample_cone_start,
     start_yaw,
 )
-from services.planning.transforms import pose_error, wrap_angle
+from services.geometry.motion import min_jerk
+from services.geometry.transforms import pose_error, wrap_angle
 from services.robots.ik import IKConfig, solve_ik
 from services.robots.kinematics import ee_pose
 from services.robots.model import FloatArray, Robot

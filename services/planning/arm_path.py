@@ -17,12 +17,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from services.demo.sim.motion import trapezoid_duration, trapezoid_progress
+from services.geometry.motion import trapezoid_duration, trapezoid_progress
 
 FloatArray = NDArray[np.float64]
 StateValidity = Callable[[FloatArray], bool]
@@ -50,6 +50,33 @@ class JointPathResult:
     reason: str  # "ok", "start_invalid", "goal_invalid", "no_path"
     planning_time_s: float
     checks: int  # calls of is_valid made while planning
+
+
+@dataclass
+class ArmBudget:
+    """The arm searches' state-check budget: ``full``, or a first pass's reduced ``first_pass`` checks while
+    that applies (``PlannerConfig.first_pass_arm_checks``; None: the full budget)."""
+
+    full: JointPathConfig
+    first_pass: int | None = None
+
+    @property
+    def cfg(self) -> JointPathConfig:
+        """The settings an arm search runs with now."""
+        jp = self.full
+        if self.first_pass is None or (jp.max_checks is not None and jp.max_checks <= self.first_pass):
+            return jp
+        return replace(jp, max_checks=self.first_pass)
+
+    def spent(self, res: JointPathResult) -> bool:
+        """Whether a failed search stopped at a first-pass budget below the full one (worth a retry)."""
+        cfg = self.cfg
+        return (
+            res.reason == "no_path"
+            and cfg is not self.full
+            and cfg.max_checks is not None
+            and res.checks >= cfg.max_checks
+        )
 
 
 def _edge_order(n_steps: int) -> NDArray[np.int64]:

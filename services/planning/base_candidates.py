@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from services.planning.transforms import relocation, rot_z, wrap_angle, yaw_of
+from services.geometry.transforms import relocation, rot_z, wrap_angle, yaw_of
 
 FloatArray = NDArray[np.float64]
 

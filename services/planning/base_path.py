@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from services.demo.sim.motion import turn_drive_turn
+from services.geometry.motion import turn_drive_turn
 from services.planning.occupancy import OccupancyGrid2D, PlanningInputError
 
 FloatArray = NDArray[np.float64]

@@ -32,13 +32,16 @@ Collision geometry: robot links are convex hulls of their URDF collision meshes 
 they are at least as large as the planner's meshes; the scene is a concave triangle mesh, hence surface
 based: a shape wholly inside a closed scene volume without touching its triangles is not reported.
 Collision margins are set to zero so pybullet's distances are exact.
+
+This module holds the pybullet world and runs the checks; the checks on arrays (limits, replay, closed
+chain, cameras) are :mod:`.kinematic_checks`, the numpy math :mod:`.check_math`, tolerances and the report
+:mod:`.check_report`.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -46,29 +49,52 @@ import pybullet as p
 import trimesh
 from numpy.typing import ArrayLike, NDArray
 
-from services.planning.source_task import CARRY_MAX_EE_DISTANCE_M, GRIPPER_CLOSED, SourceTask
-from services.planning.trajectory import Trajectory, TrajectorySegment
+from services.geometry.transforms import invert
+from services.planning.check_math import (
+    dense_substeps,
+    floor_faces,
+    in_camera_view,
+    interpolate_states,
+    matrix_to_quat_xyzw,
+    pose_distance,
+    poses_from_pybullet,
+    quat_xyzw_to_matrix,
+    wrap,
+)
+from services.planning.check_report import (
+    CONTACT_ACCEL_FACTOR,
+    KINDS,
+    CheckConfig,
+    CheckReport,
+    Messages,
+    TrajectoryCheckError,
+)
+from services.planning.kinematic_checks import check_cameras, check_closed_chain, check_limits, check_replay
+from services.planning.source_task import SourceTask
+from services.planning.trajectory import Trajectory
 from services.robots.model import Robot
 from services.robots.pybullet_urdf import PLANAR_BASE_JOINTS, pybullet_urdf
-from services.robots.spec import CameraMount
+
+__all__ = [  # the checker's parts, importable from here as before the split
+    "CONTACT_ACCEL_FACTOR",
+    "KINDS",
+    "CheckConfig",
+    "CheckReport",
+    "TrajectoryCheckError",
+    "TrajectoryChecker",
+    "dense_substeps",
+    "floor_faces",
+    "in_camera_view",
+    "interpolate_states",
+    "matrix_to_quat_xyzw",
+    "pose_distance",
+    "poses_from_pybullet",
+    "quat_xyzw_to_matrix",
+    "wrap",
+]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-KINDS: tuple[str, ...] = (
-    "robot_scene",
-    "self",
-    "robot_object",
-    "object_scene",
-    "joint_limits",
-    "velocity",
-    "acceleration",
-    "base_limits",
-    "replay_ee",
-    "closed_chain",
-    "camera",
-    "visibility",
-)
 
 # pybullet collision filter groups. Only robot-robot pairs go through performCollisionDetection (its
 # persistent contact manifolds are the self-collision query). Robot vs scene and everything involving objects
@@ -85,257 +111,10 @@ _GROUP_ROBOT = 32
 # chunk of this many triangles stays below both.
 _MAX_CHUNK_FACES = 40_000
 _RAY_BATCH = 16_000  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE is 16384
-_LIMIT_EPS = 1e-6  # rad or m: float noise allowed past a position limit
-CONTACT_ACCEL_FACTOR = 1.5
 _RAY_STOP_SHORT_M = 0.05
 
 
-class TrajectoryCheckError(ValueError):
-    """Checker input that does not fit together (another robot, unknown joints, cameras or objects)."""
-
-
-@dataclass(frozen=True)
-class CheckConfig:
-    """Tolerances of :class:`TrajectoryChecker` (metres, degrees, radians; ratios are over the limits)."""
-
-    penetration_tol_m: float = 0.002  # deeper than this is a collision
-    # pybullet collides the convex hulls of link meshes, which overlap where the meshes (what the planner
-    # checks, keeping 1 cm between links) do not, e.g. torso vs upper arm by up to ~6 mm
-    self_penetration_tol_m: float = 0.01
-    ee_pos_tol_m: float = 0.002
-    ee_rot_tol_deg: float = 1.0
-    min_nav_visible_fraction: float = 0.0
-    dense_max_joint_step_rad: float = 0.02  # also bounds the base yaw step between checked states
-    dense_max_base_step_m: float = 0.01
-    floor_clearance_m: float = 0.03  # scene triangles entirely below this height are floor
-    velocity_tol: float = 1.05
-    acceleration_tol: float = 1.05
-    acceleration_limit: float | None = None  # rad/s^2 (m/s^2 prismatic); None: the registry's
-    camera_pos_tol_m: float = 0.002
-    camera_rot_tol_deg: float = 0.5
-    max_messages_per_kind: int = 5
-
-    def __post_init__(self) -> None:
-        positive = (
-            "penetration_tol_m",
-            "self_penetration_tol_m",
-            "ee_pos_tol_m",
-            "ee_rot_tol_deg",
-            "dense_max_joint_step_rad",
-            "dense_max_base_step_m",
-            "velocity_tol",
-            "acceleration_tol",
-            "camera_pos_tol_m",
-            "camera_rot_tol_deg",
-        )
-        for name in positive:
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0.0):
-                raise TrajectoryCheckError(f"CheckConfig.{name} must be finite and > 0, got {v}")
-        if not 0.0 <= self.min_nav_visible_fraction <= 1.0:
-            raise TrajectoryCheckError(
-                "CheckConfig.min_nav_visible_fraction must lie in [0, 1], "
-                f"got {self.min_nav_visible_fraction}"
-            )
-        if self.acceleration_limit is not None and not self.acceleration_limit > 0.0:
-            raise TrajectoryCheckError(
-                f"CheckConfig.acceleration_limit must be > 0, got {self.acceleration_limit}"
-            )
-
-
-@dataclass
-class CheckReport:
-    """Outcome of :meth:`TrajectoryChecker.check`.
-
-    ``frames[kind]``: frames where a per-frame check failed (velocity: frame i of the step i -> i + 1;
-    acceleration: the middle frame of the second difference). ``dense_between[kind]``: i where a state
-    interpolated between frames i and i + 1 failed (``robot_scene``, ``self``). ``counts[kind]`` is the
-    number of failing frames plus failing intervals (navigation segments for ``visibility``).
-    ``violations`` holds the first ``max_messages_per_kind`` messages of each kind.
-    """
-
-    ok: bool
-    violations: list[str]
-    counts: dict[str, int]
-    max_ee_pos_err_m: float
-    max_ee_rot_err_deg: float
-    nav_visible_fraction: float | None  # the smallest over navigation segments with a target
-    checked_states: int
-    time_s: float
-    frames: dict[str, list[int]] = field(default_factory=dict)
-    dense_between: dict[str, list[int]] = field(default_factory=dict)
-    nav_visibility: dict[str, float] = field(default_factory=dict)  # navigation segment label -> fraction
-    # the hands' relative pose over two-handed holds: the largest drift from each hold's first frame, and
-    # how many frames were held so
-    max_chain_pos_err_m: float = 0.0
-    max_chain_rot_err_deg: float = 0.0
-    chain_frames: int = 0
-
-    @property
-    def ms_per_state(self) -> float:
-        return 1e3 * self.time_s / max(self.checked_states, 1)
-
-    def to_json(self) -> dict[str, Any]:
-        out = asdict(self)
-        out["ms_per_state"] = self.ms_per_state
-        return out
-
-
-# ---- pure math (numpy) -------------------------------------------------------------------------------
-
-
-def quat_xyzw_to_matrix(quat_xyzw: ArrayLike) -> FloatArray:
-    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4) in pybullet's ``(x, y, z, w)`` order."""
-    q = np.asarray(quat_xyzw, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty((*q.shape[:-1], 3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - z * w)
-    R[..., 0, 2] = 2 * (x * z + y * w)
-    R[..., 1, 0] = 2 * (x * y + z * w)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - x * w)
-    R[..., 2, 0] = 2 * (x * z - y * w)
-    R[..., 2, 1] = 2 * (y * z + x * w)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-def matrix_to_quat_xyzw(rotation: ArrayLike) -> FloatArray:
-    """Unit quaternion ``(x, y, z, w)`` of one rotation matrix (3, 3) (Shepperd's method)."""
-    R = np.asarray(rotation, dtype=float)
-    tr = float(np.trace(R))
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [
-            float(R[2, 1] - R[1, 2]) / s,
-            float(R[0, 2] - R[2, 0]) / s,
-            float(R[1, 0] - R[0, 1]) / s,
-            0.25 * s,
-        ]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
-        v = np.empty(3)
-        v[i] = 0.25 * s
-        v[j] = (R[j, i] + R[i, j]) / s
-        v[k] = (R[k, i] + R[i, k]) / s
-        q = [float(v[0]), float(v[1]), float(v[2]), float(R[k, j] - R[j, k]) / s]
-    out = np.asarray(q, dtype=float)
-    return out / np.linalg.norm(out)
-
-
-def poses_from_pybullet(pos: ArrayLike, quat_xyzw: ArrayLike) -> FloatArray:
-    """4x4 poses (..., 4, 4) from positions (..., 3) and pybullet quaternions (..., 4)."""
-    p_world = np.asarray(pos, dtype=float)
-    T = np.zeros((*p_world.shape[:-1], 4, 4))
-    T[..., :3, :3] = quat_xyzw_to_matrix(quat_xyzw)
-    T[..., :3, 3] = p_world
-    T[..., 3, 3] = 1.0
-    return T
-
-
-def rigid_inverse(T_a_b: ArrayLike) -> FloatArray:
-    """``T_b_a`` from rigid transforms ``T_a_b`` (..., 4, 4)."""
-    T = np.asarray(T_a_b, dtype=float)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def pose_distance(T_a: ArrayLike, T_b: ArrayLike) -> tuple[FloatArray, FloatArray]:
-    """Position error (m) and rotation error (deg) between pose stacks (..., 4, 4).
-
-    The angle of ``R_a^T R_b`` is taken with atan2 of the skew and symmetric parts, accurate near zero."""
-    A, B = np.asarray(T_a, dtype=float), np.asarray(T_b, dtype=float)
-    dp = np.linalg.norm(A[..., :3, 3] - B[..., :3, 3], axis=-1)
-    R = np.swapaxes(A[..., :3, :3], -1, -2) @ B[..., :3, :3]
-    skew = np.stack(
-        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
-    )
-    ang = np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0))
-    return np.asarray(dp), np.asarray(np.degrees(ang))
-
-
-def wrap(a: ArrayLike) -> FloatArray:
-    """Angles wrapped to [-pi, pi)."""
-    return np.asarray((np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi)
-
-
-def dense_substeps(
-    base: FloatArray, joints: FloatArray, max_joint_step_rad: float, max_base_step_m: float
-) -> NDArray[np.int64]:
-    """(N - 1,) number of sub-steps between consecutive frames so no two checked states differ by more
-    than ``max_joint_step_rad`` in any joint or in base yaw (wrapped) nor ``max_base_step_m`` in base xy."""
-    if len(base) < 2:
-        return np.zeros(0, dtype=np.int64)
-    dq = np.abs(np.diff(joints, axis=0)).max(axis=1, initial=0.0)
-    dxy = np.linalg.norm(np.diff(base[:, :2], axis=0), axis=1)
-    dyaw = np.abs(wrap(np.diff(base[:, 2])))
-    steps = np.maximum.reduce(
-        [dq / max_joint_step_rad, dxy / max_base_step_m, dyaw / max_joint_step_rad, np.ones_like(dxy)]
-    )
-    return np.ceil(steps - 1e-9).astype(np.int64)
-
-
-def interpolate_states(
-    base_a: FloatArray, base_b: FloatArray, joints_a: FloatArray, joints_b: FloatArray, n: int
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The ``n - 1`` states strictly between two frames at fractions ``k / n``: base straight in xy with the
-    shortest yaw, joints linear. Returns fractions (n - 1,), bases (n - 1, 3), joints (n - 1, J)."""
-    s = np.arange(1, n, dtype=float) / n
-    d = base_b - base_a
-    d = np.array([d[0], d[1], float(wrap(d[2]))])
-    return s, base_a + s[:, None] * d, joints_a + s[:, None] * (joints_b - joints_a)
-
-
-def in_camera_view(p_cam: FloatArray, mount: CameraMount) -> BoolArray:
-    """(N,) points (N, 3) in the camera's OpenCV optical frame that are in front of the camera and project
-    inside its centred pinhole image (``hfov_deg`` across the full width, square pixels)."""
-    x, y, z = p_cam[:, 0], p_cam[:, 1], p_cam[:, 2]
-    tan_h = math.tan(math.radians(mount.hfov_deg) / 2)
-    tan_v = tan_h * mount.height / mount.width
-    zs = np.where(z > 0, z, 1.0)
-    return np.asarray((z > 0) & (np.abs(x / zs) <= tan_h) & (np.abs(y / zs) <= tan_v))
-
-
-def floor_faces(vertices: FloatArray, faces: NDArray[np.int64], clearance_m: float) -> BoolArray:
-    """(F,) True for triangles whose three vertices all lie below ``clearance_m`` (world z): the floor."""
-    return np.asarray(np.all(vertices[faces][:, :, 2] < clearance_m, axis=1))
-
-
 # ---- the checker ---------------------------------------------------------------------------------------
-
-
-class _Messages:
-    def __init__(self, cfg: CheckConfig):
-        self.cfg = cfg
-        self.frames: dict[str, set[int]] = {k: set() for k in KINDS}
-        self.dense: dict[str, set[int]] = {k: set() for k in KINDS}
-        self.extra: dict[str, int] = dict.fromkeys(KINDS, 0)
-        self.text: dict[str, list[str]] = {k: [] for k in KINDS}
-
-    def add(self, kind: str, message: str, frame: int | None = None, between: int | None = None) -> None:
-        if frame is not None:
-            if frame in self.frames[kind]:
-                return
-            self.frames[kind].add(frame)
-        elif between is not None:
-            if between in self.dense[kind]:
-                return
-            self.dense[kind].add(between)
-        else:
-            self.extra[kind] += 1
-        if len(self.text[kind]) < self.cfg.max_messages_per_kind:
-            self.text[kind].append(message)
-
-    def counts(self) -> dict[str, int]:
-        return {k: len(self.frames[k]) + len(self.dense[k]) + self.extra[k] for k in KINDS}
 
 
 class TrajectoryChecker:
@@ -552,7 +331,7 @@ class TrajectoryChecker:
         return best
 
     def _check_robot_state(
-        self, where: str, msgs: _Messages, frame: int | None = None, between: int | None = None
+        self, where: str, msgs: Messages, frame: int | None = None, between: int | None = None
     ) -> None:
         """Robot-vs-scene and self collision of the state last set (after collision detection ran)."""
         tol = self.cfg.penetration_tol_m
@@ -603,7 +382,7 @@ class TrajectoryChecker:
         traj.check_shapes()
         self._validate(traj, visibility_target)
         cfg, c = self.cfg, self.client
-        msgs = _Messages(cfg)
+        msgs = Messages(cfg)
         tol = cfg.penetration_tol_m
         n = traj.n_frames
         idx = [self.joint_index[name] for name in traj.joint_names]
@@ -611,7 +390,8 @@ class TrajectoryChecker:
         base = np.asarray(traj.base, dtype=float)
         joints = np.asarray(traj.joints, dtype=float)
 
-        self._check_limits(traj, msgs, source)
+        limits = [self._limits[self.joint_index[name]] for name in traj.joint_names]
+        check_limits(traj, self.robot, limits, cfg, msgs, source)
 
         ee_links = {arm: self.link_index[spec.ee_frame] for arm, spec in self.robot.spec.arms.items()}
         cam_links = {cam: self.link_index[self.robot.camera(cam).frame] for cam in traj.cameras}
@@ -685,12 +465,12 @@ class TrajectoryChecker:
                     self._check_robot_state(f"between frames {i} and {i + 1} (at {s:.2f})", msgs, between=i)
 
         T_ee = {arm: T_links[:, fk_pos[link]] for arm, link in ee_links.items()}
-        max_pos, max_rot = self._check_replay(traj, source, T_ee, msgs)
-        chain = self._check_closed_chain(traj, T_ee, msgs)
+        max_pos, max_rot = check_replay(traj, source, T_ee, self.robot.id, cfg, msgs)
+        chain = check_closed_chain(traj, T_ee, cfg, msgs)
         T_cam = {
             cam: T_links[:, fk_pos[link]] @ self.robot.T_frame_cam(cam) for cam, link in cam_links.items()
         }
-        self._check_cameras(traj, T_cam, msgs)
+        check_cameras(traj, T_cam, cfg, msgs)
         T_head = T_links[:, fk_pos[self.link_index[self.robot.camera(head).frame]]] @ self.robot.T_frame_cam(
             head
         )
@@ -740,203 +520,9 @@ class TrajectoryChecker:
                     f"visibility target {obj!r} of segment {label!r} is not a trajectory object"
                 )
 
-    # ---- limits -------------------------------------------------------------------------------------
-    def _check_limits(self, traj: Trajectory, msgs: _Messages, source: SourceTask | None = None) -> None:
-        cfg, fps = self.cfg, float(traj.fps)
-        q = np.asarray(traj.joints, dtype=float)
-        names = list(traj.joint_names)
-        info = [self._limits[self.joint_index[n]] for n in names]
-        lower = np.array([lo for lo, hi, _ in info])
-        upper = np.array([hi for lo, hi, _ in info])
-        bounded = upper >= lower  # pybullet reports (0, -1) for unbounded joints
-        low = bounded & (q < lower - _LIMIT_EPS)
-        high = bounded & (q > upper + _LIMIT_EPS)
-        for i in np.flatnonzero((low | high).any(axis=1)):
-            j = int(np.flatnonzero(low[i] | high[i])[0])
-            bound = lower[j] if low[i, j] else upper[j]
-            msgs.add(
-                "joint_limits",
-                f"frame {i}: joint {names[j]} = {q[i, j]:.4f} is beyond its limit {bound:.4f}",
-                frame=int(i),
-            )
-        if len(q) >= 2:
-            vmax = np.array([v for _, _, v in info]) * self.robot.spec.joint_velocity_scale
-            v = np.diff(q, axis=0) * fps
-            ratio = np.where(vmax > 0, np.abs(v) / np.where(vmax > 0, vmax, 1.0), 0.0)
-            for i in np.flatnonzero((ratio > cfg.velocity_tol).any(axis=1)):
-                j = int(np.argmax(ratio[i]))
-                msgs.add(
-                    "velocity",
-                    f"frame {i}->{i + 1}: joint {names[j]} moves at {abs(v[i, j]):.3f}/s "
-                    f"> limit {vmax[j]:.3f}/s",
-                    frame=int(i),
-                )
-        if len(q) >= 3:
-            amax = cfg.acceleration_limit or self.robot.spec.joint_acceleration_limit
-            # replayed contact frames are held to the demo's own peak acceleration there (x1.5) when it is
-            # higher: a replay cannot be smoother than the demonstration it replays
-            amax_frame = np.full(len(q), float(amax))
-            if source is not None:
-                for seg in traj.segments:
-                    if (
-                        seg.kind != "contact"
-                        or seg.contact is None
-                        or not 0 <= seg.contact < len(source.contacts)
-                    ):
-                        continue
-                    js = np.asarray(source.contacts[seg.contact].joints, dtype=float)
-                    js = js[seg.source_start : seg.source_start + (seg.end - seg.start)]
-                    peak = float(np.abs(np.diff(js, 2, axis=0)).max()) * fps * fps if len(js) >= 3 else 0.0
-                    lo, hi = max(seg.start - 1, 0), min(seg.end + 1, len(q))
-                    amax_frame[lo:hi] = np.maximum(amax_frame[lo:hi], CONTACT_ACCEL_FACTOR * peak)
-            a = (q[2:] - 2 * q[1:-1] + q[:-2]) * fps * fps
-            limit = amax_frame[1:-1, None]
-            for k in np.flatnonzero((np.abs(a) > limit * cfg.acceleration_tol).any(axis=1)):
-                j = int(np.argmax(np.abs(a[k])))
-                msgs.add(
-                    "acceleration",
-                    f"frame {k + 1}: joint {names[j]} accelerates at {abs(a[k, j]):.3f}/s^2 "
-                    f"> limit {amax_frame[k + 1]:.3f}/s^2",
-                    frame=int(k + 1),
-                )
-        self._check_base_limits(np.asarray(traj.base, dtype=float), fps, msgs)
-
-    def _check_base_limits(self, base: FloatArray, fps: float, msgs: _Messages) -> None:
-        spec, cfg = self.robot.spec.base, self.cfg
-        if len(base) < 2:
-            return
-        v_xy = np.diff(base[:, :2], axis=0) * fps  # world frame, m/s
-        w = wrap(np.diff(base[:, 2])) * fps
-        speed = np.linalg.norm(v_xy, axis=1)
-        for i in np.flatnonzero(speed > spec.max_linear_velocity * cfg.velocity_tol):
-            msgs.add(
-                "base_limits",
-                f"frame {i}->{i + 1}: base moves at {speed[i]:.3f} m/s "
-                f"> limit {spec.max_linear_velocity:.3f} m/s",
-                frame=int(i),
-            )
-        for i in np.flatnonzero(np.abs(w) > spec.max_angular_velocity * cfg.velocity_tol):
-            msgs.add(
-                "base_limits",
-                f"frame {i}->{i + 1}: base turns at {abs(w[i]):.3f} rad/s "
-                f"> limit {spec.max_angular_velocity:.3f} rad/s",
-                frame=int(i),
-            )
-        if len(base) < 3:
-            return
-        acc = np.linalg.norm(np.diff(v_xy, axis=0), axis=1) * fps
-        alpha = np.abs(np.diff(w)) * fps
-        for k in np.flatnonzero(acc > spec.max_linear_acceleration * cfg.acceleration_tol):
-            msgs.add(
-                "base_limits",
-                f"frame {k + 1}: base accelerates at {acc[k]:.3f} m/s^2 "
-                f"> limit {spec.max_linear_acceleration:.3f} m/s^2",
-                frame=int(k + 1),
-            )
-        for k in np.flatnonzero(alpha > spec.max_angular_acceleration * cfg.acceleration_tol):
-            msgs.add(
-                "base_limits",
-                f"frame {k + 1}: base yaw accelerates at {alpha[k]:.3f} rad/s^2 > limit "
-                f"{spec.max_angular_acceleration:.3f}",
-                frame=int(k + 1),
-            )
-
-    # ---- replay, cameras, visibility ------------------------------------------------------------------
-    def _check_replay(
-        self, traj: Trajectory, source: SourceTask, T_ee: dict[str, FloatArray], msgs: _Messages
-    ) -> tuple[float, float]:
-        cfg = self.cfg
-        max_pos, max_rot = 0.0, 0.0
-        for seg in traj.segments:
-            if seg.kind != "contact":
-                continue
-            problem = _replay_problem(seg, source)
-            if problem is not None:
-                msgs.add("replay_ee", f"contact segment {seg.label!r}: {problem}")
-                continue
-            assert seg.contact is not None and seg.T_delta is not None
-            contact = source.contacts[seg.contact]
-            T_delta = np.asarray(seg.T_delta, dtype=float)
-            for arm in seg.arms:
-                if arm not in T_ee:
-                    msgs.add(
-                        "replay_ee", f"contact segment {seg.label!r}: {self.robot.id} has no arm {arm!r}"
-                    )
-                    continue
-                window = slice(seg.source_start, seg.source_start + (seg.end - seg.start))
-                target = T_delta @ np.asarray(contact.T_world_ee[arm], dtype=float)[window]
-                pos, rot = pose_distance(T_ee[arm][seg.start : seg.end], target)
-                max_pos, max_rot = max(max_pos, float(pos.max())), max(max_rot, float(rot.max()))
-                bad = (pos > cfg.ee_pos_tol_m) | (rot > cfg.ee_rot_tol_deg)
-                for k in np.flatnonzero(bad):
-                    msgs.add(
-                        "replay_ee",
-                        f"frame {seg.start + k}: {arm} end effector is {1e3 * pos[k]:.2f} mm / "
-                        f"{rot[k]:.2f} deg from its replay target (segment {seg.label!r}, source frame {k})",
-                        frame=int(seg.start + k),
-                    )
-        return max_pos, max_rot
-
-    def _check_closed_chain(
-        self, traj: Trajectory, T_ee: dict[str, FloatArray], msgs: _Messages
-    ) -> tuple[float, float, int]:
-        """The ``closed_chain`` check (module doc); returns the largest position (m) and rotation (deg)
-        drift of the hands' relative pose and the number of two-handed frames."""
-        cfg = self.cfg
-        arms = sorted(a for a in traj.grippers if a in T_ee)
-        worst_p = worst_r = 0.0
-        held_frames = 0
-        for name, T_obj in traj.objects.items():
-            p_obj = np.asarray(T_obj, dtype=float)[:, :3, 3]
-            holding = np.stack(
-                [
-                    (np.asarray(traj.grippers[a]) >= GRIPPER_CLOSED)
-                    & (np.linalg.norm(T_ee[a][:, :3, 3] - p_obj, axis=1) <= CARRY_MAX_EE_DISTANCE_M)
-                    & np.asarray(traj.object_contact[name], dtype=bool)
-                    for a in arms
-                ]
-            )  # (A, N)
-            held = holding.sum(axis=0) >= 2
-            i = 0
-            while i < len(held):
-                if not held[i]:
-                    i += 1
-                    continue
-                who = holding[:, i]
-                j = i
-                while j < len(held) and held[j] and np.array_equal(holding[:, j], who):
-                    j += 1
-                hands = [a for a, w in zip(arms, who, strict=True) if w]
-                first = hands[0]
-                for other in hands[1:]:
-                    rel = np.linalg.inv(T_ee[first][i:j]) @ T_ee[other][i:j]
-                    pos, rot = pose_distance(rel, np.broadcast_to(rel[0], rel.shape))
-                    worst_p, worst_r = max(worst_p, float(pos.max())), max(worst_r, float(rot.max()))
-                    for k in np.flatnonzero((pos > cfg.ee_pos_tol_m) | (rot > cfg.ee_rot_tol_deg)):
-                        msgs.add(
-                            "closed_chain",
-                            f"frame {i + k}: {other} hand is {1e3 * pos[k]:.2f} mm / {rot[k]:.2f} deg off "
-                            f"its pose relative to the {first} hand at frame {i}, both holding {name}",
-                            frame=int(i + k),
-                        )
-                held_frames += j - i
-                i = j
-        return worst_p, worst_r, held_frames
-
-    def _check_cameras(self, traj: Trajectory, T_cam: dict[str, FloatArray], msgs: _Messages) -> None:
-        cfg = self.cfg
-        for cam, T in traj.cameras.items():
-            pos, rot = pose_distance(np.asarray(T, dtype=float), T_cam[cam])
-            for i in np.flatnonzero((pos > cfg.camera_pos_tol_m) | (rot > cfg.camera_rot_tol_deg)):
-                msgs.add(
-                    "camera",
-                    f"frame {i}: camera {cam} pose is {1e3 * pos[i]:.2f} mm / {rot[i]:.2f} deg "
-                    "from the robot's FK",
-                    frame=int(i),
-                )
-
+    # ---- visibility ---------------------------------------------------------------------------------
     def _check_visibility(
-        self, traj: Trajectory, T_head: FloatArray, targets: dict[str, str], msgs: _Messages
+        self, traj: Trajectory, T_head: FloatArray, targets: dict[str, str], msgs: Messages
     ) -> dict[str, float]:
         mount = self.robot.camera(self.robot.spec.head_camera)
         out: dict[str, float] = {}
@@ -953,7 +539,7 @@ class TrajectoryChecker:
             T_obj = np.asarray(traj.objects[target], dtype=float)[frames]
             p_obj = T_obj[:, :3, :3] @ self.object_centres[target] + T_obj[:, :3, 3]
             T_cam = T_head[frames]
-            T_cam_world = rigid_inverse(T_cam)
+            T_cam_world = invert(T_cam)
             p_cam = np.einsum("nij,nj->ni", T_cam_world[:, :3, :3], p_obj) + T_cam_world[:, :3, 3]
             visible = in_camera_view(p_cam, mount)
             visible &= self._line_of_sight(T_cam[:, :3, 3], p_obj, visible)
@@ -998,23 +584,6 @@ class TrajectoryChecker:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _replay_problem(seg: TrajectorySegment, source: SourceTask) -> str | None:
-    if seg.contact is None or not 0 <= seg.contact < len(source.contacts):
-        return f"contact index {seg.contact} is not one of the source task's {len(source.contacts)} contacts"
-    if seg.T_delta is None or np.asarray(seg.T_delta).shape != (4, 4):
-        return "no 4x4 relocation T_delta"
-    contact = source.contacts[seg.contact]
-    if seg.source_start < 0 or seg.source_start + (seg.end - seg.start) > contact.n_frames:
-        return (
-            f"frames {seg.source_start}..{seg.source_start + seg.end - seg.start} of the source contact's "
-            f"{contact.n_frames}"
-        )
-    missing = [a for a in seg.arms if a not in contact.T_world_ee]
-    if missing:
-        return f"the source contact has no end-effector poses for arms {missing}"
-    return None
 
 
 def _cm(d: float) -> str:

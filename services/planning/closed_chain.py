@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from services.planning.transforms import invert, pose_error
+from services.geometry.motion import MIN_JERK_PEAK, min_jerk
+from services.geometry.transforms import invert, pose_error
 from services.robots.ik import IKConfig, solve_ik
 from services.robots.kinematics import ee_pose
 from services.robots.model import BASE_NQ, FloatArray, Robot
@@ -50,15 +51,6 @@ class ChainConfig:
     w_max_rad_s: float = 0.6
     torso_speed_fraction: float = 0.9  # the torso's peak speed, of its velocity limit
     min_duration_s: float = 0.8
-
-
-MIN_JERK_PEAK = 1.875  # peak speed of the minimum-jerk profile over its mean
-
-
-def min_jerk(t: FloatArray) -> FloatArray:
-    """Minimum-jerk progress ``s(t)`` for ``t`` in [0, 1]: 0 and 1 at the ends, at rest there."""
-    t = np.clip(np.asarray(t, dtype=float), 0.0, 1.0)
-    return np.asarray(t**3 * (10.0 - 15.0 * t + 6.0 * t * t))
 
 
 def interpolate_pose(T0: FloatArray, T1: FloatArray, s: float) -> FloatArray:

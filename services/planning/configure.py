@@ -23,11 +23,11 @@ import trimesh
 from scipy import ndimage
 from shapely import Polygon, contains_xy
 
+from services.geometry.transforms import rot_z, yaw_of
 from services.planning.base_candidates import object_relative_base
 from services.planning.collision_world import scene_collider
 from services.planning.occupancy import OccupancyGrid2D, with_obstacles
 from services.planning.source_task import SourceContact, SourceTask, contact_window
-from services.planning.transforms import rot_z, yaw_of
 from services.robots.model import Robot
 from services.scenes.mesh_collision import MeshBody, spheres_collide
 from services.scenes.placement import PlacementConfig, YawField, sample_configurations

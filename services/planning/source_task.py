@@ -9,7 +9,7 @@ object is re-expressed in the canonical frame through the object's known pose at
 frame (carried in the hand, or resting where it was left).
 
 For each contact segment the planner relocates the whole segment rigidly by
-``Delta = T_W^o,new(ref) (T_W^o,src(ref))^-1`` (:mod:`services.planning.transforms`), with ``ref`` the
+``Delta = T_W^o,new(ref) (T_W^o,src(ref))^-1`` (:mod:`services.geometry.transforms`), with ``ref`` the
 segment's reference frame: its first frame, or its last frame when the target object is carried into the
 segment (a place segment: the new configuration gives where it is put down).
 
@@ -30,7 +30,7 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
-from services.planning.transforms import invert
+from services.geometry.transforms import invert
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

@@ -22,7 +22,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from services.planning.transforms import base_velocities
+from services.geometry.transforms import base_velocities
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

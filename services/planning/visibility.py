@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 from numpy.typing import ArrayLike, NDArray
 
-from services.planning.transforms import cumulative_yaw, path_length_xy, wrap_angle
+from services.geometry.transforms import cumulative_yaw, path_length_xy, wrap_angle
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

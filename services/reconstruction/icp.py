@@ -70,17 +70,6 @@ def transform_points(T: ArrayLike, points: ArrayLike) -> FloatArray:
     return np.asarray(p @ M[:3, :3].T + M[:3, 3], dtype=np.float64)
 
 
-def rigid_inverse(T: ArrayLike) -> FloatArray:
-    """Inverse of rigid transform(s) ``(..., 4, 4)`` (``T_b_a`` from ``T_a_b``)."""
-    M = np.asarray(T, dtype=np.float64)
-    out = np.zeros_like(M)
-    Rt = np.swapaxes(M[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, M[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
 def voxel_downsample(points: ArrayLike, voxel_m: float) -> IntArray:
     """Indices of one point per occupied ``voxel_m`` cube (the first in input order), sorted."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)

@@ -56,6 +56,7 @@ from scipy.spatial import cKDTree
 
 from services.demo.reader import Bundle
 from services.demo.schema import Segment
+from services.geometry.transforms import invert
 from services.reconstruction.camera_poses import (
     ReconstructionInputError,
     base_trajectory,
@@ -66,7 +67,6 @@ from services.reconstruction.icp import (
     ICPResult,
     estimate_normals,
     point_to_plane_icp,
-    rigid_inverse,
     rotation_angle_deg,
     transform_points,
 )
@@ -325,7 +325,7 @@ class MotionPrior:
         if best is None:
             return T_odom_part, None
         T_ee = self.T_odom_ee[best[1]]
-        return T_ee[i_to] @ rigid_inverse(T_ee[i_from]) @ T_odom_part, best[1]
+        return T_ee[i_to] @ invert(T_ee[i_from]) @ T_odom_part, best[1]
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -447,7 +447,7 @@ def track_rigid_part(
             pts,
             model.points,
             model.normals,
-            rigid_inverse(T_pred),
+            invert(T_pred),
             target_tree=model.tree,
             source_weights=w,
             max_iterations=cfg.icp_iterations,
@@ -460,7 +460,7 @@ def track_rigid_part(
         )
         t_icp += time.perf_counter() - t0
         rms[i], fit[i] = res.rms_m, res.fitness
-        T_est = rigid_inverse(res.T_target_source)
+        T_est = invert(res.T_target_source)
         centroid = model.points.mean(axis=0)
         jump_m = float(np.linalg.norm(transform_points(T_est, centroid) - transform_points(T_pred, centroid)))
         jump_deg = float(rotation_angle_deg(T_est[:3, :3] @ T_pred[:3, :3].T))
@@ -543,7 +543,7 @@ def fuse_part(
     volume = TSDFVolume(lo, hi, voxel_m=voxel, trunc_m=cfg.trunc_voxels * voxel, max_depth_m=cfg.max_depth_m)
     fused = 0
     for i, frame_views in views:
-        T_part_odom = rigid_inverse(track.T_odom_part[i])
+        T_part_odom = invert(track.T_odom_part[i])
         for view in frame_views:
             if not view.keep.any() or view.rgb is None:
                 continue
@@ -810,7 +810,7 @@ def object_pose_errors(
     c_h = np.append(c, 1.0)
     p_est = (Te @ c_h)[:, :3]
     p0_world = Te[0] @ c_h
-    p_gt = (Tg @ (rigid_inverse(Tg[0]) @ p0_world))[:, :3]
+    p_gt = (Tg @ (invert(Tg[0]) @ p0_world))[:, :3]
     trans = np.linalg.norm(p_est - p_gt, axis=1)
     dR_est = Te[:, :3, :3] @ Te[0, :3, :3].T
     dR_gt = Tg[:, :3, :3] @ Tg[0, :3, :3].T
@@ -855,7 +855,7 @@ def observed_points(
     part of a complete ground-truth mesh the cameras observed (for a fair completeness figure)."""
     d = np.asarray(depth_m, dtype=np.float64)
     h, w = d.shape
-    p_cam = transform_points(rigid_inverse(np.asarray(T_world_cam, dtype=np.float64)), points_world)
+    p_cam = transform_points(invert(np.asarray(T_world_cam, dtype=np.float64)), points_world)
     Km = np.asarray(K, dtype=np.float64)
     z = p_cam[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -17,7 +17,7 @@ step (factor 1, hue shift a multiple of 360 deg) is skipped, so neutral paramete
 
 Frames: the light direction is in the ``world`` frame (z up), a unit vector from the scene towards the light;
 azimuth is measured in the world xy plane from +x towards +y, elevation up from that plane (as in
-``shared.spec``).
+``services.spec``).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ LUMA_601 = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
 class RangeLike(Protocol):
-    """A closed interval (``shared.spec.Range``)."""
+    """A closed interval (``services.spec.Range``)."""
 
     @property
     def min(self) -> float: ...
@@ -52,7 +52,7 @@ class RangeLike(Protocol):
 
 
 class DomainRandomizationSpecLike(Protocol):
-    """The fields of ``shared.spec.DomainRandomizationSpec`` read here (services do not import ``shared``)."""
+    """The fields of ``services.spec.DomainRandomizationSpec`` read here."""
 
     @property
     def enabled(self) -> bool: ...

@@ -34,13 +34,12 @@ import trimesh
 from numpy.typing import NDArray
 from trimesh.visual.color import ColorVisuals
 
-from services.demo.sim.layout import Material
-from services.demo.sim.meshes import TexturedMesh, write_obj
 from services.rendering.cameras import RenderCamera
 from services.rendering.egl import disable_egl, enable_egl, renderer
 from services.rendering.gl import linearize_depth, projection_matrix_gl, to_pybullet, view_matrix_gl
 from services.robots.model import FloatArray, Robot
 from services.robots.pybullet_urdf import load_pybullet_robot, set_pybullet_state
+from services.scenes.textured_mesh import Material, TexturedMesh, write_obj
 
 ROBOT_LABEL = 1
 DEFAULT_LIGHT_DIRECTION = (0.35, 0.25, 0.90)  # world frame, towards the light

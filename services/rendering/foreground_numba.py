@@ -38,6 +38,7 @@ import numpy as np
 import pinocchio as pin
 import trimesh
 
+from services.geometry.transforms import invert
 from services.rendering.cameras import RenderCamera
 from services.rendering.foreground import (
     DEFAULT_LIGHT,
@@ -50,7 +51,6 @@ from services.rendering.mesh_raster import (
     FloatArray,
     MeshPart,
     PartSet,
-    invert_rigid,
     render_parts,
 )
 from services.robots.model import Robot
@@ -227,7 +227,7 @@ class NumbaForegroundRenderer:
         """RGB, depth and labels of the posed robot and objects seen by ``camera`` at ``T_world_cam``
         (OpenCV optical frame). ``labels=False``: every hit is labelled :data:`ROBOT_LABEL` (the
         labels cost nothing here; the flag keeps the pybullet renderer's meaning)."""
-        T_cam_world = invert_rigid(np.asarray(T_world_cam, dtype=np.float64))
+        T_cam_world = invert(np.asarray(T_world_cam, dtype=np.float64))
         T_cam_part = np.einsum("ij,pjk->pik", T_cam_world, self.T_world_part)
         res = render_parts(
             self.parts,

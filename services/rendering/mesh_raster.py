@@ -148,15 +148,6 @@ def spheres_in_view(
     return np.asarray(inside & (c[:, 2] + r >= near) & (c[:, 2] - r <= far))
 
 
-def invert_rigid(T: FloatArray) -> FloatArray:
-    """Inverse of a 4x4 rigid transform (rotation transposed)."""
-    out = np.eye(4)
-    R = np.asarray(T)[:3, :3]
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ np.asarray(T)[:3, 3]
-    return out
-
-
 def shade_pybullet(
     albedo: FloatArray, normal: FloatArray, point: FloatArray, light_pos: FloatArray, eye: FloatArray
 ) -> FloatArray:

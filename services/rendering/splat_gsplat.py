@@ -25,8 +25,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from services.rendering.splat_raster import SplatRender, _active_degree, _background
-from services.rendering.splats import GaussianScene, SplatCamera
+from services.rendering.splats import (
+    GaussianScene,
+    SplatCamera,
+    SplatRender,
+    active_sh_degree,
+    background_colour,
+)
 
 
 class GsplatUnavailableError(RuntimeError):
@@ -64,11 +69,11 @@ def render_splats_gsplat(
     ``gsplat.rasterization`` on CUDA; outputs as :func:`splat_raster.render_splats_torch` (on the
     GPU). Raises :class:`GsplatUnavailableError` without CUDA or gsplat."""
     gsplat = _import_gsplat()
-    degree = _active_degree(scene, sh_degree)
+    degree = active_sh_degree(scene, sh_degree)
     t0 = time.perf_counter()
     dev = torch.device("cuda")
     s = scene.to(device=dev, dtype=torch.float32)
-    bg = _background(background, s.means)
+    bg = background_colour(background, s.means)
     viewmat = torch.as_tensor(camera.T_cam_world, dtype=torch.float32, device=dev)[None]
     K = torch.as_tensor(camera.K, dtype=torch.float32, device=dev).clone()
     K[0, 2] += 0.5

@@ -59,7 +59,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -68,7 +68,14 @@ from torch import Tensor
 
 from services.rendering.sh import SH_C0, sh_rest_terms
 from services.rendering.splat_composite_numba import composite_tiles, numba_enabled
-from services.rendering.splats import GaussianScene, SplatCamera, SplatSceneError
+from services.rendering.splats import (
+    GaussianScene,
+    SplatCamera,
+    SplatRender,
+    SplatSceneError,
+    active_sh_degree,
+    background_colour,
+)
 
 TILE = 16
 ALPHA_MIN = 1.0 / 255.0
@@ -82,22 +89,6 @@ DEFAULT_LAYERS_PER_STEP = 16
 DEFAULT_CHUNK_ELEMENTS = 1 << 17  # per step: 32 tiles x 16 layers x 256 px, stays in L2
 
 Backend = Literal["auto", "torch", "gsplat"]
-
-
-@dataclass
-class SplatRender:
-    """A rendered view: ``rgb`` (H, W, 3) in [0, 1], ``alpha`` (H, W) accumulated opacity, ``depth``
-    (H, W) expected camera-z depth in metres (0 where ``alpha`` is 0); differentiable tensors on the
-    scene's device. ``n_visible`` Gaussians reached at least one tile in ``n_pairs`` (tile, Gaussian)
-    pairs; ``timings_ms`` splits the wall time by stage."""
-
-    rgb: Tensor
-    alpha: Tensor
-    depth: Tensor
-    backend: str
-    n_visible: int = 0
-    n_pairs: int = 0
-    timings_ms: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -249,23 +240,6 @@ def project_gaussians(scene: GaussianScene, camera: SplatCamera, tile: int = TIL
         radius=radius.index_select(0, keep),
         tiles=tiles,
     )
-
-
-def _background(background: Tensor | Sequence[float] | None, like: Tensor) -> Tensor:
-    if background is None:
-        return torch.zeros(3, dtype=like.dtype, device=like.device)
-    bg = torch.as_tensor(background, dtype=like.dtype, device=like.device)
-    if bg.shape != (3,):
-        raise SplatSceneError(f"background must be 3 colour values in [0, 1], got shape {tuple(bg.shape)}")
-    return bg
-
-
-def _active_degree(scene: GaussianScene, sh_degree: int | None) -> int:
-    if sh_degree is None:
-        return scene.sh_degree
-    if not 0 <= sh_degree <= scene.sh_degree:
-        raise SplatSceneError(f"sh_degree must be in 0..{scene.sh_degree} for this scene, got {sh_degree}")
-    return sh_degree
 
 
 def _ellipse_reaches_tile(
@@ -454,8 +428,8 @@ def render_splats_torch(
             f"layers_per_step must be in 1..{MAX_LAYERS_PER_STEP} and chunk_elements >= 1, "
             f"got {layers_per_step} and {chunk_elements}"
         )
-    degree = _active_degree(scene, sh_degree)
-    bg = _background(background, scene.means)
+    degree = active_sh_degree(scene, sh_degree)
+    bg = background_colour(background, scene.means)
     grad = torch.is_grad_enabled() and (any(t.requires_grad for t in scene.tensors()) or bg.requires_grad)
     if not grad and scene.means.device.type == "cpu" and fast and numba_enabled():
         return _render_compiled(scene, camera, bg, degree, tile)
@@ -612,7 +586,7 @@ def render_splats(
     device), ``"gsplat"`` (CUDA only; :class:`splat_gsplat.GsplatUnavailableError` otherwise) or
     ``"auto"`` (gsplat when CUDA and gsplat are present, else torch). ``tile`` (torch backend): tile edge
     in pixels, see :func:`render_splats_torch`."""
-    from services.rendering import splat_gsplat  # lazy: splat_gsplat imports this module
+    from services.rendering import splat_gsplat  # lazy: CUDA only
 
     if backend == "auto":
         backend = "gsplat" if splat_gsplat.gsplat_available() else "torch"

@@ -30,7 +30,8 @@ is the rotation's third column, so the thin axis is the normal).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -221,3 +222,38 @@ def load_splat_scene(
 ) -> GaussianScene:
     """Read a 3DGS/2DGS PLY (world frame as stored) into a :class:`GaussianScene`."""
     return scene_from_ply_dict(read_splats_ply(Path(path)), dtype=dtype, device=device)
+
+
+@dataclass
+class SplatRender:
+    """A rendered view: ``rgb`` (H, W, 3) in [0, 1], ``alpha`` (H, W) accumulated opacity, ``depth``
+    (H, W) expected camera-z depth in metres (0 where ``alpha`` is 0); differentiable tensors on the
+    scene's device. ``n_visible`` Gaussians reached at least one tile in ``n_pairs`` (tile, Gaussian)
+    pairs; ``timings_ms`` splits the wall time by stage."""
+
+    rgb: Tensor
+    alpha: Tensor
+    depth: Tensor
+    backend: str
+    n_visible: int = 0
+    n_pairs: int = 0
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def background_colour(background: Tensor | Sequence[float] | None, like: Tensor) -> Tensor:
+    """The background colour as a (3,) tensor like ``like`` (black by default)."""
+    if background is None:
+        return torch.zeros(3, dtype=like.dtype, device=like.device)
+    bg = torch.as_tensor(background, dtype=like.dtype, device=like.device)
+    if bg.shape != (3,):
+        raise SplatSceneError(f"background must be 3 colour values in [0, 1], got shape {tuple(bg.shape)}")
+    return bg
+
+
+def active_sh_degree(scene: GaussianScene, sh_degree: int | None) -> int:
+    """The SH degree a render evaluates: ``sh_degree``, within the scene's (its own by default)."""
+    if sh_degree is None:
+        return scene.sh_degree
+    if not 0 <= sh_degree <= scene.sh_degree:
+        raise SplatSceneError(f"sh_degree must be in 0..{scene.sh_degree} for this scene, got {sh_degree}")
+    return sh_degree

@@ -13,11 +13,13 @@ loss at its next heartbeat or write and stops (:class:`ShardLeaseLost`).
 
 from __future__ import annotations
 
+import functools
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from services.spec import TaskSpec
 from shared.storage import Storage
 
 
@@ -55,6 +57,11 @@ class PlanContext:
 
     def artifact_key(self, stage: str, position: int, name: str) -> str:
         return artifact_key(self.job_id, stage, position, name)
+
+    @functools.cached_property
+    def task_spec(self) -> TaskSpec:
+        """``spec`` validated, once per context."""
+        return TaskSpec.model_validate(self.spec)
 
 
 @dataclass(frozen=True)
@@ -102,6 +109,11 @@ class ShardContext:
     token: int | None = None
     lease_lost: threading.Event = field(default_factory=threading.Event)
     staged: list[StagedArtifact] = field(default_factory=list)
+
+    @functools.cached_property
+    def task_spec(self) -> TaskSpec:
+        """``spec`` validated, once per context."""
+        return TaskSpec.model_validate(self.spec)
 
     @property
     def artifacts(self) -> list[ArtifactOut]:

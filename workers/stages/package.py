@@ -18,7 +18,6 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from shared.spec import TaskSpec
 from workers.stages.base import PlanContext, ShardContext
 from workers.stages.plan import _fetch, load_source_task
 
@@ -43,7 +42,7 @@ class PackageStage:
         from services.packaging.features import camera_key, dataset_features, depth_key
         from services.planning.trajectory import Trajectory, resample
 
-        spec = TaskSpec.model_validate(ctx.spec)
+        spec = ctx.task_spec
         rs = spec.render
         robot = params["robot"]
         shards: dict[tuple[str, str], list[tuple[int, dict[str, Any]]]] = defaultdict(list)

@@ -18,16 +18,12 @@ import json
 import tempfile
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from shared.spec import CSESpec, PlanningSpec, TaskSpec
+from services.spec import TaskSpec
 from workers.stages.base import PlanContext, ShardContext, artifact_key
-
-if TYPE_CHECKING:
-    from services.expansion.config import CSEConfig
-    from services.planning.planner import PlannerConfig
 
 COLLISION_KINDS = ("robot_scene", "self", "robot_object", "object_scene")
 
@@ -45,118 +41,6 @@ def world_ids(spec: TaskSpec) -> list[tuple[int, str]]:
 def trajectory_seed(seed: int, world: str, robot: str, index: int) -> int:
     h = hashlib.sha256(f"{seed}/{world}/{robot}/{index}".encode()).digest()
     return int.from_bytes(h[:4], "little")
-
-
-def planner_config(p: PlanningSpec, cse: CSESpec | None = None) -> PlannerConfig:
-    """The planner's settings from the spec's ``planning`` and ``cse`` sections (``cse`` None or disabled:
-    plain planning)."""
-    import math
-
-    from services.planning.arm_path import JointPathConfig
-    from services.planning.base_candidates import BaseCandidateConfig
-    from services.planning.base_path import BasePathConfig
-    from services.planning.collision_world import CollisionConfig
-    from services.planning.planner import PlannerConfig
-    from services.planning.visibility import VisibilityWeights
-
-    w = p.visibility.weights
-    return PlannerConfig(
-        policy=p.policy,
-        candidates=BaseCandidateConfig(
-            rings=p.base_candidates.rings,
-            radius_min_m=p.base_candidates.radius_m.min,
-            radius_max_m=p.base_candidates.radius_m.max,
-            rays=p.base_candidates.rays,
-            ray_spread_deg=p.base_candidates.ray_spread_deg,
-            include_source=p.base_candidates.include_source,
-        ),
-        visibility_gate=p.visibility.gate,
-        fov_margin_deg=p.visibility.fov_margin_deg,
-        facing_cos_min=p.visibility.facing_cos_min,
-        occlusion=p.visibility.occlusion,
-        respin=p.visibility.respin,
-        weights=VisibilityWeights(w.visible_ratio, w.facing, w.terminal_facing, w.path_length, w.yaw_change),
-        ik_seeds=p.ik.seeds,
-        ik_max_iters=p.ik.max_iterations,
-        ik_pos_tol_m=p.ik.position_tolerance_m,
-        ik_rot_tol_deg=p.ik.rotation_tolerance_deg,
-        base_path=BasePathConfig(time_limit_s=p.base_rrt.time_limit_s, range_m=p.base_rrt.range_m),
-        joint_path=JointPathConfig(
-            max_checks=p.arm_rrt.max_checks,
-            time_limit_s=p.arm_rrt.time_limit_s,
-            range_rad=p.arm_rrt.range_rad,
-        ),
-        first_pass_arm_checks=p.arm_rrt.first_pass_checks,
-        base_v_max=p.base_limits.linear_velocity_m_s,
-        base_w_max=math.radians(p.base_limits.angular_velocity_deg_s),
-        base_a_max=p.base_limits.linear_acceleration_m_s2,
-        base_alpha_max=math.radians(p.base_limits.angular_acceleration_deg_s2),
-        arm_velocity_scale=p.arm_limits.velocity_scale,
-        arm_acceleration=p.arm_limits.acceleration_rad_s2,
-        symmetric_yaw_variants=p.symmetric_yaw_variants,
-        collision=CollisionConfig(scene_margin_m=p.collision_margin_m),
-        cse=None if cse is None or not cse.enabled else _cse_config(cse),
-    )
-
-
-def _cse_config(cse: CSESpec) -> CSEConfig:
-    import math
-
-    from services.expansion.config import (
-        ApproachCycloidConfig,
-        ArmDriftConfig,
-        CSEConfig,
-        NavStartConeConfig,
-        ObjectStateConfig,
-    )
-
-    o = cse.object_state_expansion
-    r = cse.robot_state_expansion
-    n, d, a = r.nav_start_cone, r.arm_drift, r.approach_cycloid
-    return CSEConfig(
-        object_state=ObjectStateConfig(
-            probability=o.probability,
-            x_range_m=(o.x_range_m.min, o.x_range_m.max),
-            y_range_m=(o.y_range_m.min, o.y_range_m.max),
-            z_range_m=(o.z_range_m.min, o.z_range_m.max),
-            yaw_range_rad=(math.radians(o.yaw_range_deg.min), math.radians(o.yaw_range_deg.max)),
-            frame=o.frame,
-            candidates=o.candidates,
-            ik_seeds=o.ik_seeds,
-            eps_p_m=o.eps_p_m,
-            eps_R_rad=math.radians(o.eps_R_deg),
-            replay_check_frames=o.replay_check_frames,
-        )
-        if o.enabled
-        else None,
-        nav_start_cone=NavStartConeConfig(
-            probability=n.probability,
-            radius_m=n.radius_m,
-            half_angle_rad=math.radians(n.half_angle_deg),
-            attempts=n.attempts,
-        )
-        if n.enabled
-        else None,
-        arm_drift=ArmDriftConfig(
-            probability=d.probability,
-            sigma_rad=tuple(d.sigma_rad),
-            max_rad=d.max_rad,
-            recovery_s=d.recovery_s,
-            attempts=d.attempts,
-        )
-        if d.enabled
-        else None,
-        approach_cycloid=ApproachCycloidConfig(
-            probability=a.probability,
-            half_angle_rad=math.radians(a.half_angle_deg),
-            start_distance_m=(a.start_distance_m.min, a.start_distance_m.max),
-            eps_p_m=a.eps_p_m,
-            eps_R_rad=math.radians(a.eps_R_deg),
-            attempts=a.attempts,
-        )
-        if a.enabled
-        else None,
-    )
 
 
 def _fetch(ctx: ShardContext, stage: str, position: int, names: list[str], dest: Path) -> Path:
@@ -188,13 +72,13 @@ def load_mesh(ctx: ShardContext, world_index: int, dest: Path) -> Any:
     _fetch(ctx, "reconstruct", world_index, ["scene_mesh.ply"], dest)
     mesh = trimesh.load(dest / "scene_mesh.ply", force="mesh", process=False)
     assert isinstance(mesh, trimesh.Trimesh)
-    p = TaskSpec.model_validate(ctx.spec).planning
+    p = ctx.task_spec.planning
     return planning_meshes(mesh, p.completed_floor, p.unobserved_obstacles)
 
 
 def driven_base(ctx: ShardContext, world_index: int, source: Any) -> Any:
     """The demo robot's base path in the source world (its floor counts as known), else ``None``."""
-    world_id = dict(world_ids(TaskSpec.model_validate(ctx.spec)))[world_index]
+    world_id = dict(world_ids(ctx.task_spec))[world_index]
     return source.driven_base if world_id == "source" else None
 
 
@@ -202,7 +86,7 @@ class ConfigureStage:
     name = "configure"
 
     def plan(self, ctx: PlanContext) -> list[dict[str, Any]]:
-        spec = TaskSpec.model_validate(ctx.spec)
+        spec = ctx.task_spec
         return [{"world": w, "index": i, "position": k} for k, (i, w) in enumerate(world_ids(spec))]
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
@@ -212,7 +96,7 @@ class ConfigureStage:
         from services.robots.model import load_robot
         from services.scenes.placement import placements_plot
 
-        spec = TaskSpec.model_validate(ctx.spec)
+        spec = ctx.task_spec
         with tempfile.TemporaryDirectory(dir=ctx.scratch) as tmp:
             work = Path(tmp)
             source = load_source_task(ctx, work / "source")
@@ -317,10 +201,10 @@ class PlanStage:
 
     def verdict(self, ctx: PlanContext) -> str | None:
         """Checked when the job's last stage is done: a job that generated too little has failed."""
-        return plan_verdict(TaskSpec.model_validate(ctx.spec).min_accepted, ctx.results.get("plan", []))
+        return plan_verdict(ctx.task_spec.min_accepted, ctx.results.get("plan", []))
 
     def plan(self, ctx: PlanContext) -> list[dict[str, Any]]:
-        spec = TaskSpec.model_validate(ctx.spec)
+        spec = ctx.task_spec
         shards = []
         for k, (wi, w) in enumerate(world_ids(spec)):
             for robot in spec.robots:
@@ -339,18 +223,18 @@ class PlanStage:
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
         from services.planning.checker import CheckConfig, TrajectoryChecker
-        from services.planning.planner import TrajectoryPlanner, build_planning_world
+        from services.planning.planner import PlannerConfig, TrajectoryPlanner, build_planning_world
         from services.planning.plot import base_paths_plot
         from services.planning.trajectory import PlanFailure
         from services.robots.model import load_robot
 
-        spec = TaskSpec.model_validate(ctx.spec)
+        spec = ctx.task_spec
         wi = int(params["world_index"])
         with tempfile.TemporaryDirectory(dir=ctx.scratch) as tmp:
             work = Path(tmp)
             source = load_source_task(ctx, work / "source")
             robot = load_robot(params["robot"])
-            cfg = planner_config(spec.planning, spec.cse)
+            cfg = PlannerConfig.from_spec(spec.planning, spec.cse)
             world_id = dict(world_ids(spec))[wi]
             meshes = load_mesh(ctx, wi, work / "world")
             world = build_planning_world(

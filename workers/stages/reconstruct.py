@@ -22,7 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from shared.spec import ReconstructionSpec, TaskSpec
+from services.spec import ReconstructionSpec, TaskSpec
 from workers.stages.base import PlanContext, ShardContext
 from workers.stages.demo_cache import local_bundle
 
@@ -79,7 +79,7 @@ class ReconstructStage:
     def plan(self, ctx: PlanContext) -> list[dict[str, Any]]:
         if ctx.demo is None:
             raise ValueError("this job has no demo to reconstruct")
-        spec = TaskSpec.model_validate(ctx.spec)
+        spec = ctx.task_spec
         shards: list[dict[str, Any]] = [{"world": "source", "sha256": ctx.demo.sha256}]
         shards += [{"world": "sim_layout", "layout": lid} for lid in spec.scenes.sim_layouts]
         shards += [
@@ -92,7 +92,7 @@ class ReconstructStage:
         from services.demo.reader import open_bundle
         from services.robots.model import load_robot
 
-        spec = TaskSpec.model_validate(ctx.spec)
+        spec = ctx.task_spec
         if params.get("world", "source") != "source":
             return self._other_world(ctx, spec, params)
         assert ctx.demo is not None and ctx.demo.sha256 == params["sha256"]
@@ -168,10 +168,10 @@ def reconstruct_source_world(
     background's drift correction (``objects/``) and the source task for planning (``source_task/``:
     contact segments, end-effector and object tracks in the scene's drift-corrected frame). Returns the
     files by name, the scene and the object tracks."""
-    from services.planning.source_from_demo import source_task_from_demo
     from services.reconstruction.object_files import write_objects
     from services.reconstruction.objects import reconstruct_objects
     from services.reconstruction.scene import add_frontier, reconstruct_scene, write_scene
+    from services.reconstruction.source_from_demo import source_task_from_demo
 
     cfg = scene_config(spec, seed)
     scene = reconstruct_scene(bundle, robot, cfg, lambda _m: check_cancelled())

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from shared.spec import TaskSpec
+from services.spec import TaskSpec
 from workers.stages.base import PlanContext, ShardContext
 from workers.stages.plan import _fetch, load_source_task, world_ids
 
@@ -71,7 +71,7 @@ class RenderStage:
     def plan(self, ctx: PlanContext) -> list[dict[str, Any]]:
         from services.planning.trajectory import resampled_frames
 
-        spec = TaskSpec.model_validate(ctx.spec)
+        spec = ctx.task_spec
         index_of_world = {w: i for i, w in world_ids(spec)}
         shards = []
         for position, res in enumerate(ctx.results.get("plan", [])):
@@ -108,7 +108,7 @@ class RenderStage:
         )
         from services.robots.model import load_robot
 
-        spec = TaskSpec.model_validate(ctx.spec)
+        spec = ctx.task_spec
         rs = spec.render
         stem = Path(params["trajectory"]).stem
         first, last = (int(v) for v in params["steps"])

@@ -16,7 +16,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from shared.spec import TaskSpec
 from workers.stages.base import PlanContext, ShardContext, artifact_key
 from workers.stages.plan import plan_verdict
 
@@ -66,7 +65,7 @@ class ReportStage:
         )
         report["cse"]["coverage_trajectories"] = len(trajectories)
         # the same verdict that ends the job (runtime): a job that generated too little says so up top
-        min_accepted = TaskSpec.model_validate(ctx.spec).min_accepted
+        min_accepted = ctx.task_spec.min_accepted
         failure = plan_verdict(min_accepted, plan_results) if "plan" in results else None
         report["verdict"] = {"failed": failure is not None, "reason": failure}
 

@@ -18,6 +18,8 @@ from typing import Literal
 
 import numpy as np
 
+from services.scenes.textured_mesh import Material
+
 PartShape = Literal["box", "cylinder"]
 BodyKind = Literal["floor", "ceiling", "wall", "table", "bin", "shelf"]
 
@@ -63,19 +65,6 @@ def pose_matrix(xyz: tuple[float, float, float] | np.ndarray, yaw: float) -> np.
     T[:2, :2] = [[c, -s], [s, c]]
     T[:3, 3] = xyz
     return T
-
-
-@dataclass(frozen=True)
-class Material:
-    """A procedural texture (``textures.TEXTURE_SPECS`` key) and its variant (palette/noise seed)."""
-
-    texture: str
-    variant: int = 0
-
-    @property
-    def key(self) -> str:
-        """File-name-safe identifier, e.g. ``"plaster_3"``."""
-        return f"{self.texture}_{self.variant}"
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from services.demo.schema import Segment
-from services.demo.sim.motion import interpolate_poses, min_jerk, smooth_noise, turn_drive_turn
+from services.demo.sim.motion import smooth_noise
+from services.geometry.motion import MIN_JERK_PEAK, interpolate_poses, min_jerk, turn_drive_turn
 from services.robots.ik import IKConfig, IKResult, look_at, solve_ik, solve_ik_multiseed
 from services.robots.kinematics import ee_pose, forward_kinematics
 from services.robots.model import BASE_NQ, Robot
@@ -175,9 +176,6 @@ class ScriptBuilder:
             self.base = pose.copy()
             self._emit()
 
-    # min-jerk peak velocity is 1.875 x the average: the duration a joint-space move needs
-    MIN_JERK_PEAK = 1.875
-
     def move_joints(self, target: FloatArray, seconds: float, arms: list[str] | None = None) -> None:
         """Min-jerk joint-space move of the given arms and the torso (all joints but the head if
         ``arms`` is None); lengthened when ``seconds`` would exceed a joint's velocity limit."""
@@ -189,7 +187,7 @@ class ScriptBuilder:
             )
         start = self.joints.copy()
         delta = target[idx] - start[idx]
-        needed = float(np.max(self.MIN_JERK_PEAK * np.abs(delta) / self.robot.velocity_limits[idx]))
+        needed = float(np.max(MIN_JERK_PEAK * np.abs(delta) / self.robot.velocity_limits[idx]))
         n = max(1, int(math.ceil(max(seconds, needed) * self.fps)))
         for k in range(1, n + 1):
             s = float(min_jerk(np.array([k / n]))[0])

@@ -3,7 +3,7 @@
 :func:`script_source_task` turns a task script (:mod:`services.demo.sim.tasks`; the per-frame true base,
 joints, grippers and object poses a recording renders) into the
 :class:`~services.planning.source_task.SourceTask` the planner takes, the way
-:mod:`services.planning.source_from_demo` does from a bundle and its reconstruction, but with the
+:mod:`services.reconstruction.source_from_demo` does from a bundle and its reconstruction, but with the
 simulator's truth: object tracks are the true poses, the object meshes the simulator's own
 (:func:`services.demo.sim.meshes.object_mesh`), end-effector poses forward kinematics of the true joints.
 Tests and benches use it to plan a task (the bimanual box) without recording and reconstructing it first.

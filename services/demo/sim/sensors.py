@@ -18,7 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from services.demo.sim.motion import smooth_noise, wrap_angle
+from services.demo.sim.motion import smooth_noise
+from services.geometry.motion import wrap_angle
 
 FloatArray = NDArray[np.float64]
 

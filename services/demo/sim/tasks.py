@@ -22,9 +22,9 @@ from numpy.typing import NDArray
 
 from services.demo.sim.kinematic_check import SceneCollisionChecker
 from services.demo.sim.layout import BIN, BOX, CAN, WorldLayout, pose_matrix
-from services.demo.sim.motion import wrap_angle
 from services.demo.sim.nav2d import OccupancyGrid, astar, occupancy_grid, with_swept_radius
 from services.demo.sim.script import Script, ScriptBuilder, ScriptError
+from services.geometry.motion import wrap_angle
 from services.robots.model import BASE_NQ, Robot
 
 FloatArray = NDArray[np.float64]

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from services.demo.sim.motion import wrap_angle
+from services.geometry.motion import wrap_angle
 
 FloatArray = NDArray[np.float64]
 

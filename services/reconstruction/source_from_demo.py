@@ -15,6 +15,7 @@ import pinocchio as pin
 import trimesh
 
 from services.demo.reader import Bundle
+from services.geometry.transforms import base_of_matrix
 from services.planning.source_task import (
     ContactInput,
     SourceSegment,
@@ -22,7 +23,6 @@ from services.planning.source_task import (
     SourceTaskError,
     assemble_source_task,
 )
-from services.planning.transforms import base_of_matrix
 from services.reconstruction.camera_poses import base_trajectory, joints_in_model_order
 from services.reconstruction.object_files import OBJECT_TRACKS
 from services.reconstruction.scene import CAMERA_POSES, DriftCorrection

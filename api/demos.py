@@ -10,14 +10,13 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.demo.archive import UnsafeArchiveError, detect_kind, safe_extract
 from services.demo.problems import BundleError, Problem
 from services.demo.reader import bundle_info
 from services.demo.validate import validate_bundle
-from shared.db import transaction
+from shared.db import insert_or_get
 from shared.models import Demo
 from shared.storage import Storage
 
@@ -120,22 +119,23 @@ def register_demo(
     fmt, summary = inspected if inspected is not None else inspect_archive(archive, scratch)
     key = f"demos/{tenant_id}/{sha256}/bundle.{fmt}"
     storage.put_file(key, archive, content_type="application/octet-stream")
-    try:
-        with transaction(factory) as s:
-            demo = Demo(
-                tenant_id=tenant_id,
-                sha256=sha256,
-                size_bytes=size_bytes,
-                archive_format=fmt,
-                storage_key=key,
-                status="valid",
-                summary=summary,
-            )
-            s.add(demo)
-        return Registered(demo, True)
-    except IntegrityError:  # the same bytes raced in from a parallel upload
+
+    def insert(s: Session) -> Demo:
+        demo = Demo(
+            tenant_id=tenant_id,
+            sha256=sha256,
+            size_bytes=size_bytes,
+            archive_format=fmt,
+            storage_key=key,
+            status="valid",
+            summary=summary,
+        )
+        s.add(demo)
+        return demo
+
+    def raced() -> Demo | None:  # the same bytes raced in from a parallel upload
         with factory() as s:
-            raced = find_demo(s, tenant_id, sha256)
-        if raced is None:
-            raise
-        return Registered(raced, False)
+            return find_demo(s, tenant_id, sha256)
+
+    demo, created = insert_or_get(factory, insert, raced)
+    return Registered(demo, created)
