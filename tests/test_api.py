@@ -1093,3 +1093,46 @@ def test_timestamps_are_timezone_aware_and_stable(harness: ApiHarness, archive: 
     stamps += [done["stages"][0]["started_at"]]
     assert posted["created_at"] == got["created_at"]
     assert all(t.endswith("+00:00") for t in stamps), stamps
+
+
+# routes whose success body is not JSON: the event stream, the Prometheus text, blob bytes
+NON_JSON = {("GET", "/v1/jobs/{job_id}/events"), ("GET", "/metrics"), ("GET", "/v1/blobs/{key}")}
+
+
+def test_openapi_declares_the_body_of_every_json_response(api: ApiHarness) -> None:
+    """Every JSON route's success response names its schema (api/schemas.py), so clients can generate
+    types from /openapi.json; the dashboard's HTML pages are left out."""
+    doc = api.client.get("/openapi.json").json()
+    missing = []
+    for path, ops in doc["paths"].items():
+        for method, op in ops.items():
+            key = (method.upper(), path.replace("{key:path}", "{key}"))
+            if key in NON_JSON or not (path.startswith("/v1") or path == "/healthz"):
+                continue
+            ok = [r for code, r in op["responses"].items() if code.startswith("2")]
+            schemas = [r.get("content", {}).get("application/json", {}).get("schema") for r in ok]
+            if not any(s and ("$ref" in s or s.get("type") == "object") for s in schemas):
+                missing.append(key)
+    assert missing == []
+    job = doc["components"]["schemas"]["JobOut"]
+    assert {"id", "status", "progress", "stages", "cost"} <= set(job["properties"])
+
+
+def test_a_view_with_an_undeclared_field_fails_its_response_model() -> None:
+    """The response models forbid extra fields: a view that grows one cannot drift from the schema."""
+    from pydantic import ValidationError
+
+    from api.schemas import DemoOut
+
+    view = {
+        "id": "d",
+        "sha256": "0" * 64,
+        "size_bytes": 1,
+        "status": "valid",
+        "archive_format": "tar",
+        "summary": None,
+        "created_at": "2026-01-01T00:00:00",
+    }
+    DemoOut.model_validate(view)
+    with pytest.raises(ValidationError):
+        DemoOut.model_validate({**view, "storage_key": "demos/t/x"})

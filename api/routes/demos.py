@@ -15,6 +15,7 @@ from sqlalchemy import select
 from api import inspect_pool
 from api.demos import demo_view, find_demo, register_demo
 from api.deps import DB, Ctx, TenantId
+from api.schemas import DemoOut, DemoPage
 from api.upload import receive_archive
 from shared.models import Demo
 
@@ -30,6 +31,7 @@ nothing is kept; above `WANDA_MAX_UPLOAD_BYTES` the upload is cut off with 413."
 @router.post(
     "",
     status_code=201,
+    response_model=DemoOut,
     description=UPLOAD_DOC,
     responses={
         200: {"description": "identical bytes were uploaded before"},
@@ -92,7 +94,7 @@ def display_name(filename: str | None) -> str:
     return name if name and name not in (".", "..") else "upload"
 
 
-@router.get("")
+@router.get("", response_model=DemoPage)
 def list_demos(db: DB, tenant_id: TenantId, limit: int = Query(50, ge=1, le=500)) -> dict[str, Any]:
     rows = db.scalars(
         select(Demo)
@@ -103,7 +105,7 @@ def list_demos(db: DB, tenant_id: TenantId, limit: int = Query(50, ge=1, le=500)
     return {"items": [demo_view(d) for d in rows]}
 
 
-@router.get("/{demo_id}")
+@router.get("/{demo_id}", response_model=DemoOut)
 def get_demo(demo_id: str, db: DB, tenant_id: TenantId) -> dict[str, Any]:
     demo = db.get(Demo, demo_id)
     if demo is None or demo.tenant_id != tenant_id:

@@ -21,6 +21,7 @@ from sqlalchemy.orm import selectinload
 from sse_starlette import EventSourceResponse
 
 from api.deps import DB, Ctx, TenantId
+from api.schemas import ArtifactPage, JobOut, JobPage, JobRetried, ShardPage
 from services.spec import TaskSpec, check_robots
 from shared.jobs import (
     JobNotFound,
@@ -55,6 +56,7 @@ def _known_robots() -> set[str]:
 @router.post(
     "",
     status_code=202,
+    response_model=JobOut,
     responses={404: {"description": "no such demo"}, 409: {"description": "Idempotency-Key reused"}},
 )
 def submit_job(
@@ -109,7 +111,7 @@ def _decode_cursor(cursor: str) -> tuple[datetime, str]:
         raise HTTPException(400, "invalid cursor; pass back next_cursor from the previous page") from None
 
 
-@router.get("")
+@router.get("", response_model=JobPage)
 def list_jobs(
     db: DB,
     tenant_id: TenantId,
@@ -133,7 +135,7 @@ def list_jobs(
     }
 
 
-@router.get("/{job_id}", response_class=JSONResponse)
+@router.get("/{job_id}", response_class=JSONResponse, responses={200: {"model": JobOut}})
 async def get_job_status(
     job_id: str,
     ctx: Ctx,
@@ -150,14 +152,14 @@ async def get_job_status(
     return JSONResponse(view)
 
 
-@router.post("/{job_id}/cancel", status_code=202)
+@router.post("/{job_id}/cancel", status_code=202, response_model=JobOut)
 def cancel(job_id: str, ctx: Ctx, db: DB, tenant_id: TenantId) -> dict[str, Any]:
     cancel_job(ctx.factory, job_id, tenant_id)
     db.rollback()
     return job_view(db, get_job(db, job_id, tenant_id))
 
 
-@router.post("/{job_id}/retry", status_code=202)
+@router.post("/{job_id}/retry", status_code=202, response_model=JobRetried)
 def retry(job_id: str, ctx: Ctx, db: DB, tenant_id: TenantId) -> dict[str, Any]:
     n = retry_job(ctx.factory, ctx.dispatcher, job_id, tenant_id)
     db.rollback()
@@ -166,7 +168,7 @@ def retry(job_id: str, ctx: Ctx, db: DB, tenant_id: TenantId) -> dict[str, Any]:
     return view
 
 
-@router.get("/{job_id}/artifacts")
+@router.get("/{job_id}/artifacts", response_model=ArtifactPage)
 def artifacts(job_id: str, ctx: Ctx, db: DB, tenant_id: TenantId) -> dict[str, Any]:
     get_job(db, job_id, tenant_id)
     expires = ctx.settings.presign_expires_s
@@ -185,42 +187,6 @@ def artifacts(job_id: str, ctx: Ctx, db: DB, tenant_id: TenantId) -> dict[str, A
             for a in list_artifacts(db, job_id)
         ],
     }
-
-
-class ShardExecutionOut(BaseModel):
-    token: int = Field(description="The execution's fencing token (the shard's execution number).")
-    worker: str = Field(description="host:pid of the worker process that ran it.")
-    started_at: str | None
-    finished_at: str | None
-    outcome: str | None = Field(
-        description="succeeded | failed | cancelled | retry | lost | superseded; null while it runs."
-    )
-    error: str | None
-
-
-class ShardOut(BaseModel):
-    stage: str
-    position: int
-    queue: str
-    status: str
-    attempts: int = Field(description="Claims since the last retry of the job.")
-    executions: int = Field(description="Claims in all (the current fencing token).")
-    worker: str | None = Field(description="The worker whose result was accepted, or the current claimant.")
-    device: str | None
-    error: str | None
-    wall_s: float | None
-    cpu_s: float | None
-    queued_at: str | None
-    started_at: str | None
-    heartbeat_at: str | None
-    finished_at: str | None
-    history: list[ShardExecutionOut]
-
-
-class ShardPage(BaseModel):
-    items: list[ShardOut]
-    total: int = Field(description="Shards matching the filters.")
-    next_offset: int | None = Field(description="Pass as offset for the next page; null on the last page.")
 
 
 @router.get("/{job_id}/shards", response_model=ShardPage)

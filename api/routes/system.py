@@ -14,6 +14,7 @@ from prometheus_client.registry import Collector
 from sqlalchemy import case, func, select, text
 
 from api.deps import Ctx
+from api.schemas import HealthOut
 from shared.context import AppContext
 from shared.models import Job, Shard
 from shared.storage import LocalStorage, ObjectNotFound, verify_blob_signature
@@ -22,7 +23,7 @@ router = APIRouter(tags=["system"])
 DURATION_BUCKETS = (0.1, 0.5, 1.0, 5.0, 15.0, 60.0, 300.0, 900.0, 3600.0)
 
 
-@router.get("/healthz")
+@router.get("/healthz", responses={200: {"model": HealthOut}, 503: {"model": HealthOut}})
 def healthz(ctx: Ctx) -> JSONResponse:
     """200 when the database, the broker and object storage all answer; 503 naming the one that does not."""
     checks: dict[str, str] = {}

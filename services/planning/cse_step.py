@@ -158,7 +158,12 @@ def nav_start_cone(
 
 
 def object_state(
-    ctx: PlannerContext, k: int, c: SourceContact, cand: Candidate, roll: Rollout, replay_query: CollisionQuery
+    ctx: PlannerContext,
+    k: int,
+    c: SourceContact,
+    cand: Candidate,
+    roll: Rollout,
+    replay_query: CollisionQuery,
 ) -> Candidate | None:
     """Object State Expansion of a candidate (base parked at its goal), re-validated."""
     cse = ctx.cse
