@@ -48,7 +48,7 @@ typecheck: setup
 	$(VENV)/bin/mypy
 
 test: setup services lint typecheck
-	$(VENV)/bin/pytest -m "not slow" -q
+	$(VENV)/bin/pytest -m "not slow" -q --durations=20
 
 bench: setup services
 	$(PY) bench/kinematics.py

@@ -46,7 +46,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from services.rendering.cameras import render_camera
-    from services.rendering.foreground import DEFAULT_LIGHT, ForegroundRenderer
+    from services.rendering.foreground import DEFAULT_LIGHT, PybulletForegroundRenderer
     from services.rendering.foreground_numba import NumbaForegroundRenderer
     from services.robots.kinematics import camera_pose
     from services.robots.model import load_robot
@@ -95,7 +95,7 @@ def main() -> None:
 
     res: dict[str, Any] = {"robot": robot.id, "repeats": args.repeats, "cameras": cams}
     t0 = time.perf_counter()
-    with ForegroundRenderer(robot, {"box": _box()}) as pb:
+    with PybulletForegroundRenderer(robot, {"box": _box()}) as pb:
         res["pybullet_setup_s"] = round(time.perf_counter() - t0, 2)
         res["pybullet"] = measure(pb)
         shipped = shoot(pb)

@@ -50,9 +50,9 @@ def reconstruct(bundle_dir: Path, overrides: dict[str, Any], out: Path) -> Path:
     """The reconstruct stage's source world of ``bundle_dir`` under ``out`` (reused when made with the same
     spec); returns ``out``."""
     from services.demo.reader import open_bundle
+    from services.reconstruction.source_world import reconstruct_source_world
     from services.robots.model import load_robot
     from services.spec import ReconstructionSpec
-    from workers.stages.reconstruct import reconstruct_source_world
 
     spec = ReconstructionSpec.model_validate(overrides)
     key = hashlib.sha256(json.dumps([str(bundle_dir.resolve()), spec.model_dump(mode="json")]).encode())
@@ -159,9 +159,9 @@ def main() -> None:
     from services.reconstruction.compare import ComparisonRow, comparison_sheet
     from services.rendering.image_metrics import ViewStats, ssim_map
     from services.rendering.splats import load_splat_scene
+    from services.rendering.trajectory_render import RenderConfig
     from services.robots.model import load_robot
     from services.spec import RenderSpec
-    from workers.stages.render import render_config
 
     gt_dir = args.ground_truth or args.bundle.with_name(args.bundle.name + ".groundtruth")
     recon = args.recon or reconstruct(args.bundle, json.loads(args.reconstruction), args.work / "recon")
@@ -197,7 +197,12 @@ def main() -> None:
     result: dict[str, dict[str, dict[str, Any]]] = {}
     t0 = time.perf_counter()
     with GroundTruthComparer(
-        robot, splats, source, gt_dir, render_config("policy", sizes, False), args.work / "sim"
+        robot,
+        splats,
+        source,
+        gt_dir,
+        RenderConfig.for_resolution("policy", sizes, False),
+        args.work / "sim",
     ) as gtc:
         for world, items in worlds.items():
             stats = {c: ViewStats() for c in sizes}

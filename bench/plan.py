@@ -48,9 +48,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def _reconstruct(root: Path) -> None:
     """The reconstruct stage's source-world files for ``root/bundle`` into ``root/recon``."""
     from services.demo.reader import open_bundle
+    from services.reconstruction.source_world import reconstruct_source_world
     from services.robots.model import load_robot
     from services.spec import ReconstructionSpec
-    from workers.stages.reconstruct import reconstruct_source_world
 
     with open_bundle(root / "bundle") as b:
         reconstruct_source_world(b, load_robot(b.manifest.robot_id), ReconstructionSpec(), 0, root / "recon")

@@ -84,13 +84,13 @@ def measure(bundle_dir: Path) -> dict[str, Any]:
     from services.demo.sim.record import load_ground_truth
     from services.reconstruction.icp import estimate_normals, point_to_plane_icp
     from services.reconstruction.metrics import mesh_surface_distance
-    from services.reconstruction.objects import (
+    from services.reconstruction.object_metrics import (
         chamfer_distance,
         nearest_distances,
         object_pose_errors,
         observed_points,
-        reconstruct_objects,
     )
+    from services.reconstruction.objects import reconstruct_objects
     from services.reconstruction.scene import reconstruct_scene
     from services.reconstruction.self_mask import intrinsics_matrix
     from services.robots.model import load_robot

@@ -61,15 +61,15 @@ def _mode(
 ) -> dict[str, Any]:
     from services.rendering.color import color_jitter, sample_domain_randomization
     from services.rendering.foreground import Light
-    from services.rendering.trajectory_render import TrajectoryRenderer
+    from services.rendering.trajectory_render import RenderConfig, TrajectoryRenderer
     from services.rendering.video import CameraVideoWriter
     from services.spec import RenderSpec
-    from workers.stages.render import render_config
 
     rs = RenderSpec(resolution=mode)
     cams = [c for c in rs.cameras if c in robot.spec.cameras]
     sizes = {c: rs.image_size(c, robot.spec.head_camera) for c in cams}
-    cfg = dataclasses.replace(render_config(mode, sizes, device == "cuda"), fg_backend=fg_backend)
+    base_cfg = RenderConfig.for_resolution(mode, sizes, device == "cuda")
+    cfg = dataclasses.replace(base_cfg, fg_backend=fg_backend)
     dr = sample_domain_randomization(rs.domain_randomization, np.random.default_rng(0))
     light = Light(direction=dr.light_direction, ambient=dr.ambient)
     t_setup = time.perf_counter()

@@ -39,7 +39,7 @@ def build_context(settings: Settings, dispatcher: Dispatcher | None = None) -> A
     """Connect to what the settings name. SQLite databases get their schema created here; PostgreSQL
     ones are migrated by ``alembic upgrade head`` (the api container runs it before serving)."""
     url = settings.resolved_database_url()
-    engine = make_engine(url)
+    engine = make_engine(url, idle_in_transaction_s=settings.db_idle_in_transaction_timeout_s)
     if url.startswith("sqlite"):
         create_schema(engine)
     if dispatcher is None:

@@ -16,8 +16,9 @@ T = TypeVar("T")
 U = TypeVar("U")
 
 
-def make_engine(url: str, **kwargs: Any) -> Engine:
-    """An engine tuned per backend.
+def make_engine(url: str, idle_in_transaction_s: float | None = None, **kwargs: Any) -> Engine:
+    """An engine tuned per backend (``idle_in_transaction_s``: PostgreSQL ends a session idle inside a
+    transaction for longer; None: never).
 
     SQLite: WAL (readers never block the writer), a busy timeout, and ``BEGIN
     IMMEDIATE`` for write transactions (see :func:`transaction`) so that they
@@ -45,6 +46,12 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
     kwargs.setdefault("pool_pre_ping", True)
     kwargs.setdefault("pool_size", 10)
     kwargs.setdefault("max_overflow", 20)
+    if idle_in_transaction_s:
+        # a client frozen inside a transaction (a stopped process, a paused VM) holds its row locks until
+        # it wakes; past this the server ends its session and releases them, so the sweeper and the other
+        # workers go on (no transaction of ours waits on its client this long)
+        options = f"-c idle_in_transaction_session_timeout={int(idle_in_transaction_s * 1000)}"
+        kwargs.setdefault("connect_args", {}).setdefault("options", options)
     return create_engine(url, **kwargs)
 
 

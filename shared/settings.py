@@ -66,6 +66,17 @@ class Settings(BaseSettings):
         1, ge=0, description="Processes that unpack and validate uploads (0: in the API's thread pool)."
     )
     embedded_workers: int = Field(1, ge=1, description="Threads of the in-process executor (embedded serve).")
+    db_idle_in_transaction_timeout_s: float = Field(
+        300.0,
+        ge=0,
+        description="PostgreSQL ends a session idle inside a transaction this long (a frozen client's "
+        "locks are released); 0: never.",
+    )
+    worker_cache_mb: int = Field(
+        2048,
+        ge=0,
+        description="Estimated memory a worker process keeps built worlds in between shards (0: none).",
+    )
 
     @property
     def embedded(self) -> bool:

@@ -17,13 +17,7 @@ from services.expansion.cycloid import (
     cone_cycloid_path,
     sample_cone_cycloid_start,
 )
-from services.expansion.drift import (
-    arm_drift_profile,
-    carried_object_pose,
-    ease_out_cubic,
-    graduated_sigmas,
-    sample_drift_offset,
-)
+from services.expansion.drift import sample_drift_offset
 from services.expansion.geometry import (
     ExpansionError,
     co_rotate,
@@ -42,6 +36,7 @@ from services.expansion.geometry import (
     stratified_cone_starts,
 )
 from services.geometry.transforms import base_matrix, invert, pose, pose_error, yaw_pose
+from tests.drift_reference import arm_drift_profile, carried_object_pose, ease_out_cubic, graduated_sigmas
 
 FAST = settings(max_examples=60, deadline=None)
 

@@ -14,7 +14,7 @@ from rich.console import Console
 from services.demo.sim.record import load_ground_truth
 from services.reconstruction.completion import planning_meshes
 from services.reconstruction.metrics import mesh_surface_distance
-from services.reconstruction.objects import object_pose_errors
+from services.reconstruction.object_metrics import object_pose_errors
 from services.rendering.splat_ply import read_splats_ply
 from services.spec import ReconstructionSpec, ScenesSpec, TaskSpec
 from wanda.local_run import run_job

@@ -22,13 +22,13 @@ from services.demo.reader import open_bundle
 from services.demo.sim.fidelity import GroundTruthComparer, turned_trajectory
 from services.planning.source_task import SourceTask
 from services.planning.trajectory import Trajectory
+from services.reconstruction.source_world import reconstruct_source_world
 from services.rendering.image_metrics import ViewStats
 from services.rendering.splat_ply import read_splats_ply
 from services.rendering.splats import load_splat_scene, scene_from_ply_dict
+from services.rendering.trajectory_render import RenderConfig
 from services.robots.model import load_robot
 from services.spec import ReconstructionSpec, RenderSpec
-from workers.stages.reconstruct import reconstruct_source_world
-from workers.stages.render import render_config
 
 pytestmark = pytest.mark.slow  # two renders of 36 views after a reconstruction: ~1-2 min
 
@@ -70,7 +70,12 @@ def _measure(world: dict, observed_only: bool) -> dict[str, dict]:
     traj = _turned(world, source)
     stats = {c: ViewStats() for c in sizes}
     with GroundTruthComparer(
-        robot, splats, source, world["gt"], render_config("policy", sizes, False), out / "sim"
+        robot,
+        splats,
+        source,
+        world["gt"],
+        RenderConfig.for_resolution("policy", sizes, False),
+        out / "sim",
     ) as gtc:
         for k in range(traj.n_frames):
             for c, p in gtc.compare(traj, k).items():

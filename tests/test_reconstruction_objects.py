@@ -41,16 +41,14 @@ from services.reconstruction.icp import (
     rotation_from_rotvec,
     transform_points,
 )
-from services.reconstruction.objects import (
-    ObjectReconstructionConfig,
-    ObjectReconstructionError,
-    ObjectTrack,
+from services.reconstruction.object_config import ObjectReconstructionConfig, ObjectReconstructionError
+from services.reconstruction.object_metrics import (
     chamfer_distance,
     nearest_distances,
     object_pose_errors,
     observed_points,
-    reconstruct_objects,
 )
+from services.reconstruction.objects import ObjectTrack, reconstruct_objects
 from services.reconstruction.self_mask import intrinsics_matrix
 from services.robots.model import load_robot
 from tests.bundle_factory import make_bundle

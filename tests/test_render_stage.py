@@ -16,12 +16,12 @@ from services.planning.trajectory import Trajectory, resample
 from services.rendering.color import color_jitter, sample_domain_randomization
 from services.rendering.foreground import Light
 from services.rendering.splats import load_splat_scene
-from services.rendering.trajectory_render import TrajectoryRenderer
+from services.rendering.trajectory_render import RenderConfig, TrajectoryRenderer
 from services.rendering.video import concat_videos, read_depth_video
 from services.robots.model import load_robot
 from services.spec import TaskSpec
 from workers.stages.plan import world_ids
-from workers.stages.render import randomization_seed, render_config
+from workers.stages.render import randomization_seed
 
 
 def _by_name(job: dict, stage: str) -> dict[tuple[int, str], Path]:
@@ -118,7 +118,10 @@ def test_a_rendered_step_equals_an_independent_render(planned_job: dict) -> None
     assert dr.to_json() == r["domain_randomization"]
     k = (r["steps"][0] + r["steps"][1]) // 2
     with TrajectoryRenderer(
-        robot, splats, {n: o.mesh for n, o in source.objects.items()}, render_config("policy", sizes, False)
+        robot,
+        splats,
+        {n: o.mesh for n, o in source.objects.items()},
+        RenderConfig.for_resolution("policy", sizes, False),
     ) as tr:
         frames = tr.render_step(
             traj, k, Light(direction=dr.light_direction, ambient=dr.ambient), lambda x: color_jitter(x, dr)

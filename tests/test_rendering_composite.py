@@ -13,7 +13,7 @@ import trimesh
 
 from services.rendering.cameras import RenderCamera, render_camera
 from services.rendering.composite import composite
-from services.rendering.foreground import ForegroundRenderer, face_colour_atlas
+from services.rendering.foreground import PybulletForegroundRenderer, face_colour_atlas
 from services.rendering.gl import project_points
 from services.rendering.splat_raster import render_splats
 from services.rendering.splats import GaussianScene
@@ -62,8 +62,8 @@ def robot() -> Robot:
 
 
 @pytest.fixture(scope="module")
-def fg(robot: Robot) -> Iterator[ForegroundRenderer]:
-    with ForegroundRenderer(robot, {"box": _red_box()}) as r:
+def fg(robot: Robot) -> Iterator[PybulletForegroundRenderer]:
+    with PybulletForegroundRenderer(robot, {"box": _red_box()}) as r:
         yield r
 
 
@@ -73,7 +73,7 @@ def _pose(x: float, y: float = 0.0, z: float = 1.0) -> np.ndarray:
     return T
 
 
-def _render(fg: ForegroundRenderer, robot: Robot, box_x: float, cam: RenderCamera, factor: int = 1):
+def _render(fg: PybulletForegroundRenderer, robot: Robot, box_x: float, cam: RenderCamera, factor: int = 1):
     # the robot parked 30 m behind the camera: only the box can be in view
     fg.set_state(
         np.array([-30.0, 0.0, 0.0]),
@@ -136,7 +136,9 @@ def test_composite_picks_the_nearer_layer_and_blends_partial_coverage() -> None:
         composite(bg_rgb, bg_depth, fg_rgb[:3], fg_depth[:3], fg_labels[:3], factor=2)
 
 
-def test_object_behind_the_wall_is_hidden_and_in_front_occludes(fg: ForegroundRenderer, robot: Robot) -> None:
+def test_object_behind_the_wall_is_hidden_and_in_front_occludes(
+    fg: PybulletForegroundRenderer, robot: Robot
+) -> None:
     cam = _camera()
     wall_rgb = np.round(np.asarray(WALL_RGB) * 255)
     behind, f_behind = _render(fg, robot, WALL_X + 1.0, cam)
@@ -158,7 +160,7 @@ def test_object_behind_the_wall_is_hidden_and_in_front_occludes(fg: ForegroundRe
     assert np.median(front.depth[~box]) == pytest.approx(WALL_X, abs=0.02)
 
 
-def test_supersampled_foreground_antialiases_edges(fg: ForegroundRenderer, robot: Robot) -> None:
+def test_supersampled_foreground_antialiases_edges(fg: PybulletForegroundRenderer, robot: Robot) -> None:
     cam = _camera()
     hard, _ = _render(fg, robot, 1.0, cam, factor=1)
     soft, _ = _render(fg, robot, 1.0, cam, factor=3)

@@ -18,7 +18,7 @@ import pytest
 import trimesh
 
 from services.rendering.cameras import RenderCamera, render_camera
-from services.rendering.foreground import DEFAULT_LIGHT, ForegroundRender, ForegroundRenderer, Light
+from services.rendering.foreground import DEFAULT_LIGHT, ForegroundRender, Light, PybulletForegroundRenderer
 from services.rendering.foreground_numba import NumbaForegroundRenderer
 from services.rendering.mesh_raster import (
     AMBIENT,
@@ -174,10 +174,10 @@ def numba_fg(robot: Robot) -> NumbaForegroundRenderer:
 
 
 @pytest.fixture
-def pybullet_fg(robot: Robot) -> Iterator[ForegroundRenderer]:
+def pybullet_fg(robot: Robot) -> Iterator[PybulletForegroundRenderer]:
     """The pybullet foreground renderer as shipped; one per test, because while a second pybullet EGL
     client is alive in the process the first one's renders come back empty."""
-    with ForegroundRenderer(robot, {"box": _box()}) as r:
+    with PybulletForegroundRenderer(robot, {"box": _box()}) as r:
         yield r
 
 
@@ -186,7 +186,7 @@ def _joints(robot: Robot, posture: str) -> np.ndarray:
 
 
 def _pose_both(
-    renderers: list[NumbaForegroundRenderer | ForegroundRenderer],
+    renderers: list[NumbaForegroundRenderer | PybulletForegroundRenderer],
     robot: Robot,
     posture: str,
     camera: str,
@@ -232,7 +232,7 @@ def _agreement(a: ForegroundRender, b: ForegroundRender) -> dict[str, float]:
 )
 def test_matches_pybullet(
     numba_fg: NumbaForegroundRenderer,
-    pybullet_fg: ForegroundRenderer,
+    pybullet_fg: PybulletForegroundRenderer,
     robot: Robot,
     posture: str,
     camera: str,
@@ -259,7 +259,7 @@ def test_matches_pybullet(
 
 
 def test_gripper_closure_moves_the_fingers(
-    numba_fg: NumbaForegroundRenderer, pybullet_fg: ForegroundRenderer, robot: Robot
+    numba_fg: NumbaForegroundRenderer, pybullet_fg: PybulletForegroundRenderer, robot: Robot
 ) -> None:
     cam = render_camera("right_wrist", robot.camera("right_wrist"), 224, 224)
     T = _pose_both([numba_fg, pybullet_fg], robot, "carried", "right_wrist", None, {"right": 0.0})
@@ -367,7 +367,7 @@ def test_depth_matches_ray_casting(numba_fg: NumbaForegroundRenderer, robot: Rob
 
 
 def test_pybullet_depth_on_the_right_hand_matches_ray_casting(
-    numba_fg: NumbaForegroundRenderer, pybullet_fg: ForegroundRenderer, robot: Robot
+    numba_fg: NumbaForegroundRenderer, pybullet_fg: PybulletForegroundRenderer, robot: Robot
 ) -> None:
     """The right wrist camera looks at the back of the right palm, 10 cm away. pybullet once drew there
     the inside of the left palm's mirrored mesh (it cached one shape per mesh file and frame whatever the

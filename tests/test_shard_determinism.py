@@ -23,13 +23,16 @@ from shared.context import build_context
 from shared.models import Demo, Job, Shard
 from shared.settings import Settings
 from shared.storage import LocalStorage, ObjectInfo
+from workers.cache import WorkerCache
 from workers.embedded import InProcessExecutor
 from workers.stages import get_stage
 from workers.stages.base import DemoRef, ShardContext
 
-# keys whose values are measured durations or rates of the run that wrote them
+# keys whose values are measured durations or rates of the run that wrote them, or say whether the
+# worker had the world built already (workers/cache.py: what it gives is the same either way)
 MEASURED = frozenset(
     {
+        "world_cached",
         "setup_s",
         "wall_s",
         "ms_per_step",
@@ -91,9 +94,11 @@ def _same_npz(a: bytes, b: bytes) -> list[str]:
     return differ
 
 
-def _rerun(job: dict, stage: str, tmp: Path) -> list[tuple[str, bytes, bytes]]:
-    """Run one shard of ``stage`` again (render: its shortest); (name, original bytes, re-run bytes) of
-    each output."""
+def _rerun(
+    job: dict, stage: str, tmp: Path, cache: WorkerCache | None = None
+) -> list[tuple[str, bytes, bytes]]:
+    """Run one shard of ``stage`` again (render: its shortest; on ``cache``, by default none kept);
+    (name, original bytes, re-run bytes) of each output."""
     home = Path(job["out"]) / ".wanda"
     ctx = build_context(
         Settings(home=home, database_url=None, broker_url=None, storage_url=None),
@@ -113,8 +118,10 @@ def _rerun(job: dict, stage: str, tmp: Path) -> list[tuple[str, bytes, bytes]]:
         params, position, spec = dict(shard.params), shard.position, job_row.spec
         job_id, demo_ref = job_row.id, DemoRef(demo.id, demo.storage_key, demo.sha256)
     store = _RerunStorage(tmp / "store", ctx.storage)
-    (tmp / "scratch").mkdir(exist_ok=True)
+    (tmp / "scratch").mkdir(parents=True, exist_ok=True)
     sc = ShardContext(job_id, stage, position, spec, demo_ref, store, tmp / "scratch")
+    if cache is not None:
+        sc.cache = cache
     get_stage(stage).run(sc, params)
     assert sc.artifacts, f"{stage} shard {position} wrote nothing"
     out = []
@@ -135,10 +142,7 @@ RENDER_RERUN = pytest.param(
 )
 
 
-@pytest.mark.parametrize("stage", ["plan", RENDER_RERUN])
-def test_rerun_shard_writes_the_same_outputs(planned_job: dict, stage: str, tmp_path: Path) -> None:
-    assert planned_job["view"]["status"] == "succeeded"
-    outputs = _rerun(planned_job, stage, tmp_path)
+def _differences(outputs: list[tuple[str, bytes, bytes]]) -> list[str]:
     differ = []
     for name, first, again in outputs:
         if name.endswith(".json"):
@@ -148,10 +152,34 @@ def test_rerun_shard_writes_the_same_outputs(planned_job: dict, stage: str, tmp_
             differ += [f"{name}:{k}" for k in _same_npz(first, again)]
         elif hashlib.sha256(first).digest() != hashlib.sha256(again).digest():
             differ.append(f"{name} ({len(first)} vs {len(again)} bytes)")
+    return differ
+
+
+@pytest.mark.parametrize("stage", ["plan", RENDER_RERUN])
+def test_rerun_shard_writes_the_same_outputs(planned_job: dict, stage: str, tmp_path: Path) -> None:
+    assert planned_job["view"]["status"] == "succeeded"
+    outputs = _rerun(planned_job, stage, tmp_path)
+    differ = _differences(outputs)
     assert not differ, f"{stage} re-run changed {differ}"
     kinds = {Path(n).suffix for n, _, _ in outputs}
     # the comparison covered every kind the shard writes (render: sheets come with a trajectory's last chunk)
     assert kinds >= ({".npz", ".json", ".png"} if stage == "plan" else {".mp4", ".mkv", ".json"}), kinds
+
+
+def test_a_plan_shard_on_a_worker_that_has_the_world_built_writes_the_same_outputs(
+    planned_job: dict, tmp_path: Path
+) -> None:
+    """workers/cache.py: the second re-run finds the planner and checker the first one built (by the
+    inputs' digests) and writes what the job wrote."""
+    cache = WorkerCache(1 << 30)
+    _rerun(planned_job, "plan", tmp_path / "cold", cache)
+    assert len(cache) == 1 and cache.stats.misses == 1
+    outputs = _rerun(planned_job, "plan", tmp_path / "warm", cache)
+    assert cache.stats.hits == 1
+    report = next(json.loads(again) for name, _, again in outputs if name == "plan_report.json")
+    assert report["summary"]["world_cached"] is True
+    differ = _differences(outputs)
+    assert not differ, f"the warm re-run changed {differ}"
 
 
 def test_measured_keys_are_the_only_slack() -> None:

@@ -38,6 +38,7 @@ from shared.jobs import _recount, emit, finish_cancelled, set_status
 from shared.models import Artifact, Demo, Event, Job, Outbox, Shard, ShardExecution, Stage, new_id, utcnow
 from shared.settings import Settings
 from shared.storage import Storage, StorageUnavailable
+from workers.cache import MIB, WorkerCache
 from workers.stages import get_stage
 from workers.stages.base import (
     DemoRef,
@@ -230,6 +231,8 @@ class Runtime:
         self.settings = settings
         self.heartbeat_s = settings.heartbeat_s
         self._job_cache: dict[str, tuple[dict[str, Any], DemoRef | None]] = {}
+        # built worlds kept between this process's shards (a prefork child has its own)
+        self.cache = WorkerCache(settings.worker_cache_mb * MIB)
 
     # ------------------------------------------------------------------------------------ fan-out
 
@@ -500,6 +503,7 @@ class Runtime:
             storage=self.storage,
             scratch=self.settings.resolved_scratch_dir(),
             token=token,
+            cache=self.cache,
         )
         return ctx, dict(row.params), int(row.attempts)
 
@@ -517,11 +521,16 @@ class Runtime:
     def _heartbeat(self, shard_id: str, ctx: ShardContext, stop: threading.Event) -> None:
         """Renew the lease every ``heartbeat_s``; a beat that matches no row means another token holds the
         shard (or it was re-queued): the execution is fenced and stops at its next check or write."""
+        # autocommit: each statement commits on the server as it runs. In a transaction, a worker frozen
+        # (SIGSTOP, a paused VM) between the beat and its commit kept the shard's row locked, and the
+        # sweeper's re-queue and the next worker's claim waited on that lock until it woke
+        engine = self.factory.kw["bind"]
         while not stop.wait(self.heartbeat_s):
             try:
-                with transaction(self.factory) as s:
-                    beat = s.execute(HEARTBEAT, {"shard_id": shard_id, "token": ctx.token, "now": utcnow()})
-                    if not beat.rowcount:  # type: ignore[attr-defined]
+                with engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+                    args = {"shard_id": shard_id, "token": ctx.token, "now": utcnow()}
+                    beat = conn.execute(HEARTBEAT, args)
+                    if not beat.rowcount:
                         ctx.lease_lost.set()
                         log.warning(
                             "shard %s/%s#%d: execution %s lost its lease; it will write nothing",
@@ -531,7 +540,7 @@ class Runtime:
                             ctx.token,
                         )
                         return
-                    if s.scalar(select(Job.cancel_requested).where(Job.id == ctx.job_id)):
+                    if conn.scalar(select(Job.cancel_requested).where(Job.id == ctx.job_id)):
                         ctx.cancelled.set()
             except Exception:  # a missed beat is harmless; the next one tries again
                 log.debug("heartbeat failed", exc_info=True)

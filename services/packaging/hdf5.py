@@ -30,11 +30,8 @@ root on ``finalize``, as the LeRobot writers do: a crash never leaves a ``datase
 from __future__ import annotations
 
 import json
-import shutil
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
-from types import TracebackType
 from typing import Any, Self
 
 import h5py
@@ -45,7 +42,7 @@ from services.demo.media import MediaError, iter_video
 from services.packaging.episodes import Episode, json_metadata
 from services.packaging.features import DEPTH_PREFIX, IMAGE_PREFIX, STATE_KEY, DatasetFeatures, PackagingError
 from services.packaging.videos import VideoFile
-from services.packaging.writer import check_episode, move_into_place
+from services.packaging.writer import StagedWriter, check_episode
 from services.rendering.video import iter_depth_video
 
 HDF5_FILE = "dataset.hdf5"
@@ -74,7 +71,7 @@ def _json(value: Any) -> str:
     return json.dumps(value, sort_keys=True, ensure_ascii=False)
 
 
-class Hdf5Writer:
+class Hdf5Writer(StagedWriter):
     """Writes a robomimic-style HDF5 dataset (module docstring): ``create`` / ``add_episode`` / ``finalize``
     (or ``with``: finalized on a clean exit, aborted on an exception), like the LeRobot writers."""
 
@@ -90,25 +87,18 @@ class Hdf5Writer:
     ):
         if not 0 <= compression_level <= 9:
             raise PackagingError(f"compression_level must be a gzip level 0-9, got {compression_level}")
-        self.root = Path(root)
+        super().__init__(root, overwrite)
         self.features = features
         self.robot_type = robot_type
         self.fps = features.fps
-        self.overwrite = overwrite
         self.compression_level = compression_level
-        if self.root.exists() and not overwrite:
-            raise PackagingError(f"{self.root} exists; pick a new dataset folder or pass overwrite=True")
         # distinct by construction: "state", "<camera>_image", "<camera>_depth"
         self.obs_keys = {STATE_KEY: obs_key(STATE_KEY), **{k: obs_key(k) for k in features.video_keys}}
-        self.root.parent.mkdir(parents=True, exist_ok=True)
-        self.staging = self.root.parent / f".{self.root.name}.partial-{uuid.uuid4().hex[:12]}"
-        self.staging.mkdir()
         self._file = h5py.File(self.staging / HDF5_FILE, "w")
         self._data = self._file.create_group("data")
         self.tasks: list[str] = []
         self.n_episodes = 0
         self.total_frames = 0
-        self._state = "open"  # open -> finalized | aborted; "broken" after a failed write
 
     @classmethod
     def create(cls, root: Path, features: DatasetFeatures, robot_type: str, **options: Any) -> Self:
@@ -129,16 +119,12 @@ class Hdf5Writer:
         A :class:`PackagingError` raised by the checks leaves the writer usable (nothing was written);
         an error while writing leaves it unusable (``finalize`` refuses; ``abort`` cleans up).
         """
-        if self._state != "open":
-            raise PackagingError(f"the writer is {self._state}; create a new one")
+        self._check_open()
         videos = check_episode(self.features, episode)
         metadata = json_metadata(dict(episode.metadata))
         index = self.n_episodes
-        try:
+        with self._writing():
             self._write_demo(index, episode, metadata, videos)
-        except BaseException:
-            self._state = "broken"
-            raise
         if episode.task not in self.tasks:
             self.tasks.append(episode.task)
         self.n_episodes += 1
@@ -205,51 +191,25 @@ class Hdf5Writer:
             },
         }
 
-    def finalize(self) -> Path:
-        """Write the dataset attributes and the ``mask/train`` filter key, close the file and move the
-        dataset folder into place at :attr:`root` (replacing an old one if ``overwrite``); returns the root
-        (the file is :attr:`path`)."""
-        if self._state != "open":
-            raise PackagingError(f"the writer is {self._state}; nothing to finalize")
-        if not self.n_episodes:
-            raise PackagingError("the dataset has no episodes; add at least one before finalize")
-        try:
-            attrs = self._data.attrs
-            attrs["total"] = self.total_frames
-            attrs["env_args"] = _json(self.env_args())
-            attrs["format"] = FORMAT
-            attrs["format_version"] = FORMAT_VERSION
-            attrs["robot_type"] = self.robot_type
-            attrs["fps"] = self.fps
-            attrs["state_names"] = _json(self.features.state_names)
-            attrs["action_names"] = _json(self.features.action_names)
-            attrs["tasks"] = _json(self.tasks)
-            attrs["obs_keys"] = _json(self.obs_keys)
-            names = [demo_name(i) for i in range(self.n_episodes)]
-            self._file.create_group("mask").create_dataset("train", data=np.array(names, dtype="S"))
+    def _n_episodes(self) -> int:
+        return self.n_episodes
+
+    def _write_final(self) -> None:
+        """The dataset attributes and the ``mask/train`` filter key (robomimic's)."""
+        attrs = self._data.attrs
+        attrs["total"] = self.total_frames
+        attrs["env_args"] = _json(self.env_args())
+        attrs["format"] = FORMAT
+        attrs["format_version"] = FORMAT_VERSION
+        attrs["robot_type"] = self.robot_type
+        attrs["fps"] = self.fps
+        attrs["state_names"] = _json(self.features.state_names)
+        attrs["action_names"] = _json(self.features.action_names)
+        attrs["tasks"] = _json(self.tasks)
+        attrs["obs_keys"] = _json(self.obs_keys)
+        names = [demo_name(i) for i in range(self.n_episodes)]
+        self._file.create_group("mask").create_dataset("train", data=np.array(names, dtype="S"))
+
+    def _release(self) -> None:
+        if self._file:  # h5py: falsy once closed
             self._file.close()
-            move_into_place(self.staging, self.root)
-        except BaseException:
-            self._state = "broken"
-            raise
-        self._state = "finalized"
-        return self.root
-
-    def abort(self) -> None:
-        """Delete everything written so far; the dataset root is left as it was."""
-        if self._state != "finalized":
-            self._file.close()
-            shutil.rmtree(self.staging, ignore_errors=True)
-            self._state = "aborted"
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if exc_type is None:
-            if self._state == "open":
-                self.finalize()
-        else:
-            self.abort()

@@ -19,6 +19,8 @@ import os
 import shutil
 import uuid
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -155,7 +157,83 @@ def check_episode(features: DatasetFeatures, episode: Episode) -> dict[str, Vide
     return out
 
 
-class DatasetWriter(ABC):
+class StagedWriter:
+    """A dataset written into a hidden staging folder beside :attr:`root` and moved into place whole by
+    :meth:`finalize`, so a crash or an :meth:`abort` never leaves a half-written dataset at ``root``. Use
+    it as a context manager: finalized on a clean exit, aborted on an exception.
+
+    States: ``open`` -> ``finalized`` | ``aborted``; ``broken`` after a write failed part-way (see
+    :meth:`_writing`). Subclasses count their episodes (:meth:`_n_episodes`), write what ends the
+    dataset in :meth:`_write_final` and release open files in :meth:`_release`."""
+
+    def __init__(self, root: Path, overwrite: bool = False):
+        self.root = Path(root)
+        self.overwrite = overwrite
+        if self.root.exists() and not overwrite:
+            raise PackagingError(f"{self.root} exists; pick a new dataset folder or pass overwrite=True")
+        self.root.parent.mkdir(parents=True, exist_ok=True)
+        self.staging = self.root.parent / f".{self.root.name}.partial-{uuid.uuid4().hex[:12]}"
+        self.staging.mkdir()
+        self._state = "open"
+
+    def _check_open(self) -> None:
+        if self._state != "open":
+            raise PackagingError(f"the writer is {self._state}; create a new one")
+
+    @contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Around every write into :attr:`staging`: an error part-way leaves the writer ``broken``
+        (``finalize`` refuses; ``abort`` cleans up)."""
+        try:
+            yield
+        except BaseException:
+            self._state = "broken"
+            raise
+
+    def _n_episodes(self) -> int:
+        raise NotImplementedError
+
+    def _write_final(self) -> None:
+        """Write what ends the dataset (metadata, indexes) into :attr:`staging`."""
+
+    def _release(self) -> None:
+        """Close what the writer holds open in :attr:`staging` (before it is moved or deleted)."""
+
+    def finalize(self) -> Path:
+        """Write what ends the dataset, then move it into place at :attr:`root` (replacing an old one if
+        ``overwrite``); returns the root."""
+        if self._state != "open":
+            raise PackagingError(f"the writer is {self._state}; nothing to finalize")
+        if not self._n_episodes():
+            raise PackagingError("the dataset has no episodes; add at least one before finalize")
+        with self._writing():
+            self._write_final()
+            self._release()
+            move_into_place(self.staging, self.root)
+        self._state = "finalized"
+        return self.root
+
+    def abort(self) -> None:
+        """Delete everything written so far; the dataset root is left as it was."""
+        if self._state != "finalized":
+            self._release()
+            shutil.rmtree(self.staging, ignore_errors=True)
+            self._state = "aborted"
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            if self._state == "open":
+                self.finalize()
+        else:
+            self.abort()
+
+
+class DatasetWriter(StagedWriter, ABC):
     """Base of the LeRobot writers; use a subclass's :meth:`create`."""
 
     version: ClassVar[str]
@@ -168,24 +246,18 @@ class DatasetWriter(ABC):
         overwrite: bool = False,
         chunks_size: int = DEFAULT_CHUNK_SIZE,
     ):
-        self.root = Path(root)
+        if chunks_size < 1:
+            raise PackagingError(f"chunks_size must be >= 1, got {chunks_size}")
+        super().__init__(root, overwrite)
         self.features = features
         self.robot_type = robot_type
         self.fps = features.fps
-        self.overwrite = overwrite
-        if chunks_size < 1:
-            raise PackagingError(f"chunks_size must be >= 1, got {chunks_size}")
         self.chunks_size = chunks_size
-        if self.root.exists() and not overwrite:
-            raise PackagingError(f"{self.root} exists; pick a new dataset folder or pass overwrite=True")
-        self.root.parent.mkdir(parents=True, exist_ok=True)
-        self.staging = self.root.parent / f".{self.root.name}.partial-{uuid.uuid4().hex[:12]}"
-        (self.staging / "meta").mkdir(parents=True)
+        (self.staging / "meta").mkdir()
         self.tasks: dict[str, int] = {}
         self.episodes: list[EpisodeRecord] = []
         self.total_frames = 0
         self.video_histograms: dict[str, PixelHistogram] = {}
-        self._state = "open"  # open -> finalized | aborted; "broken" after a failed write
 
     @classmethod
     def create(cls, root: Path, features: DatasetFeatures, robot_type: str, **options: Any) -> Self:
@@ -199,8 +271,7 @@ class DatasetWriter(ABC):
         A :class:`PackagingError` raised by the checks leaves the writer usable (nothing was written);
         an error while writing leaves it unusable (``finalize`` refuses; ``abort`` cleans up).
         """
-        if self._state != "open":
-            raise PackagingError(f"the writer is {self._state}; create a new one")
+        self._check_open()
         videos = self._check_episode(episode)
         metadata = json_metadata(dict(episode.metadata))
         index = len(self.episodes)
@@ -223,11 +294,8 @@ class DatasetWriter(ABC):
             stats,
             metadata,
         )
-        try:
+        with self._writing():
             self._write_episode(record, table, videos)
-        except BaseException:
-            self._state = "broken"
-            raise
         self.tasks.setdefault(episode.task, task_index)
         for key, hist in hists.items():
             if key in self.video_histograms:
@@ -286,45 +354,14 @@ class DatasetWriter(ABC):
                 out[feature.key] = vector_stats(self._column_numpy(table, feature.key))
         return out
 
-    def finalize(self) -> Path:
-        """Write the metadata, then move the dataset into place at :attr:`root` (replacing an old one if
-        ``overwrite``); returns the root."""
-        if self._state != "open":
-            raise PackagingError(f"the writer is {self._state}; nothing to finalize")
-        if not self.episodes:
-            raise PackagingError("the dataset has no episodes; add at least one before finalize")
-        try:
-            self._finish_layout()
-            write_json(self.staging / STATS_PATH, stats_to_json(self.dataset_stats()))
-            pq.write_table(metadata_table(self.episodes), self.staging / WANDA_EPISODES_PATH)
-            write_json(self.staging / INFO_PATH, self._info())
-            self._move_into_place()
-        except BaseException:
-            self._state = "broken"
-            raise
-        self._state = "finalized"
-        return self.root
+    def _n_episodes(self) -> int:
+        return len(self.episodes)
 
-    def _move_into_place(self) -> None:
-        move_into_place(self.staging, self.root)
-
-    def abort(self) -> None:
-        """Delete everything written so far; the dataset root is left as it was."""
-        if self._state != "finalized":
-            shutil.rmtree(self.staging, ignore_errors=True)
-            self._state = "aborted"
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if exc_type is None:
-            if self._state == "open":
-                self.finalize()
-        else:
-            self.abort()
+    def _write_final(self) -> None:
+        self._finish_layout()
+        write_json(self.staging / STATS_PATH, stats_to_json(self.dataset_stats()))
+        pq.write_table(metadata_table(self.episodes), self.staging / WANDA_EPISODES_PATH)
+        write_json(self.staging / INFO_PATH, self._info())
 
     def _base_info(self) -> dict[str, Any]:
         return {

@@ -130,7 +130,7 @@ class ContactSearch:
         self.n_candidates = 0
         self.budget = ArmBudget(cfg.joint_path)
         self.sweep = ctx.sweep_query(state)
-        # along a candidate's path only the base moves: the goal test above covers self-collision
+        # along a candidate's path only the base moves: the goal test (parks) covers self-collision
         self.drive = ctx.query(state, SWEEP_MARGIN_M, self_collision=False)
         # the replayed contact is the demo's own: no clearance from the objects, a small one from the scene
         # (CollisionConfig.replay_scene_margin_m: a reconstructed board is a centimetre or two off)

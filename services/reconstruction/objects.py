@@ -45,20 +45,18 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, NamedTuple
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
 import trimesh
-from numpy.typing import ArrayLike, NDArray
-from scipy import ndimage
+from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from services.demo.reader import Bundle
 from services.demo.schema import Segment
 from services.geometry.transforms import invert
 from services.reconstruction.camera_poses import (
-    ReconstructionInputError,
     base_trajectory,
     camera_trajectories,
     joints_in_model_order,
@@ -70,202 +68,19 @@ from services.reconstruction.icp import (
     rotation_angle_deg,
     transform_points,
 )
+from services.reconstruction.object_config import (
+    FALLBACK_REASONS,
+    FrameStatus,
+    ObjectReconstructionConfig,
+    ObjectReconstructionError,
+)
+from services.reconstruction.object_points import CameraView, FrameCloud, frame_cloud, object_pixels
 from services.reconstruction.self_mask import intrinsics_matrix
 from services.reconstruction.tsdf import TSDFVolume, extract_mesh
 from services.robots.model import FloatArray, Robot
 
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
-
-FrameStatus = Literal["icp", "no_points", "ill_conditioned", "poor_fitness", "jump", "untracked"]
-FALLBACK_REASONS: tuple[FrameStatus, ...] = ("no_points", "ill_conditioned", "poor_fitness", "jump")
-
-
-class ObjectReconstructionError(ReconstructionInputError):
-    """An object cannot be reconstructed from the bundle (no masks, no depth, unknown object); the message
-    says what to record or pass instead."""
-
-
-@dataclass(frozen=True)
-class ObjectReconstructionConfig:
-    """Knobs of :func:`reconstruct_objects` (lengths in metres, angles in degrees)."""
-
-    objects: tuple[str, ...] | None = None  # reconstruct only these objects (default: every contact object)
-    cameras: tuple[str, ...] | None = None  # cameras to use (default: every camera with depth)
-    # --- pixels -> points
-    mask_erode_px: int = 1  # drop mask boundary pixels (mixed foreground/background depth)
-    depth_edge_m: float = 0.03  # drop pixels whose 3x3 depth range exceeds this (flying pixels)
-    depth_outlier_mad: float = 4.0  # drop depths farther than this many robust sigmas from the median ...
-    depth_outlier_min_m: float = 0.10  # ... but never closer than this
-    max_depth_m: float = 3.0
-    min_points: int = 40  # a frame with fewer object points (after voxelling) is not registered
-    min_model_points: int = 200  # the model starts at the first frame with at least this many points
-    depth_noise_per_z2: float = 1.7  # stereo depth noise model sigma ~ sigma0 + k z^2 / f (k in px, z in m)
-    depth_noise_sigma0_m: float = 0.001
-    # --- model and ICP
-    model_voxel_m: float = 0.004  # frame clouds and the model are voxel-averaged at this size
-    normal_neighbours: int = 16
-    max_icp_points: int = 2000
-    icp_iterations: int = 30
-    icp_max_correspondence_m: float = 0.03
-    icp_min_correspondence_m: float = 0.008
-    huber_m: float = 0.004
-    inlier_m: float = 0.01
-    min_fitness: float = 0.5  # fraction of points within inlier_m after ICP, else fall back
-    degenerate_eigenvalue: float = 0.03  # normalised eigenvalue below which a direction keeps the prior
-    max_correction_m: float = 0.05  # ICP moving the object farther than this from the prediction: reject
-    max_correction_deg: float = 25.0
-    keyframe_novel_m: float = 0.008
-    keyframe_novel_fraction: float = 0.15
-    symmetry_axis_obj: tuple[float, float, float] = (0.0, 0.0, 1.0)  # symmetric objects spin about this
-    # --- motion prior
-    grasp_closure_min: float = 0.4  # gripper closure (0 open .. 1 closed) counted as holding
-    near_hand_m: float = 0.06  # end-effector frame within this of the object's model: it is held
-    # --- fusion
-    voxel_m: float = 0.0025
-    max_voxels: int = 1_000_000  # the voxel grows beyond voxel_m for large objects to stay below this
-    trunc_voxels: float = 4.0
-    pad_m: float = 0.02
-    max_fused_frames: int = 40  # fuse at most this many registered frames (evenly spread, keyframes first)
-    mesh_min_weight: float = 2.0
-    mesh_keep_components: int | None = 1
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        positive = ("model_voxel_m", "voxel_m", "inlier_m", "huber_m", "icp_min_correspondence_m", "pad_m")
-        problems = [f"{name} must be > 0" for name in positive if getattr(self, name) <= 0]
-        if self.icp_max_correspondence_m < self.icp_min_correspondence_m:
-            problems.append("icp_max_correspondence_m must be >= icp_min_correspondence_m")
-        if self.max_fused_frames < 1:
-            problems.append("max_fused_frames must be >= 1")
-        if self.min_points < 6 or self.min_model_points < self.min_points:
-            problems.append("min_points must be >= 6 (ICP needs them) and min_model_points >= min_points")
-        if problems:
-            raise ObjectReconstructionError(f"invalid ObjectReconstructionConfig: {'; '.join(problems)}")
-
-
-# ---------------------------------------------------------------------------------------------------------
-# pixels -> points
-
-
-class CameraView(NamedTuple):
-    """One camera's view of one part at one frame: ``keep`` (H, W) bool marks the object pixels used,
-    ``depth_m`` (H, W) float32 (0 = no reading), ``rgb`` (H, W, 3) uint8 or None, ``K`` 3x3 OpenCV
-    pinhole, ``T_odom_cam`` 4x4 (OpenCV optical)."""
-
-    camera: str
-    keep: BoolArray
-    depth_m: NDArray[np.float32]
-    rgb: NDArray[np.uint8] | None
-    K: FloatArray
-    T_odom_cam: FloatArray
-
-
-def object_pixels(
-    mask: ArrayLike | None, depth_m: ArrayLike, cfg: ObjectReconstructionConfig
-) -> tuple[BoolArray, NDArray[np.float32]]:
-    """The usable object pixels of one camera image and its cleaned depth.
-
-    ``mask`` (H, W) bool (True = object) or None (no mask: nothing usable); ``depth_m`` (H, W) metres
-    along the optical axis, 0 or NaN = no reading. The mask is eroded by ``cfg.mask_erode_px``; pixels
-    without a reading, beyond ``cfg.max_depth_m``, on a depth edge (3x3 range > ``cfg.depth_edge_m``) or
-    farther than ``max(depth_outlier_min_m, depth_outlier_mad * 1.4826 * MAD)`` from the median object
-    depth are dropped. Returns ``(keep, depth)`` with depth 0 wherever there is no reading.
-    """
-    d = np.asarray(depth_m, dtype=np.float32)
-    depth = np.where(np.isfinite(d) & (d > 0) & (d <= cfg.max_depth_m), d, np.float32(0.0))
-    if mask is None:
-        return np.zeros(depth.shape, dtype=bool), depth
-    m = np.asarray(mask, dtype=bool)
-    if m.shape != depth.shape:
-        raise ObjectReconstructionError(f"mask shape {m.shape} differs from the depth image's {depth.shape}")
-    keep = np.zeros(depth.shape, dtype=bool)
-    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
-    if not len(rows):
-        return keep, depth
-    # filter only the mask's bounding box (plus the filters' reach): objects are small in the image
-    r = cfg.mask_erode_px + 2
-    box = (
-        slice(max(rows[0] - r, 0), min(rows[-1] + r + 1, m.shape[0])),
-        slice(max(cols[0] - r, 0), min(cols[-1] + r + 1, m.shape[1])),
-    )
-    mb, db = m[box], depth[box]
-    if cfg.mask_erode_px > 0:
-        mb = ndimage.binary_erosion(mb, structure=np.ones((3, 3), bool), iterations=cfg.mask_erode_px)
-    kb = mb & (db > 0)
-    if kb.any():
-        # depth range over the valid readings of each 3x3 neighbourhood (missing readings are not edges)
-        big = np.float32(1e3)
-        hi = ndimage.maximum_filter(np.where(db > 0, db, -big), size=3)
-        lo = ndimage.minimum_filter(np.where(db > 0, db, big), size=3)
-        kb &= (hi - lo) <= np.float32(cfg.depth_edge_m)
-        z = db[kb]
-        if len(z):
-            med = float(np.median(z))
-            mad = float(np.median(np.abs(z - med)))
-            limit = max(cfg.depth_outlier_min_m, cfg.depth_outlier_mad * 1.4826 * mad)
-            kb &= np.abs(db - med) <= limit
-    keep[box] = kb
-    return keep, depth
-
-
-def back_project(depth_m: ArrayLike, keep: ArrayLike, K: ArrayLike) -> FloatArray:
-    """Camera-frame points (M, 3) of the ``keep`` pixels of an OpenCV z-depth image (row-major order)."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    Km = np.asarray(K, dtype=np.float64)
-    v, u = np.nonzero(np.asarray(keep, dtype=bool))
-    z = d[v, u]
-    return np.stack([(u - Km[0, 2]) / Km[0, 0] * z, (v - Km[1, 2]) / Km[1, 1] * z, z], axis=1)
-
-
-@dataclass(frozen=True)
-class FrameCloud:
-    """A part's points at one frame, all cameras stacked: ``points_odom`` (M, 3), ``weights`` (M,) (inverse
-    depth-noise variance, mean 1), ``viewpoints_odom`` (M, 3) (the centre of the camera that saw each
-    point), ``n_pixels`` per camera."""
-
-    points_odom: FloatArray
-    weights: FloatArray
-    viewpoints_odom: FloatArray
-    n_pixels: dict[str, int]
-
-
-def _voxel_groups(points: FloatArray, voxel_m: float) -> tuple[IntArray, IntArray]:
-    """Voxel id (M,) of each point (ids 0..V-1) and the point count (V,) of each occupied voxel."""
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    return inverse.reshape(-1).astype(np.int64), counts.astype(np.int64)
-
-
-def frame_cloud(views: Sequence[CameraView], cfg: ObjectReconstructionConfig) -> FrameCloud | None:
-    """Stack the views' object points in ``odom`` and voxel-average them at ``cfg.model_voxel_m`` (one
-    camera at a time, so each averaged point keeps its camera). None when fewer than ``cfg.min_points``
-    points remain."""
-    pts, wts, vps = [], [], []
-    n_pixels: dict[str, int] = {}
-    for view in views:
-        n_pixels[view.camera] = int(view.keep.sum())
-        if n_pixels[view.camera] == 0:
-            continue
-        p_cam = back_project(view.depth_m, view.keep, view.K)
-        f = float(view.K[0, 0])
-        sigma = cfg.depth_noise_sigma0_m + cfg.depth_noise_per_z2 * p_cam[:, 2] ** 2 / f
-        p_odom = transform_points(view.T_odom_cam, p_cam)
-        inverse, counts = _voxel_groups(p_odom, cfg.model_voxel_m)
-        mean = np.stack([np.bincount(inverse, p_odom[:, i]) for i in range(3)], axis=1) / counts[:, None]
-        # averaging n readings divides the variance by n
-        var = np.bincount(inverse, sigma**2) / counts**2
-        pts.append(mean)
-        wts.append(1.0 / var)
-        vps.append(np.broadcast_to(view.T_odom_cam[:3, 3], mean.shape))
-    if not pts or sum(len(p) for p in pts) < cfg.min_points:
-        return None
-    w = np.concatenate(wts)
-    return FrameCloud(np.concatenate(pts), w / w.mean(), np.concatenate(vps), n_pixels)
-
 
 # ---------------------------------------------------------------------------------------------------------
 # motion prior
@@ -772,101 +587,3 @@ def reconstruct_objects(
                 f"{sorted({s.object for s in bundle.manifest.segments if s.object})}"
             )
     return [reconstruct_segment(bundle, robot, i, cfg, odom_correction) for i in segs]
-
-
-# ---------------------------------------------------------------------------------------------------------
-# evaluation helpers (pure)
-
-
-class PoseErrors(NamedTuple):
-    """Per-frame tracking errors: ``translation_m`` (N,) and ``rotation_deg`` (N,)."""
-
-    translation_m: FloatArray
-    rotation_deg: FloatArray
-
-
-def object_pose_errors(
-    T_est: ArrayLike,
-    T_gt: ArrayLike,
-    points_obj_est: ArrayLike,
-    symmetric_axis: ArrayLike | None = None,
-) -> PoseErrors:
-    """Tracking errors of an estimated object trajectory against ground truth, both ``T_world_obj``
-    (N, 4, 4) in one world frame (e.g. ``T_world_odom @ T_odom_obj`` for the estimate).
-
-    The estimated and true object frames differ by an unknown constant offset, so only the motion is
-    compared, anchored at frame 0: the point ``c`` (the centroid of ``points_obj_est``, estimated object
-    frame) moves along ``T_est(t) c`` by the estimate and along ``T_gt(t) inv(T_gt(0)) T_est(0) c`` by
-    the truth (the true motion applied to where the estimate put ``c`` at frame 0); ``translation_m`` is
-    their distance (0 at frame 0 by construction). ``rotation_deg`` is the angle between the motions
-    ``R_est(t) R_est(0)^T`` and ``R_gt(t) R_gt(0)^T``; with ``symmetric_axis`` (3,) (estimated object
-    frame) only the direction of that axis is compared (the spin about it is unobservable).
-    """
-    Te = np.asarray(T_est, dtype=np.float64).reshape(-1, 4, 4)
-    Tg = np.asarray(T_gt, dtype=np.float64).reshape(-1, 4, 4)
-    if Te.shape != Tg.shape or len(Te) == 0:
-        raise ValueError(f"T_est {Te.shape} and T_gt {Tg.shape} must be equal-length (N, 4, 4) stacks")
-    c = np.asarray(points_obj_est, dtype=np.float64).reshape(-1, 3).mean(axis=0)
-    c_h = np.append(c, 1.0)
-    p_est = (Te @ c_h)[:, :3]
-    p0_world = Te[0] @ c_h
-    p_gt = (Tg @ (invert(Tg[0]) @ p0_world))[:, :3]
-    trans = np.linalg.norm(p_est - p_gt, axis=1)
-    dR_est = Te[:, :3, :3] @ Te[0, :3, :3].T
-    dR_gt = Tg[:, :3, :3] @ Tg[0, :3, :3].T
-    if symmetric_axis is None:
-        rot = rotation_angle_deg(dR_est @ np.swapaxes(dR_gt, 1, 2))
-    else:
-        a = np.asarray(symmetric_axis, dtype=np.float64).reshape(3)
-        a_world = Te[0, :3, :3] @ (a / np.linalg.norm(a))
-        cos = np.einsum("ni,ni->n", dR_est @ a_world, dR_gt @ a_world)
-        rot = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    return PoseErrors(np.asarray(trans, dtype=np.float64), np.asarray(rot, dtype=np.float64))
-
-
-def nearest_distances(a_points: ArrayLike, b_points: ArrayLike) -> FloatArray:
-    """Distance (metres) from each point of ``a_points`` (N, 3) to its nearest point of ``b_points``."""
-    a = np.asarray(a_points, dtype=np.float64).reshape(-1, 3)
-    b = np.asarray(b_points, dtype=np.float64).reshape(-1, 3)
-    if len(a) == 0 or len(b) == 0:
-        raise ValueError("nearest_distances needs non-empty point sets")
-    d, _ = cKDTree(b).query(a, k=1)
-    return np.asarray(d, dtype=np.float64)
-
-
-def chamfer_distance(a_points: ArrayLike, b_points: ArrayLike) -> float:
-    """Symmetric Chamfer distance (metres): the mean of the two one-sided mean nearest-neighbour distances
-    ``(mean_a d(a, B) + mean_b d(b, A)) / 2`` between point sets in one frame (e.g. surface samples)."""
-    a_to_b = nearest_distances(a_points, b_points).mean()
-    return 0.5 * float(a_to_b + nearest_distances(b_points, a_points).mean())
-
-
-def observed_points(
-    points_world: ArrayLike,
-    depth_m: ArrayLike,
-    K: ArrayLike,
-    T_world_cam: ArrayLike,
-    mask: ArrayLike | None = None,
-    tol_m: float = 0.01,
-) -> BoolArray:
-    """Which ``points_world`` (M, 3) a camera saw: they project into the image (OpenCV pinhole ``K``, pose
-    ``T_world_cam``, optical frame) onto a pixel whose depth reading (``depth_m``, 0/NaN = none) is within
-    ``tol_m`` of their own depth, and inside ``mask`` when given. OR it over a demo's frames to find the
-    part of a complete ground-truth mesh the cameras observed (for a fair completeness figure)."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    h, w = d.shape
-    p_cam = transform_points(invert(np.asarray(T_world_cam, dtype=np.float64)), points_world)
-    Km = np.asarray(K, dtype=np.float64)
-    z = p_cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.rint(Km[0, 0] * p_cam[:, 0] / z + Km[0, 2])
-        v = np.rint(Km[1, 1] * p_cam[:, 1] / z + Km[1, 2])
-    inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    out = np.zeros(len(p_cam), dtype=bool)
-    ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
-    reading = d[vi, ui]
-    seen = np.isfinite(reading) & (reading > 0) & (np.abs(reading - z[inside]) <= tol_m)
-    if mask is not None:
-        seen &= np.asarray(mask, dtype=bool)[vi, ui]
-    out[np.flatnonzero(inside)[seen]] = True
-    return out

@@ -55,6 +55,7 @@ from services.reconstruction.views import head_views, scene_pixels
 from services.rendering.splat_ply import write_splats_ply
 from services.rendering.splats import GaussianScene
 from services.robots.model import Robot
+from services.spec import ReconstructionSpec
 
 FloatArray = NDArray[np.float64]
 Progress = Callable[[str], None]
@@ -77,6 +78,28 @@ class SceneConfig:
     unobserved: UnobservedConfig = field(default_factory=UnobservedConfig)
     held_out_views: int = 10  # head views left out of fusion, rendered and compared (PSNR)
     render_backend: Literal["auto", "torch", "gsplat"] = "auto"
+
+    @classmethod
+    def from_spec(cls, spec: ReconstructionSpec, seed: int) -> SceneConfig:
+        """The background, splat, completion and unobserved-space settings of the task spec's
+        ``reconstruction`` section, field by field; ``seed`` seeds the splats and their refinement."""
+        return cls(
+            background=BackgroundConfig(
+                voxel_m=spec.voxel_m,
+                frame_stride=spec.frame_stride,
+                refine_poses=spec.refine_poses,
+                fuse_cameras=spec.fuse_cameras,
+            ),
+            splats=SplatSeedConfig(spacing_m=spec.splat_spacing_m, seed=seed),
+            refine=PhotometricRefineConfig(iters=spec.refine_splat_iters, seed=seed),
+            held_out_views=spec.held_out_views,
+            completion=CompletionConfig(
+                footprints=spec.complete_footprints,
+                structure=spec.complete_structure,
+                inpainter=spec.completion_inpainter,
+            ),
+            unobserved=UnobservedConfig(floor_layer_m=spec.unobserved_floor_layer_m),
+        )
 
 
 @dataclass

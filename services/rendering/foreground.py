@@ -26,6 +26,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -111,7 +112,30 @@ def _pose_xyzw(T: FloatArray) -> tuple[list[float], list[float]]:
     return [float(v) for v in np.asarray(T)[:3, 3]], [float(v) for v in q]
 
 
-class ForegroundRenderer:
+class ForegroundRenderer(Protocol):
+    """What the trajectory renderer asks of a foreground renderer: pybullet's
+    (:class:`PybulletForegroundRenderer`, EGL or TinyRenderer) and the CPU rasterizer
+    (:class:`~services.rendering.foreground_numba.NumbaForegroundRenderer`) draw the same colours, depths
+    and labels through it."""
+
+    labels: dict[str, int]  # "robot" -> ROBOT_LABEL, then one label per object
+
+    def set_state(
+        self,
+        base_xyyaw: FloatArray,
+        joint_values: dict[str, float],
+        grippers: dict[str, float],
+        T_world_obj: dict[str, FloatArray],
+    ) -> None: ...
+
+    def render(
+        self, camera: RenderCamera, T_world_cam: FloatArray, light: Light = ..., labels: bool = True
+    ) -> ForegroundRender: ...
+
+    def close(self) -> None: ...
+
+
+class PybulletForegroundRenderer:
     """The robot and the task objects in their own pybullet client; pose, then render per camera."""
 
     def __init__(self, robot: Robot, objects: dict[str, trimesh.Trimesh], use_egl: bool = True):
@@ -145,7 +169,7 @@ class ForegroundRenderer:
             self.client = -1
         shutil.rmtree(self._assets, ignore_errors=True)
 
-    def __enter__(self) -> ForegroundRenderer:
+    def __enter__(self) -> PybulletForegroundRenderer:
         return self
 
     def __exit__(self, *exc: object) -> None:

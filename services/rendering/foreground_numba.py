@@ -1,7 +1,8 @@
 """Foreground of factorized rendering on the CPU rasterizer of :mod:`services.rendering.mesh_raster`.
 
-The same renderer as :class:`services.rendering.foreground.ForegroundRenderer` (same interface, same
-outputs, same label scheme), without pybullet: ``getCameraImage`` costs ~15-20 ms per call even for a
+The same renderer as :class:`services.rendering.foreground.PybulletForegroundRenderer` (the
+:class:`~services.rendering.foreground.ForegroundRenderer` interface, same outputs, same label scheme),
+without pybullet: ``getCameraImage`` costs ~15-20 ms per call even for a
 tiny image, more than this whole render of a robot at 448x448. The default of ``RenderConfig.fg_backend``.
 
 Geometry is what pybullet draws. The robot: the visual geometry of the robot's URDF on pinocchio's
@@ -183,7 +184,7 @@ class NumbaForegroundRenderer:
         self.set_state(np.zeros(3), {}, {}, {})
 
     def close(self) -> None:
-        """Nothing to release (the interface of :class:`ForegroundRenderer`)."""
+        """Nothing to release (the :class:`ForegroundRenderer` interface)."""
 
     def __enter__(self) -> NumbaForegroundRenderer:
         return self

@@ -12,7 +12,7 @@ flat-shaded colour and label per triangle. Depth out is metres along the optical
 nothing is hit, and beyond ``far``).
 
 Shading copies pybullet's OpenGL renderer (``GLInstancingRenderer``'s shadow-map instancing shader,
-the path ``ForegroundRenderer`` uses through EGL), so that either backend draws the same colours:
+the path ``PybulletForegroundRenderer`` uses through EGL), so that either backend draws the same colours:
 ``getCameraImage``'s ``lightDirection`` is that shader's light *position*; the diffuse term uses its
 normalised direction ``l``: ``i = 0.5 + 0.5 n.l`` (times 0.7 where ``n.l < 0``), ``c = 0.5 + 0.5 i``;
 the specular term (only where ``n.l >= 0``) is ``0.5 max(0, e.reflect(-s, n))^41`` with ``s`` the unit

@@ -50,26 +50,9 @@ ones; :func:`build_lod_levels` merges the scene at ``base, 2 base, 4 base, ...``
 represented exactly once. Cells that cannot reach the image are dropped first (an exact test,
 :func:`cells_in_view`), so a view copies only what it can see: 4-8 ms per view for the demo house.
 
-Measured (``bench/splat_lod.py``: 8 head views at 224x224, tiago_dual's 58 deg head camera 1.25 m
-up at the robot start, one torch thread, this shared 2-core CPU; mean over views, PSNR against the
-full scene, mean (min)):
-
-==================  ==========================  ==========================
-                    demo house (layout 0)       layout 1
-                    420k splats, full 207 ms    347k splats, full 182 ms
-==================  ==========================  ==========================
-voxel 2 cm          145 ms, 36.0 (33.5) dB      127 ms, 36.2 (34.7) dB
-voxel 3 cm          109 ms, 31.6 (28.8) dB      89 ms, 32.3 (31.2) dB
-voxel 4 cm          77 ms, 29.2 (26.2) dB       65 ms, 29.9 (28.8) dB
-adaptive 2 px       126 ms, 35.6 (32.8) dB      95 ms, 43.6 (34.4) dB
-adaptive 3 px       89 ms, 31.0 (27.2) dB       69 ms, 35.4 (30.4) dB
-adaptive 4 px       68 ms, 29.0 (25.7) dB       55 ms, 31.7 (28.7) dB
-adaptive 5 px       55 ms, 27.3 (24.1) dB
-==================  ==========================  ==========================
-
-(adaptive: base voxel 2 cm, 3 levels, selection time included.) The time left is mostly compositing:
-coverage needs each pixel to overlap several Gaussians whatever their size, so near surfaces cost
-about the same at every level and the gain comes from far, sub-pixel ones.
+Measured figures (time and PSNR per level) are in ``docs/rendering.md``. The time left is mostly
+compositing: coverage needs each pixel to overlap several Gaussians whatever their size, so near
+surfaces cost about the same at every level and the gain comes from far, sub-pixel ones.
 
 How close "close" is. The full scene's detail at 224x224 is largely sampling noise: the demo
 house re-sampled with another seed (same textures and density) renders at only 24.2 (22.3) dB

@@ -37,12 +37,11 @@ list (int64, ~8 entries per visible Gaussian at 1280x800): measured +170 MB for 
 1280x800. With autograd the activations of every step are kept for backward: refine at small
 resolutions.
 
-Speed (this 2-core CPU, shared; the exported demo house, 420k splats, a head camera in the room):
-~0.35-0.55 s per frame at 224x224 and ~1.5-1.8 s at 1280x800 with one torch thread; about 80% of it
-is the per-pixel compositing (~10 ns per pixel-Gaussian pair: ~16 elementwise passes), the rest
-projection, SH and binning. These splats are only ~97% opaque per surface, so pixels rarely reach
-T < 1e-4 and every tile composites its whole list. Two torch threads help only on idle cores: with
-other processes on the machine OpenMP's barriers made them several times slower than one.
+Speed. About 80% of a frame is the per-pixel compositing (~16 elementwise passes per
+pixel-Gaussian pair), the rest projection, SH and binning. These splats are only ~97% opaque per surface,
+so pixels rarely reach T < 1e-4 and every tile composites its whole list. Two torch threads help only on
+idle cores: with other processes on the machine OpenMP's barriers made them several times slower than
+one. Measured times: ``docs/rendering.md``.
 
 Depth. We return the expected depth ``sum w_i z_i / sum w_i`` (camera z of the Gaussian centres),
 0 where nothing is hit. It is what gsplat's ``RGB+ED`` mode returns (so both backends agree), it is

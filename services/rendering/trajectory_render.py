@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from services.planning.trajectory import Trajectory
 from services.rendering.cameras import RenderCamera, render_camera
 from services.rendering.composite import composite
-from services.rendering.foreground import DEFAULT_LIGHT, ForegroundRenderer, Light
+from services.rendering.foreground import DEFAULT_LIGHT, ForegroundRenderer, Light, PybulletForegroundRenderer
 from services.rendering.foreground_numba import NumbaForegroundRenderer
 from services.rendering.splat_composite_numba import numba_enabled
 from services.rendering.splat_lod import LodLevels, build_lod_levels, select_lod
@@ -73,14 +73,19 @@ ForegroundBackend = Literal["pybullet", "numba"]
 SMALL_IMAGE_PX = 320  # the torch compositor uses 8-pixel tiles up to this size per side (see tile_of)
 
 
+# policy-resolution backgrounds: merged splats stand in for the originals up to this screen size (px);
+# 3 px kept >= 31 dB against the full scene on the exported houses at 224x224 (services/rendering/splat_lod)
+POLICY_LOD_PIXELS = 3.0
+
+
 @dataclass(frozen=True)
 class RenderConfig:
     """``sizes``: camera name -> (width, height) rendered. ``lod_pixels``: camera name -> the screen size
     (pixels) up to which merged splats may stand in for the originals (absent or 0 = the full scene); the
     levels are built once, ``lod_levels`` of them from ``lod_base_voxel_m``. ``tile``: camera name ->
-    rasterizer tile edge (default: :meth:`tile_of`). ``fg_backend``: the foreground renderer,
-    pybullet's (EGL, :class:`ForegroundRenderer`) or the CPU rasterizer (:class:`NumbaForegroundRenderer`,
-    the same images at a fraction of the cost)."""
+    rasterizer tile edge (default: :meth:`tile_of`). ``fg_backend``: the foreground renderer
+    (:class:`ForegroundRenderer`), pybullet's (EGL, :class:`PybulletForegroundRenderer`) or the CPU
+    rasterizer (:class:`NumbaForegroundRenderer`, the same images at a fraction of the cost)."""
 
     sizes: dict[str, tuple[int, int]]
     fg_supersample: int = 2
@@ -92,6 +97,20 @@ class RenderConfig:
     backend: Backend = "auto"
     background_rgb: tuple[float, float, float] = (0.0, 0.0, 0.0)
     fg_backend: ForegroundBackend = "numba"
+
+    @classmethod
+    def for_resolution(cls, resolution: str, sizes: dict[str, tuple[int, int]], cuda: bool) -> RenderConfig:
+        """The settings of the task spec's ``render.resolution`` mode: policy images get a level-of-detail
+        background (on the CPU) and a 2x supersampled, anti-aliased foreground; full-resolution ones the
+        full scene (gsplat on CUDA). No foreground labels: the videos need only the composite."""
+        policy = resolution == "policy" and not cuda
+        return cls(
+            sizes=sizes,
+            fg_supersample=2 if resolution == "policy" else 1,
+            lod_pixels=dict.fromkeys(sizes, POLICY_LOD_PIXELS) if policy else {},
+            labels=False,
+            backend="gsplat" if cuda else "torch",
+        )
 
     def tile_of(self, camera: str) -> int:
         """With the compiled compositor its lane width (8: the row-vectorised kernel, ~3x the 16-px scalar
@@ -136,10 +155,10 @@ class TrajectoryRenderer:
         if any(config.lod_pixels.get(c, 0.0) > 0 for c in self.cameras):
             self.levels = build_lod_levels(self.splats, config.lod_base_voxel_m, config.lod_levels)
         self._last_n: dict[str, int] = dict.fromkeys(self.cameras, splats.n)
-        self.foreground: ForegroundRenderer | NumbaForegroundRenderer = (
+        self.foreground: ForegroundRenderer = (
             NumbaForegroundRenderer(robot, objects)
             if config.fg_backend == "numba"
-            else ForegroundRenderer(robot, objects)
+            else PybulletForegroundRenderer(robot, objects)
         )
         self.labels = self.foreground.labels
         self.timings_ms: dict[str, float] = {"bg": 0.0, "fg": 0.0, "composite": 0.0}
@@ -147,6 +166,17 @@ class TrajectoryRenderer:
 
     def close(self) -> None:
         self.foreground.close()
+
+    def reset_timings(self) -> None:
+        """Start :attr:`timings_ms` and :attr:`n_views` afresh (a renderer kept for the next trajectory)."""
+        self.timings_ms = dict.fromkeys(self.timings_ms, 0.0)
+        self.n_views = 0
+
+    def estimated_bytes(self) -> int:
+        """The splats (and their level-of-detail copies) several times over, plus the foreground's meshes."""
+        s = self.splats
+        tensors = (s.means, s.log_scales, s.quats_wxyz, s.opacity_logits, s.sh)
+        return int(3 * sum(t.element_size() * t.nelement() for t in tensors) + 64 * (1 << 20))
 
     def __enter__(self) -> TrajectoryRenderer:
         return self

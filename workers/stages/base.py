@@ -21,6 +21,7 @@ from typing import Any, Protocol
 
 from services.spec import TaskSpec
 from shared.storage import Storage
+from workers.cache import WorkerCache
 
 
 class TransientError(Exception):
@@ -109,6 +110,8 @@ class ShardContext:
     token: int | None = None
     lease_lost: threading.Event = field(default_factory=threading.Event)
     staged: list[StagedArtifact] = field(default_factory=list)
+    # built worlds shared by this process's shards (the runtime's); by default nothing is kept
+    cache: WorkerCache = field(default_factory=lambda: WorkerCache(0))
 
     @functools.cached_property
     def task_spec(self) -> TaskSpec:

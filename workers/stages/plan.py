@@ -17,12 +17,14 @@ import hashlib
 import json
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from services.spec import TaskSpec
+from workers.cache import MIB, file_digest, folder_digest
 from workers.stages.base import PlanContext, ShardContext, artifact_key
 
 COLLISION_KINDS = ("robot_scene", "self", "robot_object", "object_scene")
@@ -69,7 +71,8 @@ def load_mesh(ctx: ShardContext, world_index: int, dest: Path) -> Any:
 
     from services.reconstruction.completion import planning_meshes
 
-    _fetch(ctx, "reconstruct", world_index, ["scene_mesh.ply"], dest)
+    if not (dest / "scene_mesh.ply").exists():
+        _fetch(ctx, "reconstruct", world_index, ["scene_mesh.ply"], dest)
     mesh = trimesh.load(dest / "scene_mesh.ply", force="mesh", process=False)
     assert isinstance(mesh, trimesh.Trimesh)
     p = ctx.task_spec.planning
@@ -80,6 +83,26 @@ def driven_base(ctx: ShardContext, world_index: int, source: Any) -> Any:
     """The demo robot's base path in the source world (its floor counts as known), else ``None``."""
     world_id = dict(world_ids(ctx.task_spec))[world_index]
     return source.driven_base if world_id == "source" else None
+
+
+@dataclass
+class PlanTools:
+    """What a plan shard builds from its world and task before it plans (kept in the worker cache): the
+    source task, the planning world, the planner and the independent checker (a pybullet client)."""
+
+    source: Any
+    world: Any
+    planner: Any
+    checker: Any
+
+    def estimated_bytes(self) -> int:
+        """The collider's arrays several times over (coal tiles and BVHs, the checker's pybullet meshes,
+        grids and ray caster), plus the robot models and clients."""
+        mesh = self.world.mesh
+        return int(12 * (mesh.vertices.nbytes + mesh.faces.nbytes) + 64 * MIB)
+
+    def close(self) -> None:
+        self.checker.close()
 
 
 class ConfigureStage:
@@ -224,123 +247,158 @@ class PlanStage:
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
         from services.planning.checker import CheckConfig, TrajectoryChecker
         from services.planning.planner import PlannerConfig, TrajectoryPlanner, build_planning_world
-        from services.planning.plot import base_paths_plot
-        from services.planning.trajectory import PlanFailure
         from services.robots.model import load_robot
 
         spec = ctx.task_spec
         wi = int(params["world_index"])
         with tempfile.TemporaryDirectory(dir=ctx.scratch) as tmp:
             work = Path(tmp)
-            source = load_source_task(ctx, work / "source")
+            t_setup = time.perf_counter()
+            loaded = load_source_task(ctx, work / "source")
             robot = load_robot(params["robot"])
             cfg = PlannerConfig.from_spec(spec.planning, spec.cse)
             world_id = dict(world_ids(spec))[wi]
-            meshes = load_mesh(ctx, wi, work / "world")
-            world = build_planning_world(
-                world_id, meshes.surfaces, robot, cfg, driven_base(ctx, wi, source), meshes.frontier
-            )
+            _fetch(ctx, "reconstruct", wi, ["scene_mesh.ply"], work / "world")
             _fetch(ctx, "configure", int(params["configure_position"]), ["placements.json"], work)
             pool = json.loads((work / "placements.json").read_text())["configurations"]
+            # what the planner and the checker are built from, by content: the same world and task of
+            # another shard (or job) in this process finds them built
+            key = (
+                "plan",
+                world_id,
+                folder_digest(work / "source"),
+                file_digest([work / "world" / "scene_mesh.ply"]),
+                robot.id,
+                cfg,
+                spec.planning.completed_floor,
+                spec.planning.unobserved_obstacles,
+            )
 
-            planner = TrajectoryPlanner(robot, world, source, cfg)
-            checker = TrajectoryChecker(
-                robot,
-                np.asarray(world.mesh.vertices),
-                np.asarray(world.mesh.faces),
-                {n: o.mesh for n, o in source.objects.items()},
-                CheckConfig(),
-            )
-            report: dict[str, Any] = {"world": params["world"], "robot": robot.id}
-            report["trajectories"] = []
-            accepted, paths = [], []
-            listed: list[dict[str, Any]] = []  # the accepted trajectories, for render's shards
-            t_shard = time.process_time()
-            try:
-                for t in range(*params["trajectories"]):
-                    ctx.check_cancelled()
-                    seed = trajectory_seed(spec.seed, params["world"], robot.id, t)
-                    rng = np.random.default_rng(seed)
-                    attempts: list[dict[str, Any]] = []
-                    if not pool:
-                        attempts.append(
-                            {
-                                "ok": False,
-                                "cause": "no_placement",
-                                "cpu_s": 0.0,
-                                "detail": f"configure placed nothing in {params['world']}",
-                            }
-                        )
-                    for a in range(spec.planning.attempts_per_trajectory if pool else 0):
-                        conf = pool[int(rng.integers(len(pool)))]
-                        placement = {int(k): np.asarray(T) for k, T in conf["placement"].items()}
-                        t0 = time.process_time()
-                        res = planner.plan(placement, np.asarray(conf["start_base"]), seed + a)
-                        plan_s = time.process_time() - t0
-                        if isinstance(res, PlanFailure):
-                            attempts.append(
-                                {"ok": False, "cause": res.cause, "detail": res.detail, "cpu_s": plan_s}
-                            )
-                            continue
-                        t0 = time.process_time()
-                        check = checker.check(res, source)
-                        check_s = time.process_time() - t0
-                        if not check.ok:
-                            attempts.append(
-                                {
-                                    "ok": False,
-                                    "cause": "collision"
-                                    if any(check.counts.get(k) for k in COLLISION_KINDS)
-                                    else "check",
-                                    "detail": "; ".join(check.violations[:3]),
-                                    "cpu_s": plan_s + check_s,
-                                    "check": check.to_json(),
-                                }
-                            )
-                            continue
-                        res.feasibility["check"] = check.to_json()
-                        name = f"trajectory_{t:05d}.npz"
-                        ctx.put_bytes(name, res.to_bytes(), "application/octet-stream")
-                        attempts.append(
-                            {
-                                "ok": True,
-                                "cpu_s": plan_s + check_s,
-                                "plan_cpu_s": plan_s,
-                                "check_cpu_s": check_s,
-                                "frames": res.n_frames,
-                                "data_s": round(res.duration_s, 3),
-                                "expansion_type": res.feasibility.get("expansion_type", "none"),
-                                "cse_applied": res.feasibility.get("cse", {}).get("applied", []),
-                            }
-                        )
-                        accepted.append(res.duration_s)
-                        listed.append(
-                            {
-                                "name": name,
-                                "index": t,
-                                "seed": seed,
-                                "frames": res.n_frames,
-                                "fps": res.fps,
-                                "expansion_type": res.feasibility.get("expansion_type", "none"),
-                            }
-                        )
-                        paths.append(res.base)
-                        break
-                    report["trajectories"].append({"index": t, "seed": seed, "attempts": attempts})
-            finally:
-                checker.close()
-            cpu_s = time.process_time() - t_shard
-            report["summary"] = {
-                "accepted": len(accepted),
-                "requested": params["trajectories"][1] - params["trajectories"][0],
-                "data_s": round(sum(accepted), 3),
-                "cpu_s": round(cpu_s, 3),
-                "data_s_per_core_s": round(sum(accepted) / cpu_s, 3) if cpu_s > 0 else None,
-                "failed_attempts_by_cause": _causes(report["trajectories"]),
-            }
-            ctx.put_bytes("plan_report.json", json.dumps(report, indent=1).encode(), "application/json")
-            png = base_paths_plot(
-                world.mesh, world.grid, paths, work / "base_paths.png", title=f"{params['world']} {robot.id}"
-            )
-            ctx.put_file("base_paths.png", png, "image/png")
+            def build() -> tuple[PlanTools, int]:
+                meshes = load_mesh(ctx, wi, work / "world")
+                world = build_planning_world(
+                    world_id, meshes.surfaces, robot, cfg, driven_base(ctx, wi, loaded), meshes.frontier
+                )
+                checker = TrajectoryChecker(
+                    robot,
+                    np.asarray(world.mesh.vertices),
+                    np.asarray(world.mesh.faces),
+                    {n: o.mesh for n, o in loaded.objects.items()},
+                    CheckConfig(),
+                )
+                tools = PlanTools(loaded, world, TrajectoryPlanner(robot, world, loaded, cfg), checker)
+                return tools, tools.estimated_bytes()
+
+            with ctx.cache.borrow(key, build) as (tools, cache_hit):
+                summary = self._plan_trajectories(ctx, params, tools, pool, robot, work, t_setup, cache_hit)
+        return summary
+
+    def _plan_trajectories(
+        self,
+        ctx: ShardContext,
+        params: dict[str, Any],
+        tools: PlanTools,
+        pool: list[dict[str, Any]],
+        robot: Any,
+        work: Path,
+        t_setup: float,
+        cache_hit: bool,
+    ) -> dict[str, Any]:
+        from services.planning.plot import base_paths_plot
+        from services.planning.trajectory import PlanFailure
+
+        spec = ctx.task_spec
+        source, world, planner, checker = tools.source, tools.world, tools.planner, tools.checker
+        setup_s = time.perf_counter() - t_setup
+        report: dict[str, Any] = {"world": params["world"], "robot": robot.id}
+        report["trajectories"] = []
+        accepted, paths = [], []
+        listed: list[dict[str, Any]] = []  # the accepted trajectories, for render's shards
+        t_shard = time.process_time()
+        for t in range(*params["trajectories"]):
+            ctx.check_cancelled()
+            seed = trajectory_seed(spec.seed, params["world"], robot.id, t)
+            rng = np.random.default_rng(seed)
+            attempts: list[dict[str, Any]] = []
+            if not pool:
+                attempts.append(
+                    {
+                        "ok": False,
+                        "cause": "no_placement",
+                        "cpu_s": 0.0,
+                        "detail": f"configure placed nothing in {params['world']}",
+                    }
+                )
+            for a in range(spec.planning.attempts_per_trajectory if pool else 0):
+                conf = pool[int(rng.integers(len(pool)))]
+                placement = {int(k): np.asarray(T) for k, T in conf["placement"].items()}
+                t0 = time.process_time()
+                res = planner.plan(placement, np.asarray(conf["start_base"]), seed + a)
+                plan_s = time.process_time() - t0
+                if isinstance(res, PlanFailure):
+                    attempts.append(
+                        {"ok": False, "cause": res.cause, "detail": res.detail, "cpu_s": plan_s}
+                    )
+                    continue
+                t0 = time.process_time()
+                check = checker.check(res, source)
+                check_s = time.process_time() - t0
+                if not check.ok:
+                    attempts.append(
+                        {
+                            "ok": False,
+                            "cause": "collision"
+                            if any(check.counts.get(k) for k in COLLISION_KINDS)
+                            else "check",
+                            "detail": "; ".join(check.violations[:3]),
+                            "cpu_s": plan_s + check_s,
+                            "check": check.to_json(),
+                        }
+                    )
+                    continue
+                res.feasibility["check"] = check.to_json()
+                name = f"trajectory_{t:05d}.npz"
+                ctx.put_bytes(name, res.to_bytes(), "application/octet-stream")
+                attempts.append(
+                    {
+                        "ok": True,
+                        "cpu_s": plan_s + check_s,
+                        "plan_cpu_s": plan_s,
+                        "check_cpu_s": check_s,
+                        "frames": res.n_frames,
+                        "data_s": round(res.duration_s, 3),
+                        "expansion_type": res.feasibility.get("expansion_type", "none"),
+                        "cse_applied": res.feasibility.get("cse", {}).get("applied", []),
+                    }
+                )
+                accepted.append(res.duration_s)
+                listed.append(
+                    {
+                        "name": name,
+                        "index": t,
+                        "seed": seed,
+                        "frames": res.n_frames,
+                        "fps": res.fps,
+                        "expansion_type": res.feasibility.get("expansion_type", "none"),
+                    }
+                )
+                paths.append(res.base)
+                break
+            report["trajectories"].append({"index": t, "seed": seed, "attempts": attempts})
+        cpu_s = time.process_time() - t_shard
+        report["summary"] = {
+            "accepted": len(accepted),
+            "requested": params["trajectories"][1] - params["trajectories"][0],
+            "data_s": round(sum(accepted), 3),
+            "cpu_s": round(cpu_s, 3),
+            "data_s_per_core_s": round(sum(accepted) / cpu_s, 3) if cpu_s > 0 else None,
+            "failed_attempts_by_cause": _causes(report["trajectories"]),
+            "setup_s": round(setup_s, 3),  # wall: inputs fetched, world and checker built (or cached)
+            "world_cached": cache_hit,
+        }
+        ctx.put_bytes("plan_report.json", json.dumps(report, indent=1).encode(), "application/json")
+        png = base_paths_plot(
+            world.mesh, world.grid, paths, work / "base_paths.png", title=f"{params['world']} {robot.id}"
+        )
+        ctx.put_file("base_paths.png", png, "image/png")
         return {"world": params["world"], "robot": robot.id, **report["summary"], "trajectories": listed}

@@ -18,19 +18,12 @@ splat + collider worlds, registered to metric z-up), each writing ``scene_mesh.p
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from services.spec import ReconstructionSpec, TaskSpec
+from services.spec import TaskSpec
 from workers.stages.base import PlanContext, ShardContext
 from workers.stages.demo_cache import local_bundle
-
-if TYPE_CHECKING:  # the engine (torch, pybullet) loads when a shard runs, not when the API imports stages
-    from services.demo.reader import Bundle
-    from services.reconstruction.objects import ObjectReconstructionConfig, ObjectTrack
-    from services.reconstruction.scene import SceneConfig, SceneResult
-    from services.robots.model import Robot
 
 CONTENT_TYPES = {
     ".ply": "application/ply",
@@ -38,39 +31,6 @@ CONTENT_TYPES = {
     ".json": "application/json",
     ".npz": "application/octet-stream",
 }
-
-
-def scene_config(spec: ReconstructionSpec, seed: int) -> SceneConfig:
-    from services.reconstruction.background import BackgroundConfig
-    from services.reconstruction.completion import CompletionConfig
-    from services.reconstruction.scene import SceneConfig
-    from services.reconstruction.splat_refine import PhotometricRefineConfig
-    from services.reconstruction.splats import SplatSeedConfig
-    from services.reconstruction.unobserved import UnobservedConfig
-
-    return SceneConfig(
-        background=BackgroundConfig(
-            voxel_m=spec.voxel_m,
-            frame_stride=spec.frame_stride,
-            refine_poses=spec.refine_poses,
-            fuse_cameras=spec.fuse_cameras,
-        ),
-        splats=SplatSeedConfig(spacing_m=spec.splat_spacing_m, seed=seed),
-        refine=PhotometricRefineConfig(iters=spec.refine_splat_iters, seed=seed),
-        held_out_views=spec.held_out_views,
-        completion=CompletionConfig(
-            footprints=spec.complete_footprints,
-            structure=spec.complete_structure,
-            inpainter=spec.completion_inpainter,
-        ),
-        unobserved=UnobservedConfig(floor_layer_m=spec.unobserved_floor_layer_m),
-    )
-
-
-def object_config(spec: ReconstructionSpec, seed: int) -> ObjectReconstructionConfig:
-    from services.reconstruction.objects import ObjectReconstructionConfig
-
-    return ObjectReconstructionConfig(voxel_m=spec.object_voxel_m, seed=seed)
 
 
 class ReconstructStage:
@@ -90,6 +50,7 @@ class ReconstructStage:
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
         from services.demo.reader import open_bundle
+        from services.reconstruction.source_world import reconstruct_source_world
         from services.robots.model import load_robot
 
         spec = ctx.task_spec
@@ -154,35 +115,6 @@ class ReconstructStage:
             "splats": len(world.splats["x"]),
             "mesh_faces": len(world.mesh.faces),
         }
-
-
-def reconstruct_source_world(
-    bundle: Bundle,
-    robot: Robot,
-    spec: ReconstructionSpec,
-    seed: int,
-    out: Path,
-    check_cancelled: Callable[[], None] = lambda: None,
-) -> tuple[dict[str, Path], SceneResult, list[ObjectTrack]]:
-    """The source world's files under ``out``: the background (``scene/``), the objects with the
-    background's drift correction (``objects/``) and the source task for planning (``source_task/``:
-    contact segments, end-effector and object tracks in the scene's drift-corrected frame). Returns the
-    files by name, the scene and the object tracks."""
-    from services.reconstruction.object_files import write_objects
-    from services.reconstruction.objects import reconstruct_objects
-    from services.reconstruction.scene import add_frontier, reconstruct_scene, write_scene
-    from services.reconstruction.source_from_demo import source_task_from_demo
-
-    cfg = scene_config(spec, seed)
-    scene = reconstruct_scene(bundle, robot, cfg, lambda _m: check_cancelled())
-    tracks = reconstruct_objects(bundle, robot, object_config(spec, seed), odom_correction=scene.drift)
-    check_cancelled()
-    add_frontier(scene, [(t.mesh, t.T_odom_obj) for t in tracks], cfg.unobserved)
-    files = write_scene(scene, out / "scene")
-    files.update(write_objects(tracks, out / "objects", bundle, robot, scene.drift))
-    source = source_task_from_demo(bundle, robot, out / "scene", out / "objects")
-    files.update(source.save(out / "source_task"))
-    return files, scene, tracks
 
 
 class WorldKindUnsupported(ValueError):

@@ -22,40 +22,20 @@ import logging
 import tempfile
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from services.spec import TaskSpec
+from workers.cache import file_digest, folder_digest
 from workers.stages.base import PlanContext, ShardContext
 from workers.stages.plan import _fetch, load_source_task, world_ids
 
-if TYPE_CHECKING:
-    from services.rendering.trajectory_render import RenderConfig
-
 log = logging.getLogger(__name__)
 
-# policy-resolution backgrounds: merged splats stand in for the originals up to this screen size (px);
-# 3 px kept >= 31 dB against the full scene on the exported houses at 224x224 (services/rendering/splat_lod)
-LOD_PIXELS = 3.0
 PREVIEW_STEPS = 6  # time steps in a contact sheet
 PREVIEW_SECONDS = 4.0  # preview video: the first seconds of the trajectory
 PREVIEW_HEIGHT = 240  # rows of each camera's tile in the preview video
-
-
-def render_config(resolution: str, sizes: dict[str, tuple[int, int]], cuda: bool) -> RenderConfig:
-    """The renderer's settings for a resolution mode: policy images get a level-of-detail background and a
-    2x supersampled (anti-aliased) foreground; full-resolution ones the full scene (gsplat on CUDA)."""
-    from services.rendering.trajectory_render import RenderConfig
-
-    policy = resolution == "policy" and not cuda
-    return RenderConfig(
-        sizes=sizes,
-        fg_supersample=2 if resolution == "policy" else 1,
-        lod_pixels=dict.fromkeys(sizes, LOD_PIXELS) if policy else {},
-        labels=False,  # not stored: the videos need only the composite
-        backend="gsplat" if cuda else "torch",
-    )
 
 
 def randomization_seed(spec: TaskSpec, world: str, robot: str, index: int) -> int:
@@ -97,7 +77,7 @@ class RenderStage:
         from services.rendering.color import color_jitter, sample_domain_randomization
         from services.rendering.foreground import Light
         from services.rendering.splats import load_splat_scene
-        from services.rendering.trajectory_render import TrajectoryRenderer, holes
+        from services.rendering.trajectory_render import RenderConfig, TrajectoryRenderer, holes
         from services.rendering.video import (
             CameraVideoWriter,
             DepthVideoWriter,
@@ -126,14 +106,29 @@ class RenderStage:
             if not cameras:
                 raise ValueError(f"robot {robot.id} has none of the render cameras {rs.cameras}")
             sizes = {c: rs.image_size(c, robot.spec.head_camera) for c in cameras}
+            t_load = time.perf_counter()
             source = load_source_task(ctx, work / "source")
             _fetch(ctx, "reconstruct", int(params["world_index"]), ["splats.ply"], work / "world")
-            t_load = time.perf_counter()
-            splats = load_splat_scene(work / "world" / "splats.ply")
             cuda = ctx.device.startswith("cuda")
-            if cuda:
-                splats = splats.to(ctx.device)
-            cfg = render_config(rs.resolution, sizes, cuda)
+            cfg = RenderConfig.for_resolution(rs.resolution, sizes, cuda)
+            # the splats with their level-of-detail levels and the foreground's meshes, by content: the
+            # next trajectory of this world rendered in this process finds them built
+            key = (
+                "render",
+                file_digest([work / "world" / "splats.ply"]),
+                folder_digest(work / "source"),
+                robot.id,
+                ctx.device,
+                repr(cfg),
+            )
+
+            def build() -> tuple[TrajectoryRenderer, int]:
+                splats = load_splat_scene(work / "world" / "splats.ply")
+                if cuda:
+                    splats = splats.to(ctx.device)
+                objects = {n: o.mesh for n, o in source.objects.items()}
+                renderer = TrajectoryRenderer(robot, splats, objects, cfg)
+                return renderer, renderer.estimated_bytes()
             dr = sample_domain_randomization(
                 rs.domain_randomization,
                 np.random.default_rng(
@@ -149,7 +144,8 @@ class RenderStage:
                 {first + i for i in evenly_spaced(last - first, PREVIEW_STEPS)} if first == 0 else set()
             )
             n_preview = min(last, int(PREVIEW_SECONDS * rs.fps)) if first == 0 else 0
-            with TrajectoryRenderer(robot, splats, {n: o.mesh for n, o in source.objects.items()}, cfg) as r:
+            with ctx.cache.borrow(key, build) as (r, cache_hit):
+                r.reset_timings()
                 setup_s = time.perf_counter() - t_load
                 writers = {
                     c: CameraVideoWriter(work / names[c], *sizes[c], rs.fps, codec=rs.codec) for c in cameras
@@ -230,6 +226,7 @@ class RenderStage:
                     c: round(hole_px[c] / max(1, steps * sizes[c][0] * sizes[c][1]), 5) for c in cameras
                 },
                 "setup_s": round(setup_s, 2),
+                "world_cached": cache_hit,
                 "wall_s": round(wall_s, 2),
                 "ms_per_step": {k_: round(v / max(steps, 1), 1) for k_, v in timings.items()},
                 "domain_randomization": dr.to_json(),
