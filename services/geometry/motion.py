@@ -24,7 +24,9 @@ def min_jerk(s: ArrayLike) -> FloatArray:
     """Minimum-jerk time scaling 10s^3 - 15s^4 + 6s^5 on [0, 1] (clipped; zero velocity and acceleration at
     the ends)."""
     x = np.clip(np.asarray(s, dtype=np.float64), 0.0, 1.0)
-    return np.asarray(x**3 * (10 - 15 * x + 6 * x**2))
+    # this order of operations, to the last bit: what the planner's profiles (drift, cycloid, closed chain)
+    # were measured with
+    return np.asarray(x**3 * (10.0 - 15.0 * x + 6.0 * x * x))
 
 
 def trapezoid_duration(distance: float, v_max: float, a_max: float) -> float:
