@@ -34,12 +34,10 @@ colour, depth and coverage), organised for the vector units:
 
 numba compiles with SLP vectorisation off by default (numba#8705: LLVM SLP miscompilations), so
 :func:`composite_rows` compiles this one kernel with it on, under numba's compiler lock;
-``tests/test_splat_rows.py`` checks the result against the scalar compositor. Measured on the
-2-core CPU (the demo house, tiago_dual's head and wrist cameras at 224x224, mean per view): 9.6 ms
-against 25 ms for the scalar kernel with the same 8-px tiles and 31 ms with its default 16-px tiles;
-at 800x800 (full scene) 82 ms against 264 ms. Accumulation is float32 (the scalar kernel: float64);
-the two agree to < 2.1e-3 per channel (pixels whose transmittance crosses 1e-4 in one and not the
-other).
+``tests/test_splat_rows.py`` checks the result against the scalar compositor. It is several times
+faster than the scalar kernel (``docs/rendering.md``). Accumulation is float32 (the scalar kernel:
+float64); the two agree to < 2.1e-3 per channel (pixels whose transmittance crosses 1e-4 in one and not
+the other).
 """
 
 from __future__ import annotations
