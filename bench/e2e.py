@@ -15,7 +15,8 @@ to its last shard's end, summed shard CPU seconds, shards; plus ``record`` when 
 ``in_job_vs_bench`` (``--compare``, the default): each stage's cost per unit in the job beside the stage's
 own benchmark run right after it on the same demo and machine, so drift between the two shows: ``plan``
 (data-s per core-s: the plan stage's shard CPU, setup included, against ``bench/plan.py`` on
-``--bench-placements`` placements in exported layout 1, one planner for all) and ``render`` (CPU ms per
+``--bench-placements`` placements in exported layout 1, one planner for all, CSE on when the job's spec has
+it) and ``render`` (CPU ms per
 time step, all cameras: the render stage's shard CPU over the steps it rendered, against
 ``bench/render.py``'s policy-mode ``core_s_per_step`` on the job's first trajectory), each with the ratio
 in-job / bench.
@@ -60,7 +61,7 @@ def _bench(script: str, *argv: str) -> dict[str, Any]:
 
 
 def _in_job_vs_bench(
-    run_dir: Path, demo: Path, by_stage: dict[str, dict[str, Any]], placements: int
+    run_dir: Path, demo: Path, by_stage: dict[str, dict[str, Any]], placements: int, cse: bool
 ) -> dict[str, Any]:
     """Plan data-s per core-s and render CPU ms per step, in the job and in the benches (module doc)."""
     plan = json.loads((run_dir / "plan_summary.json").read_text())
@@ -80,6 +81,7 @@ def _in_job_vs_bench(
             "plan.py",
             *("--demo", str(root), "--recon", str(recon), "--layout", "1"),
             *("--placements", str(placements), "--no-visibility-off"),
+            *(("--cse",) if cse else ()),
         )
     render_bench = _bench("render.py", "--run", str(run_dir), "--modes", "policy")
     bench_ms = 1e3 * render_bench["policy"]["core_s_per_step"]
@@ -161,7 +163,8 @@ def main() -> int:
         "report": str(run_dir / "report.html"),
     }
     if args.compare:
-        result["in_job_vs_bench"] = _in_job_vs_bench(run_dir, demo, by_stage, args.bench_placements)
+        cse = bool(spec["cse"]["enabled"])  # the bench plans as the job did, with or without CSE
+        result["in_job_vs_bench"] = _in_job_vs_bench(run_dir, demo, by_stage, args.bench_placements, cse)
     print(json.dumps(result))
     return 0
 

@@ -1,7 +1,7 @@
 """Planning benchmark: yield, failure causes, checker collisions, throughput and navigation visibility.
 
 Usage: ``python bench/plan.py --demo DIR [--placements 200] [--robot tiago_dual] [--recon RECON]
-[--no-completed-floor] [--no-unobserved-obstacles] [--truth GT]``
+[--no-completed-floor] [--no-unobserved-obstacles] [--truth GT] [--cse]``
 with ``DIR/bundle`` a recorded demo; its reconstruction is made into ``DIR/recon`` when missing (or read
 from ``RECON``); ``--no-completed-floor`` drops the floor the reconstruction completed, as
 ``spec.planning.completed_floor = false`` does, ``--no-unobserved-obstacles`` the frontier of the space no
@@ -185,6 +185,12 @@ def main() -> None:
         "accepted source-world trajectories against the simulator's true scene",
     )
     ap.add_argument(
+        "--cse",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="plan with Corrective State Expansion on (every expansion at its spec default), as a job does",
+    )
+    ap.add_argument(
         "--visibility-off",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -192,6 +198,7 @@ def main() -> None:
     )
     args = ap.parse_args()
 
+    from services.expansion.config import CSEConfig
     from services.planning.checker import TrajectoryChecker
     from services.planning.configure import configure_world, source_approaches, torso_height_windows
     from services.planning.planner import (
@@ -212,7 +219,7 @@ def main() -> None:
         _reconstruct(root)
     source = SourceTask.load(recon / "source_task")
     robot = load_robot(args.robot)
-    cfg = PlannerConfig()
+    cfg = PlannerConfig(cse=CSEConfig()) if args.cse else PlannerConfig()
     if args.layout is None:
         world, mesh, frontier = source_world(
             recon, robot, cfg, args.completed_floor, args.unobserved_obstacles
