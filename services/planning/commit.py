@@ -34,7 +34,7 @@ from services.robots.kinematics import ee_pose
 from services.robots.model import BASE_NQ, FloatArray
 
 
-class ContactSearch(Protocol):
+class CommitScope(Protocol):
     """What a commit needs of its contact's search
     (:class:`services.planning.contact_search.ContactSearch`)."""
 
@@ -48,7 +48,7 @@ class ContactSearch(Protocol):
     goal_grid: OccupancyGrid2D
 
 
-def commit_candidate(search: ContactSearch, cand: Candidate) -> dict[str, Any]:
+def commit_candidate(search: CommitScope, cand: Candidate) -> dict[str, Any]:
     """Commit ``cand`` for the search's contact: the navigation (re-spun, with the arm drift where drawn),
     the arm approach (joint-space RRT-Connect, ending in the cone-cycloid where drawn; the held object's
     bridge where two hands hold it), then :func:`replay_and_leave`. Emits into the search's rollout and
@@ -211,7 +211,7 @@ def emit_approach(
 
 
 def replay_and_leave(
-    search: ContactSearch, cand: Candidate, events: list[dict[str, Any]], spins: int, approach_waypoints: int
+    search: CommitScope, cand: Candidate, events: list[dict[str, Any]], spins: int, approach_waypoints: int
 ) -> dict[str, Any]:
     """The rest of a commit after the approach: the replay, the retreat and the back-off; the record."""
     ctx, k, c = search.ctx, search.k, search.c
