@@ -99,9 +99,11 @@ def scatter_plot(
     title: str,
     axes: tuple[str, str],
     size: int = 420,
+    legend: str = "o contact 0, x contact 1",
 ) -> Path:
-    """Side-by-side scatter panels (one per label: "off"/"on" are drawn as "CSE off"/"CSE on"; one marker
-    shape per contact) on shared metre axes; writes a PNG to ``path``."""
+    """Side-by-side scatter panels (one per label: "off"/"on" are drawn as "CSE off"/"CSE on"; the first
+    group of points as dots, the others as crosses, as ``legend`` says) on shared metre axes; writes a PNG
+    to ``path``."""
     pts = [p for side in panels.values() for v in side.values() for p in v]
     allp = np.asarray(pts) if pts else np.zeros((1, 2))
     lo, hi = allp.min(axis=0) - 0.1, allp.max(axis=0) + 0.1
@@ -124,8 +126,8 @@ def scatter_plot(
         for g in np.arange(np.ceil(lo[1] / 0.25) * 0.25, lo[1] + span, 0.25):
             _, b = px(np.array([lo[0], g]), k)
             cv2.line(img, (x0, b), (x0 + size, b), (225, 225, 225), 1)
-        o = px(np.zeros(2), k)  # the origin: the base (object plot) or the object (start plot)
-        cv2.drawMarker(img, o, (0, 0, 0), cv2.MARKER_CROSS, 14, 2)
+        if np.all(lo <= 0.0) and np.all(lo + span >= 0.0):  # the origin, when in view: base or object
+            cv2.drawMarker(img, px(np.zeros(2), k), (0, 0, 0), cv2.MARKER_CROSS, 14, 2)
         for g in (lo[0], lo[0] + span):
             a, _ = px(np.array([g, lo[1]]), k)
             cv2.putText(
@@ -161,7 +163,7 @@ def scatter_plot(
         )
     cv2.putText(
         img,
-        f"{title} ({axes[0]} right, {axes[1]} up, m; grid 0.25 m; + origin; o contact 0, x contact 1)",
+        f"{title} ({axes[0]} right, {axes[1]} up, m; grid 0.25 m; + origin; {legend})",
         (margin, size + 2 * margin - 12),
         cv2.FONT_HERSHEY_SIMPLEX,
         0.42,
