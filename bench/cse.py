@@ -1,34 +1,28 @@
-"""Corrective State Expansion benchmark: state coverage with CSE off vs on, acceptance, planning cost.
+"""Corrective State Expansion benchmark: drift coverage with CSE off vs on, acceptance, planning cost.
 
-Usage: ``python bench/cse.py --demo DIR [--trajectories 16] [--layout 1] [--out DIR/cse_bench]`` with
+Usage: ``python bench/cse.py --demo DIR [--trajectories 60] [--layout 1] [--out DIR/cse_bench]`` with
 ``DIR/bundle`` a recorded demo (its reconstruction is made into ``DIR/recon`` when missing, as in
 ``bench/plan.py``). Samples configurations with ``configure`` in the world (the exported sim layout, or
-the source world without ``--layout``), then plans them in order, one attempt each (seed ``--seed + i``),
+the source world with ``--layout 0``), then plans them in order, one attempt each (seed ``--seed + i``),
 with CSE off and with the spec's default CSE on, until each has ``--trajectories`` trajectories that
 pass the independent checker (or ``--max-attempts`` configurations are used up). Both sides are measured
 on the same number of trajectories (the smaller count).
 
-Figures (last line, one JSON object):
+Figures (last line, one JSON object), each ``{off, on}`` where it has two sides:
 
-* ``obj_spread_ratio_x`` / ``_y``: std of the contact target's position in the robot base frame at the
-  first frame of each contact segment (the parked base, the object where the replay starts), CSE on /
-  off, per axis of the base frame; each contact's points are centred on their own mean before pooling.
-* ``obj_cells_ratio``: the area of occupied 2 cm cells of those positions, on / off (coverage).
-* ``start_area_ratio``: area covered by the navigation starts around the target, on / off: per
-  navigation segment, the position (in the target object's frame, at rest) where its last straight
-  drive begins (the robot drives straight from there into the endpoint: the cone start with CSE, the
-  straight-in pre-goal or last waypoint without), as the area of occupied 0.1 m cells (convex hulls too);
-  ``start_endpoint_area_ratio`` the same in the frame of the navigation endpoint (the parked base).
-* ``acceptance``: per expansion kind, applied / drawn over the accepted CSE-on trajectories; plus the
-  count of each ``expansion_type`` label and each side's yield over its attempts.
-* ``extra_plan_s``: mean planning CPU seconds per attempt, on minus off, over the configurations both
+* ``coverage``: the four drift-coverage metrics of :mod:`services.expansion.drift_coverage`
+  (``manipulation_start``, ``navigation``, ``arm_drift``, ``approach``), nominal states from the CSE-off
+  side, each side's dataset its accepted trajectories; per contact too.
+* ``acceptance``: per expansion kind over the CSE-on side's planned trajectories: ``sampler`` (applied /
+  drawn), ``checker`` (of the planned trajectories it was applied to, the share the independent checker
+  accepts), ``rejections`` by cause (the sampler's ``<kind>:<cause>`` counts and the checker's kinds).
+* ``yield`` per side (checker-verified / attempts) and failures by cause;
+* ``extra_plan_cpu_ratio``: planning CPU per attempt with CSE on over off, over the configurations both
   sides planned (the same configurations and seeds).
 
-``--out`` gets ``cse_objects_base.png`` (object positions in the base frame, off vs on, per contact) and
-``cse_starts.png`` (navigation starts in the object frame, off vs on), as in the paper's CSE figure,
-``cse_starts_endpoint.png`` (the same starts in the endpoint's base frame), ``trajectories/{off,on}_<i>.npz``
-(the accepted trajectories) and ``planning.json`` (attempts, failures, CPU seconds); ``--analyse-only``
-recomputes the figures from them.
+``--out`` gets ``coverage_<metric>_c<contact>.png`` (samples covered / not, off | on),
+``trajectories/{off,on}_<i>.npz`` (the accepted trajectories) and ``planning.json`` (attempts, failures,
+CPU seconds); ``--analyse-only`` recomputes the figures from them.
 """
 
 from __future__ import annotations
@@ -47,21 +41,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.plan import _reconstruct, source_world  # noqa: E402
-from services.expansion.coverage import (  # noqa: E402
-    CELL_M,
-    OBJ_CELL_M,
-    FloatArray,
-    centred,
-    contact_points_base,
-    hull_area,
-    occupied_area,
-    scatter_plot,
-    start_points,
-)
-
-
-def _ratio(a: float, b: float) -> float | None:
-    return round(a / b, 3) if b > 0 else None
+from services.expansion.drift_coverage import coverage_maps, drift_coverage, summary  # noqa: E402
 
 
 def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
@@ -126,10 +106,13 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
         "sides": {},
     }
     for side, cfg in (("off", cfg_off), ("on", cfg_on)):
+        if side not in args.sides:
+            continue
         planner = TrajectoryPlanner(robot, world, source, cfg)
         accepted: list[str] = []
         failures: Counter[str] = Counter()
         cpu: list[float] = []
+        attempts: list[dict[str, Any]] = []  # per planned trajectory: what CSE did and what the checker said
         for i, conf in enumerate(confs[:max_attempts]):
             if len(accepted) >= args.trajectories:
                 break
@@ -140,143 +123,116 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
                 failures[res.cause] += 1
                 continue
             rep = checker.check(res, source)
+            rec = res.feasibility.get("cse") or {}
+            checker_kinds = [k for k, v in rep.counts.items() if v]
+            attempts.append(
+                {
+                    "i": i,
+                    "checker_ok": rep.ok,
+                    "checker_kinds": checker_kinds,
+                    "applied": [e["kind"] for e in rec.get("events", [])],  # one per applied expansion
+                    "drawn": rec.get("drawn", {}),
+                    "rejected": rec.get("rejected", {}),
+                }
+            )
             if not rep.ok:
-                failures["checker:" + ",".join(k for k, v in rep.counts.items() if v)] += 1
+                failures["checker:" + ",".join(checker_kinds)] += 1
                 continue
             name = f"{side}_{i:04d}.npz"
             res.save(traj_dir / name)
             accepted.append(name)
-            print(f"[{side}] {i + 1} attempts, {len(accepted)} accepted", file=sys.stderr, flush=True)
-        doc["sides"][side] = {"accepted": accepted, "failures": dict(failures), "cpu_s": cpu}
+            log(f"[{side}] {i + 1} attempts, {len(accepted)} accepted ({sum(cpu):.0f} CPU-s)")
+        doc["sides"][side] = {
+            "accepted": accepted,
+            "failures": dict(failures),
+            "cpu_s": cpu,
+            "planned": attempts,
+        }
     checker.close()
     return doc
+
+
+def acceptance(planned: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per expansion kind over the planned trajectories of the CSE-on side (module docstring): ``sampler``
+    is expansions applied over opportunities drawn, ``checker`` the share of the planned trajectories an
+    expansion was applied to that the independent checker accepts."""
+    drawn: Counter[str] = Counter()
+    applied: Counter[str] = Counter()
+    with_kind: Counter[str] = Counter()
+    checked_ok: Counter[str] = Counter()
+    rejections: dict[str, Counter[str]] = {}
+    for a in planned:
+        drawn.update(a["drawn"])
+        applied.update(a["applied"])
+        for kind in set(a["applied"]):
+            with_kind[kind] += 1
+            checked_ok[kind] += int(a["checker_ok"])
+            if not a["checker_ok"]:
+                rejections.setdefault(kind, Counter()).update(f"checker:{c}" for c in a["checker_kinds"])
+        for cause, n in a["rejected"].items():
+            rejections.setdefault(cause.split(":", 1)[0], Counter())[cause] += int(n)
+    return {
+        kind: {
+            "drawn": drawn[kind],
+            "applied": applied[kind],
+            "sampler": round(applied[kind] / drawn[kind], 3) if drawn[kind] else None,
+            "checker": round(checked_ok[kind] / with_kind[kind], 3) if with_kind[kind] else None,
+            "rejections": dict(rejections.get(kind, Counter()).most_common()),
+        }
+        for kind in sorted(set(drawn) | set(rejections))
+    }
 
 
 def analyse(doc: dict[str, Any], traj_dir: Path, out_dir: Path) -> dict[str, Any]:
     """The figures of the module docstring from ``planning.json``'s content and the saved trajectories."""
     from services.planning.trajectory import Trajectory
+    from services.robots.model import load_robot
 
     sides = doc["sides"]
     n = min(len(sides["off"]["accepted"]), len(sides["on"]["accepted"]))
     trajs = {s: [Trajectory.load(traj_dir / name) for name in sides[s]["accepted"][:n]] for s in sides}
-    objects: dict[str, dict[int, list[FloatArray]]] = {}
-    starts: dict[str, dict[int, list[FloatArray]]] = {}
-    starts_end: dict[str, dict[int, list[FloatArray]]] = {}
-    starts_obj: dict[str, dict[int, list[FloatArray]]] = {}
-    for side in ("off", "on"):
-        objects[side], starts[side], starts_end[side], starts_obj[side] = {}, {}, {}, {}
-        for traj in trajs[side]:
-            for k, p in contact_points_base(traj).items():
-                objects[side].setdefault(k, []).append(p)
-            for k, p in start_points(traj, "target").items():
-                starts[side].setdefault(k, []).append(p)
-            for k, p in start_points(traj, "object").items():
-                starts_obj[side].setdefault(k, []).append(p)
-            for k, p in start_points(traj, "endpoint").items():
-                starts_end[side].setdefault(k, []).append(p)
-
-    def cells(points: dict[int, list[FloatArray]], cell_m: float) -> float:
-        # per contact, summed: the contacts' frames are different frames
-        return sum(occupied_area(np.asarray(v), cell_m) for v in points.values())
-
-    def hulls(points: dict[int, list[FloatArray]]) -> float:
-        return sum(hull_area(np.asarray(v)) for v in points.values())
-
-    std = {s: centred(objects[s]).std(axis=0) if n > 1 else np.zeros(2) for s in objects}
-    # coverage besides spread: plain planning parks at a few discrete candidate poses, which a std over
-    # far-apart clusters does not tell from a filled region
-    obj_cells = {s: cells(objects[s], OBJ_CELL_M) for s in objects}
-    area = {s: cells(starts[s], CELL_M) for s in starts}
-    hull = {s: hulls(starts[s]) for s in starts}
-    area_obj = {s: cells(starts_obj[s], CELL_M) for s in starts_obj}
-    hull_obj = {s: hulls(starts_obj[s]) for s in starts_obj}
-    area_end = {s: cells(starts_end[s], CELL_M) for s in starts_end}
-    hull_end = {s: hulls(starts_end[s]) for s in starts_end}
-    per_contact = {
-        str(k): {
-            "obj_std_m": {
-                s: np.round(np.std(objects[s].get(k, [np.zeros(2)]), axis=0), 4).tolist() for s in objects
-            },
-            "start_cells_area_m2": {
-                s: round(occupied_area(np.asarray(starts[s].get(k, []))), 3) for s in starts
-            },
-            "start_hull_area_m2": {
-                s: round(hull_area(np.asarray(starts[s].get(k, np.zeros((0, 2))))), 3) for s in starts
-            },
-        }
-        for k in sorted(objects["off"])
-    }
-    drawn: Counter[str] = Counter()
-    applied: Counter[str] = Counter()
-    labels: Counter[str] = Counter()
-    for traj in trajs["on"]:
-        rec = traj.feasibility["cse"]
-        drawn.update(rec["drawn"])
-        applied.update(e["kind"] for e in rec["events"])
-        labels[traj.feasibility["expansion_type"]] += 1
+    robot = load_robot(doc["robot"])
+    by_name = {name: t for name, t in zip(sides["on"]["accepted"], trajs["on"], strict=False)}
+    for a in sides["on"].get("planned", []):
+        t = by_name.get(f"on_{a['i']:04d}.npz")
+        if t is not None:
+            a["applied"] = [e["kind"] for e in (t.feasibility.get("cse") or {}).get("events", [])]
+    t0 = time.process_time()
+    results = drift_coverage(trajs["off"], trajs, robot)
+    log(f"coverage of {n} trajectories per side in {time.process_time() - t0:.1f} CPU-s")
+    maps = coverage_maps({"": results}, out_dir)
+    labels: Counter[str] = Counter(t.feasibility.get("expansion_type", "none") for t in trajs["on"])
     cpu = {s: sides[s]["cpu_s"] for s in sides}
-    plan_s = {s: float(np.mean(v)) if v else 0.0 for s, v in cpu.items()}
     m = min(len(cpu["off"]), len(cpu["on"]))  # configurations both sides planned
-    extra = float(np.mean(np.subtract(cpu["on"][:m], cpu["off"][:m]))) if m else 0.0
-    scatter_plot(
-        objects, out_dir / "cse_objects_base.png", "target at grasp start, robot base frame", ("x", "y")
-    )
-    scatter_plot(
-        starts, out_dir / "cse_starts.png", "navigation starts around the target, world axes", ("x", "y")
-    )
-    scatter_plot(
-        starts_obj, out_dir / "cse_starts_object.png", "navigation starts, target object frame", ("x", "y")
-    )
-    scatter_plot(
-        starts_end, out_dir / "cse_starts_endpoint.png", "navigation starts, endpoint frame", ("x", "y")
-    )
+    per_attempt = {s: float(np.mean(cpu[s][:m])) if m else 0.0 for s in cpu}
     return {
         "task": doc["task"],
         "robot": doc["robot"],
         "world": doc["world"],
         "policy": doc.get("policy", "min_cost"),
         "trajectories_per_side": n,
-        "yield": {s: round(len(sides[s]["accepted"]) / max(1, len(cpu[s])), 3) for s in ("off", "on")},
-        "failures": {s: sides[s]["failures"] for s in sides},
-        "obj_std_m": {s: np.round(std[s], 4).tolist() for s in std},
-        "obj_spread_ratio_x": _ratio(float(std["on"][0]), float(std["off"][0])),
-        "obj_spread_ratio_y": _ratio(float(std["on"][1]), float(std["off"][1])),
-        "obj_cells_area_m2": {s: round(v, 4) for s, v in obj_cells.items()},
-        "obj_cells_ratio": _ratio(obj_cells["on"], obj_cells["off"]),
-        "start_cells_area_m2": {s: round(v, 3) for s, v in area.items()},
-        "start_hull_area_m2": {s: round(v, 3) for s, v in hull.items()},
-        "start_area_ratio": _ratio(area["on"], area["off"]),
-        "start_hull_ratio": _ratio(hull["on"], hull["off"]),
-        "start_object_frame_cells_area_m2": {s: round(v, 3) for s, v in area_obj.items()},
-        "start_object_frame_hull_area_m2": {s: round(v, 3) for s, v in hull_obj.items()},
-        "start_object_frame_area_ratio": _ratio(area_obj["on"], area_obj["off"]),
-        "start_endpoint_cells_area_m2": {s: round(v, 3) for s, v in area_end.items()},
-        "start_endpoint_hull_area_m2": {s: round(v, 3) for s, v in hull_end.items()},
-        "start_endpoint_area_ratio": _ratio(area_end["on"], area_end["off"]),
-        "per_contact": per_contact,
-        "acceptance": {k: round(applied[k] / drawn[k], 3) for k in sorted(drawn) if drawn[k]},
+        "coverage": summary(results),
+        "acceptance": acceptance(sides["on"].get("planned", [])),
         "expansion_types": dict(labels),
-        "plan_cpu_s_per_attempt": {s: round(v, 3) for s, v in plan_s.items()},
-        "plan_cpu_s_per_accepted": {
-            s: round(sum(cpu[s]) / max(1, len(sides[s]["accepted"])), 3) for s in sides
-        },
-        "extra_plan_s": round(extra, 3),
-        "plots": [
-            str(out_dir / f)
-            for f in (
-                "cse_objects_base.png",
-                "cse_starts.png",
-                "cse_starts_object.png",
-                "cse_starts_endpoint.png",
-            )
-        ],
+        "yield": {s: round(len(sides[s]["accepted"]) / max(1, len(cpu[s])), 3) for s in ("off", "on")},
+        "attempts": {s: len(cpu[s]) for s in cpu},
+        "failures": {s: sides[s]["failures"] for s in sides},
+        "plan_cpu_s_per_attempt": {s: round(v, 3) for s, v in per_attempt.items()},
+        "extra_plan_cpu_ratio": round(per_attempt["on"] / per_attempt["off"], 3)
+        if per_attempt["off"]
+        else None,
+        "plots": [str(p) for p in maps.values()],
     }
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--demo", type=Path, required=True)
-    ap.add_argument("--trajectories", type=int, default=16, help="accepted trajectories wanted per side")
+    ap.add_argument("--trajectories", type=int, default=60, help="accepted trajectories wanted per side")
     ap.add_argument("--max-attempts", type=int, default=None, help="configurations tried per side (3x)")
     ap.add_argument("--robot", default="tiago_dual")
     ap.add_argument("--seed", type=int, default=0)
@@ -290,6 +246,13 @@ def main() -> None:
     )
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--analyse-only", action="store_true", help="recompute the figures from --out")
+    ap.add_argument(
+        "--sides",
+        nargs="+",
+        choices=("off", "on"),
+        default=["off", "on"],
+        help="plan only these sides, the others kept from --out's planning.json (e.g. after a CSE change)",
+    )
     args = ap.parse_args()
     out_dir = args.out or args.demo / "cse_bench"
     traj_dir = out_dir / "trajectories"
@@ -298,6 +261,15 @@ def main() -> None:
         doc = json.loads((out_dir / "planning.json").read_text())
     else:
         doc = plan_sides(args, traj_dir)
+        kept = set(doc["sides"]) ^ {"off", "on"}
+        if kept:
+            doc["sides"].update(
+                {
+                    s: v
+                    for s, v in json.loads((out_dir / "planning.json").read_text())["sides"].items()
+                    if s in kept
+                }
+            )
         (out_dir / "planning.json").write_text(json.dumps(doc))
     print(json.dumps(analyse(doc, traj_dir, out_dir)))
 

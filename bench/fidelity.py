@@ -20,9 +20,11 @@ same is done along the demo's own path at ``--held-out`` frames that no camera f
 Printed per world (``source``: generated trajectories; ``source/demo_path``; ``source/turned``) and camera
 (:class:`services.rendering.image_metrics.ViewStats`): ``hole_fraction``, ``black_fraction``,
 ``psnr_db``, ``psnr_fit_db`` (after a per-image gain/offset fit), ``ssim``, ``depth_rel_median``, over all
-non-robot pixels, and ``footprint_*`` the same at the demo's object footprints (true surface beneath
-where a demo object stood, no object there now). Side-by-side PNGs (truth | ours | error) go to
-``WORK/sheets/``. Last line: one JSON object keyed world -> camera -> metric.
+non-robot pixels, ``scene_*`` the same over the pixels that show the world itself (no object in the
+truth or ours: the world's completion apart from the objects' appearance), and ``footprint_*`` at the
+demo's object footprints (true surface beneath where a demo object stood, no object there now).
+Side-by-side PNGs (truth | ours | error) go to ``WORK/sheets/``. Last line: one JSON object keyed
+world -> camera -> metric.
 """
 
 from __future__ import annotations
@@ -207,6 +209,7 @@ def main() -> None:
         for world, items in worlds.items():
             stats = {c: ViewStats() for c in sizes}
             fp_stats = {c: ViewStats() for c in sizes}
+            scene_stats = {c: ViewStats() for c in sizes}
             rows: dict[str, list[ComparisonRow]] = {c: [] for c in sizes}
             n_views = sum(len(f) for _, f in items)
             pick = set(
@@ -228,6 +231,7 @@ def main() -> None:
                             ssim,
                         )
                         fp_stats[c].add(p.truth_rgb, p.ours_rgb, p.footprint, p.holes, ssim=ssim)
+                        scene_stats[c].add(p.truth_rgb, p.ours_rgb, p.scene, p.holes, ssim=ssim)
                         if v in pick:
                             label = f"{world} t{ti} f{k} {c}"
                             rows[c].append(ComparisonRow(label, p.truth_rgb, p.ours_rgb, p.compared))
@@ -239,6 +243,8 @@ def main() -> None:
                 s.update(
                     {f"footprint_{k}": f[k] for k in ("pixels", "black_fraction", "psnr_db", "psnr_fit_db")}
                 )
+                w = scene_stats[c].summary()
+                s.update({f"scene_{k}": w[k] for k in ("pixels", "hole_fraction", "psnr_fit_db", "ssim")})
                 result[world][c] = s
                 log(f"{world} {c}: {json.dumps(s)}")
                 if rows[c]:

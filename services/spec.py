@@ -518,8 +518,9 @@ class ObjectStateExpansionSpec(_Spec):
         description="delta_z ~ U(R_t) (m); 0 by default so objects stay on their support surface.",
     )
     yaw_range_deg: Annotated[Range, _within(-180.0, 180.0)] = Field(
-        default=_range(-20.0, 20.0),
-        description="delta_psi ~ U(R_psi) (deg) about world z through the group centroid; R_psi is open.",
+        default=_range(-10.0, 10.0),
+        description="delta_psi ~ U(R_psi) (deg) about world z through the group centroid; R_psi is open in "
+        "the paper: +-10 deg puts the drifts a policy makes (drift coverage, docs/cse.md) in the data.",
     )
     frame: Literal["world", "base"] = Field(
         default="world",
@@ -992,7 +993,7 @@ def example_spec(task: str) -> TaskSpec:
                 object_state_expansion=ObjectStateExpansionSpec(
                     x_range_m=_range(-0.06, 0.06),
                     y_range_m=_range(-0.06, 0.06),
-                    yaw_range_deg=_range(-10.0, 10.0),
+                    yaw_range_deg=_range(-5.0, 5.0),
                     candidates=12,
                 )
             ),

@@ -19,6 +19,7 @@ from services.expansion.drift_coverage import (
     covered_marginals,
     covered_near,
     drift_coverage,
+    drive_coordinates,
     navigation_samples,
     summary,
 )
@@ -126,16 +127,21 @@ def test_evenly_spread_states_reach_the_expected_fraction() -> None:
 def test_navigation_samples_lie_on_the_drive_within_the_distances() -> None:
     cfg = CoverageConfig(nav_lateral_sigma_m=0.0, n_samples=500)
     end, direction = np.array([-0.6, -0.1]), np.array([1.0, 0.0])
-    smp = navigation_samples(end[None], direction[None], cfg, np.random.default_rng(1))
+    smp, track = navigation_samples(end[None], direction[None], cfg, np.random.default_rng(1))
     r = np.linalg.norm(smp, axis=1)
     assert r.min() >= 0.3 - 2e-3 and r.max() <= 1.5 + 2e-3
     np.testing.assert_allclose(smp[:, 1], -0.1, atol=1e-9)  # on the line, behind the end
     assert (smp[:, 0] <= end[0] + 1e-3).all()
     assert r.max() > 1.45  # the whole distance range, the line extended behind the drive's start
+    # the samples in the drive's own coordinates: behind its end, on it
+    np.testing.assert_allclose(drive_coordinates(smp, end, direction), track, atol=1e-9)
+    np.testing.assert_allclose(track[:, 1], 0.0, atol=1e-12)
+    side = CoverageConfig(n_samples=500)
+    smp, track = navigation_samples(end[None], direction[None], side, np.random.default_rng(2))
+    np.testing.assert_allclose(smp[:, 1] - end[1], track[:, 1], atol=1e-9)  # +y is left of a +x drive
     # a drive whose line never comes within range gives no samples
-    assert (
-        len(navigation_samples(np.array([[0.0, 5.0]]), direction[None], cfg, np.random.default_rng(1))) == 0
-    )
+    far, _ = navigation_samples(np.array([[0.0, 5.0]]), direction[None], cfg, np.random.default_rng(1))
+    assert len(far) == 0
 
 
 def test_contact_states_read_the_trajectory() -> None:
@@ -209,8 +215,46 @@ def test_a_spread_dataset_covers_what_a_clustered_one_does_not() -> None:
     assert arm["on"] > arm["off"] + 0.2
     nav = res["navigation"]["coverage"]
     assert nav["off"] == pytest.approx(math.erf(0.05 / 0.15 / math.sqrt(2)), abs=0.04)  # the line alone
-    assert set(res) == {"manipulation_start", "navigation", "arm_drift", "approach"}
+    assert set(res) >= {"manipulation_start", "navigation", "arm_drift", "approach"}
     assert 0.0 < res["approach"]["coverage"]["off"] < 1.0
+
+
+def test_relative_coverage_measures_each_trajectorys_drift_from_its_own_nominal() -> None:
+    # trajectories parked at spread nominals, each with its own recorded object perturbation: against a
+    # shared nominal set their absolute coverage is low, against their own nominals the offsets cover
+    robot = _robot()
+    rng = np.random.default_rng(5)
+    plain, expanded = [], []
+    for i in range(40):
+        x, y = P_OBJ[0] + 0.4 * (i % 8) / 7, P_OBJ[1] + 0.3 * (i // 8) / 4  # 40 distinct nominals
+        T_base = _pose(0.0, 0.0, 0.0, 0.0)
+        dp, dyaw = rng.uniform(-0.08, 0.08, 2), rng.uniform(-0.15, 0.15)
+        Delta = np.eye(4)
+        Delta[:2, :2] = [[math.cos(dyaw), -math.sin(dyaw)], [math.sin(dyaw), math.cos(dyaw)]]
+        Delta[:2, 3] = np.array([x, y]) + dp - Delta[:2, :2] @ np.array([x, y])
+        T_nom = _pose(x, y, YAW_OBJ)
+        event = {
+            "kind": "object_state",
+            "contact": 0,
+            "object_yaw": dyaw,
+            "Delta": Delta.tolist(),
+            "p_base_obj_nominal": (np.linalg.inv(T_base) @ T_nom)[:3, 3].tolist(),
+        }
+        T_moved = Delta @ T_nom
+        plain.append(_traj(obj=(x, y, YAW_OBJ)))
+        expanded.append(_traj(obj=(T_moved[0, 3], T_moved[1, 3], YAW_OBJ + dyaw), events=[event]))
+    res = summary(
+        drift_coverage(plain, {"off": plain, "on": expanded}, robot, CoverageConfig(n_samples=1500))
+    )
+    rel = res["manipulation_start_relative"]["coverage"]
+    p = math.erf(0.6 / math.sqrt(2)) ** 2 * math.erf(1 / math.sqrt(2))
+    assert rel["off"] == pytest.approx(p, abs=0.03)  # every offset is zero
+    assert rel["on"] > rel["off"] + 0.2
+    # the absolute figure can hardly tell: one state per distinct nominal covers little on either side
+    absolute = res["manipulation_start"]["coverage"]
+    assert abs(absolute["on"] - absolute["off"]) < rel["on"] - rel["off"]
+    nav = res["navigation_relative"]["coverage"]
+    assert nav["off"] == pytest.approx(nav["on"], abs=0.05)  # the same drives; the object moved a few cm
 
 
 def test_coverage_config_is_the_expansions() -> None:

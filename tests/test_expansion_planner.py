@@ -372,7 +372,7 @@ def test_same_seed_same_trajectory(plan: Plan) -> None:
 def test_spec_maps_onto_the_planner_config() -> None:
     cfg = PlannerConfig.from_spec(PlanningSpec(), CSESpec())
     assert cfg.cse is not None and cfg.cse.object_state is not None
-    assert cfg.cse.object_state.yaw_range_rad == pytest.approx((math.radians(-20.0), math.radians(20.0)))
+    assert cfg.cse.object_state.yaw_range_rad == pytest.approx((math.radians(-10.0), math.radians(10.0)))
     assert cfg.cse.nav_start_cone is not None and cfg.cse.nav_start_cone.half_angle_rad == pytest.approx(
         math.radians(30.0)
     )

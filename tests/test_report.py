@@ -5,12 +5,16 @@ from __future__ import annotations
 
 import json
 import re
+from html import escape
 from pathlib import Path
 
 import pytest
 
+from services.expansion.drift_coverage import METRICS, RELATIVE
 from services.report.cost import PAPER, ShardCost, cost_table, render_split
 from services.report.html import Media, render_html
+from workers.stages.base import artifact_key
+from workers.stages.report import novel_view_sheets
 
 
 def _render(steps: int, bg: float, fg: float, other: float, setup_s: float = 0.0) -> dict:
@@ -79,6 +83,11 @@ def test_html_escapes_report_strings_and_inlines_media() -> None:
     assert "<script>alert" not in page and "&lt;script&gt;" in page
     assert "<b>boom</b>" not in page and "&lt;b&gt;boom" in page
     assert page.count('src="data:image/png;base64,') == 1 and 'src="data:video/mp4;base64,' in page
+    assert "World completeness" not in page  # nothing rendered: no hole table
+    report["render"] = {"hole_fraction": {"source": {"head": 0.00234, "wrist_left": 0.0}}}
+    page = render_html(report, [])
+    table = page.split("World completeness", 1)[1]
+    assert "<td>source</td><td>0.0023</td><td>0.0000</td>" in table
 
 
 def _artifact(job: dict, stage: str, name: str) -> Path:
@@ -116,7 +125,17 @@ def test_report_stage_agrees_with_the_job(planned_job: dict) -> None:
     assert report["cse"]["coverage_trajectories"] == accepted
     assert report["stages"]["plan"]["shards"] == measured["plan"]["shards"]
     # CSE plots and the page
-    assert set(report["figures"]) == {"cse_objects_base.png", "cse_starts.png"}
+    maps = {f for f in report["figures"] if f.startswith("coverage_")}
+    assert set(report["figures"]) - maps == {"cse_objects_base.png", "cse_starts.png"}
+    # drift coverage per world and robot of the accepted trajectories, four metrics, a map per metric/contact
+    groups = {f"{t['world']} {t['robot']}" for t in _accepted(planned_job)}
+    drift = report["cse"]["drift_coverage"]
+    assert set(drift) == groups
+    for g, v in drift.items():
+        assert set(v) == set(METRICS) | set(RELATIVE), g
+        assert all(x is None or 0.0 <= x <= 1.0 for x in v.values()), (g, v)
+        assert v["manipulation_start"] is not None and v["manipulation_start"] > 0.0  # its own states count
+    assert {m.rsplit("_c", 1)[0] for m in maps} == {f"coverage_{m}" for m in (*METRICS, *RELATIVE)}
     assert _artifact(planned_job, "report", "cse_objects_base.png").read_bytes()[:4] == b"\x89PNG"
     page = _artifact(planned_job, "report", "report.html").read_text()
     assert page.startswith("<!doctype html>")
@@ -124,7 +143,32 @@ def test_report_stage_agrees_with_the_job(planned_job: dict) -> None:
     # 2 CSE plots + 2 placement plots + 4 base-path plots + contact sheets
     assert n_images >= 2 + 2 + 4 + 1
     assert 'src="data:video/mp4;base64,' in page
+    # world completeness: a hole table and one novel-view sheet per world and robot, with its holes
+    renders = [
+        json.loads((Path(planned_job["out"]) / a["path"]).read_text())
+        for a in planned_job["view"]["artifacts"]
+        if a["stage"] == "render" and a["name"].endswith("_render.json")
+    ]
+    groups = {(r["world"], r["robot"]) for r in renders}
+    assert len(report["novel_views"]) == len(groups) >= 2
+    for label, v in report["novel_views"].items():
+        assert f"novel views, {escape(label)} (hole fraction: " in page
+        assert set(v["hole_fraction"]) == set(report["render"]["hole_fraction"][label.split()[0]])
+    assert "World completeness" in page
     assert (Path(planned_job["out"]) / "report.html").read_text() == page  # wanda run copies it to out/
+
+
+def _accepted(job: dict) -> list[dict]:
+    """The accepted trajectories' world and robot, from their files."""
+    from services.planning.trajectory import Trajectory
+
+    trajs = [
+        Trajectory.load(Path(job["out"]) / a["path"])
+        for a in job["view"]["artifacts"]
+        if a["stage"] == "plan" and a["name"].startswith("trajectory_") and a["name"].endswith(".npz")
+    ]
+    assert trajs
+    return [{"world": t.world, "robot": t.robot_id} for t in trajs]
 
 
 def _plan_reports(job: dict) -> list[dict]:
@@ -133,3 +177,33 @@ def _plan_reports(job: dict) -> list[dict]:
         for a in job["view"]["artifacts"]
         if a["stage"] == "plan" and a["name"] == "plan_report.json"
     ]
+
+
+def test_novel_view_sheets_one_per_world_and_robot_with_the_trajectorys_holes() -> None:
+    def shard(world: str, robot: str, trajectory: str, steps: list[int], head: float) -> dict:
+        return {
+            "world": world,
+            "robot": robot,
+            "trajectory": trajectory,
+            "steps": steps,
+            "hole_fraction": {"head": head},
+        }
+
+    renders = [
+        shard("sim_layout_1", "tiago", "trajectory_00003.npz", [100, 200], 0.9),  # not a sheet's shard
+        shard("sim_layout_1", "tiago", "trajectory_00003.npz", [0, 100], 0.1),
+        shard("source", "tiago", "trajectory_00000.npz", [0, 50], 0.02),
+        shard("sim_layout_1", "tiago", "trajectory_00004.npz", [0, 300], 0.0),  # same group: left out
+        shard("source", "tiago_dual", "trajectory_00001.npz", [0, 10], 0.0),
+    ]
+    sheets = novel_view_sheets(renders, "job1")
+    assert list(sheets) == [
+        "sim_layout_1 tiago: trajectory_00003",
+        "source tiago: trajectory_00000",
+        "source tiago_dual: trajectory_00001",
+    ]
+    key, holes = sheets["sim_layout_1 tiago: trajectory_00003"]
+    assert key == artifact_key("job1", "render", 1, "trajectory_00003_sheet.png")  # the shard that drew it
+    assert holes["head"] == pytest.approx((0.9 * 100 + 0.1 * 100) / 200)  # the whole trajectory's
+    # a group whose trajectories were all rendered from a later step on draws no sheet
+    assert novel_view_sheets([shard("source", "tiago", "t.npz", [5, 9], 0.0)], "job1") == {}

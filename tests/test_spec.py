@@ -398,8 +398,8 @@ def test_json_schema_carries_bounds_and_enums() -> None:
     assert set(defs["PlanningSpec"]["properties"]["policy"]["enum"]) == {"min_cost", "first_feasible"}
     assert defs["ObjectStateExpansionSpec"]["properties"]["frame"]["default"] == "world"
     assert defs["ObjectStateExpansionSpec"]["properties"]["yaw_range_deg"]["default"] == {
-        "min": -20.0,
-        "max": 20.0,
+        "min": -10.0,
+        "max": 10.0,
     }
     assert props["robots"]["items"]["pattern"] == "^[a-z][a-z0-9_]*$"
 

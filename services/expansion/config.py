@@ -51,7 +51,7 @@ class ObjectStateConfig:
     x_range_m: tuple[float, float] = (-0.10, 0.10)
     y_range_m: tuple[float, float] = (-0.10, 0.10)
     z_range_m: tuple[float, float] = (0.0, 0.0)
-    yaw_range_rad: tuple[float, float] = (-math.radians(20.0), math.radians(20.0))
+    yaw_range_rad: tuple[float, float] = (-math.radians(10.0), math.radians(10.0))
     frame: Literal["world", "base"] = "world"
     candidates: int = 8
     ik_seeds: int = 16  # seeds per candidate: the nominal posture, then random ones

@@ -61,6 +61,8 @@ from services.geometry.motion import wrap_angle
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 METRICS = ("manipulation_start", "navigation", "arm_drift", "approach")
+# the same drift measured from each trajectory's own nominal (module docstring, relative figures)
+RELATIVE = ("manipulation_start_relative", "navigation_relative")
 
 
 @dataclass(frozen=True)
@@ -99,6 +101,8 @@ class ContactStates:
     nav_joints: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))  # (K, A) arm joints
     carried: FloatArray | None = None  # (A,) arm joints at the navigation's last frame
     approach_ee: dict[str, FloatArray] = field(default_factory=dict)  # arm -> (M, 3), pre-grasp frame
+    # nominal states: the target at rest minus the target the drive was planned to (Object State Expansion)
+    target_shift: FloatArray = field(default_factory=lambda: np.zeros(2))
 
 
 def _yaw(T: FloatArray) -> float:
@@ -161,6 +165,7 @@ def contact_states(traj: Any, robot: Any, nominal: bool = False) -> dict[int, Co
             p_obj = (
                 (np.linalg.inv(np.asarray(ose[k]["Delta"])) @ T_rest)[:2, 3] if k in ose else T_rest[:2, 3]
             )
+            st.target_shift = T_rest[:2, 3] - p_obj
             if k in cone:
                 # the cone co-rotated the endpoint and the drive about the object's vertical axis
                 dpsi = float(cone[k]["co_rotation_yaw"])
@@ -186,6 +191,17 @@ def contact_states(traj: Any, robot: Any, nominal: bool = False) -> dict[int, Co
     return out
 
 
+def gather_pairs(trajectories: list[Any], robot: Any) -> dict[int, list[tuple[ContactStates, ContactStates]]]:
+    """Contact index -> (states, the same trajectory's nominal states), every trajectory with that contact."""
+    out: dict[int, list[tuple[ContactStates, ContactStates]]] = {}
+    for traj in trajectories:
+        nominal = contact_states(traj, robot, nominal=True)
+        for k, st in contact_states(traj, robot).items():
+            if k in nominal:
+                out.setdefault(k, []).append((st, nominal[k]))
+    return out
+
+
 def gather(trajectories: list[Any], robot: Any, nominal: bool = False) -> dict[int, list[ContactStates]]:
     """Contact index -> the states of every trajectory that has that contact."""
     out: dict[int, list[ContactStates]] = {}
@@ -208,10 +224,12 @@ def manipulation_samples(nominals: FloatArray, cfg: CoverageConfig, rng: np.rand
 
 def navigation_samples(
     ends: FloatArray, dirs: FloatArray, cfg: CoverageConfig, rng: np.random.Generator
-) -> FloatArray:
-    """(S, 2) drifted navigation positions: on a random nominal final drive (ends (N, 2), unit dirs (N, 2),
-    the drive extended behind its start), at a distance from the target uniform along the part of that line
-    within ``nav_distance_m``, displaced sideways. Drives whose line never comes within range are skipped."""
+) -> tuple[FloatArray, FloatArray]:
+    """Drifted navigation positions: on a random nominal final drive (ends (N, 2), unit dirs (N, 2), the
+    drive extended behind its start), at a distance from the target uniform along the part of that line
+    within ``nav_distance_m``, displaced sideways. Returns the positions (S, 2) and the same in the drive's
+    own coordinates (S, 2) (:func:`drive_coordinates`). Drives whose line never comes within range are
+    skipped."""
     lo, hi = cfg.nav_distance_m
     s = np.linspace(0.0, 2.0 * hi + 1.0, 4001)  # metres behind the drive's end
     lines = []
@@ -221,14 +239,24 @@ def navigation_samples(
         if len(ok):
             lines.append((e, d, ok))
     if not lines:
-        return np.zeros((0, 2))
+        return np.zeros((0, 2)), np.zeros((0, 2))
     out = np.empty((cfg.n_samples, 2))
+    track = np.empty((cfg.n_samples, 2))
     step = s[1] - s[0]
     for n, li in enumerate(rng.integers(0, len(lines), cfg.n_samples)):
         e, d, ok = lines[li]
         t = float(ok[rng.integers(0, len(ok))]) + rng.uniform(-0.5, 0.5) * step
-        out[n] = e - t * d + np.array([-d[1], d[0]]) * rng.normal(0.0, cfg.nav_lateral_sigma_m)
-    return out
+        side = rng.normal(0.0, cfg.nav_lateral_sigma_m)
+        out[n] = e - t * d + np.array([-d[1], d[0]]) * side
+        track[n] = (t, side)
+    return out, track
+
+
+def drive_coordinates(xy: FloatArray, end: FloatArray, direction: FloatArray) -> FloatArray:
+    """(K, 2) positions ``xy`` (K, 2) in a drive's own coordinates: metres behind its end along it, and
+    sideways (left of the drive positive)."""
+    d = np.asarray(xy) - end[None]
+    return np.stack([-(d @ direction), d @ np.array([-direction[1], direction[0]])], axis=1)
 
 
 def arm_sigmas(robot: Any, cfg: ArmDriftConfig) -> FloatArray:
@@ -345,10 +373,11 @@ def drift_coverage(
     rng = np.random.default_rng([seed, 0xC0E])
     nom = gather(nominals, robot, nominal=nominal_from_events)
     data = {label: gather(trajs, robot) for label, trajs in datasets.items()}
+    pairs = {label: gather_pairs(trajs, robot) for label, trajs in datasets.items()}
     arm_j = arm_indices(robot)
     sigma = arm_sigmas(robot, cfg.arm_drift)
     lower, upper = robot.lower_limits[arm_j], robot.upper_limits[arm_j]
-    out = {m: MetricResult() for m in METRICS}
+    out = {m: MetricResult() for m in (*METRICS, *RELATIVE)}
     for k in sorted(nom):
         states = nom[k]
 
@@ -368,9 +397,16 @@ def drift_coverage(
             }
             out["manipulation_start"].by_contact[k] = {lab: float(c.mean()) for lab, c in cov.items()}
             out["manipulation_start"].maps[k] = (smp[:, :2], cov)
+            # relative: the drift itself, against each trajectory's offset from its own nominal
+            eps = rng.normal(size=(cfg.n_samples, 3)) * np.asarray(cfg.manip_sigma)
+            cov = {lab: covered_boxes(eps, _offsets(pairs[lab].get(k, [])), cfg.manip_tol) for lab in data}
+            out["manipulation_start_relative"].by_contact[k] = {
+                lab: float(c.mean()) for lab, c in cov.items()
+            }
+            out["manipulation_start_relative"].maps[k] = (eps[:, :2], cov)
         drives = [s for s in states if s.drive_end is not None and s.drive_dir is not None]
         if drives:
-            smp = navigation_samples(
+            smp, track = navigation_samples(
                 np.asarray([s.drive_end for s in drives]), np.asarray([s.drive_dir for s in drives]), cfg, rng
             )
             if len(smp):
@@ -380,6 +416,24 @@ def drift_coverage(
                 }
                 out["navigation"].by_contact[k] = {lab: float(c.mean()) for lab, c in cov.items()}
                 out["navigation"].maps[k] = (smp, cov)
+                # relative: behind / beside each trajectory's own nominal drive
+                cov = {
+                    lab: covered_near(
+                        track,
+                        _stack(
+                            [
+                                drive_coordinates(a.nav_xy, n.drive_end - n.target_shift, n.drive_dir)
+                                for a, n in pairs[lab].get(k, [])
+                                if n.drive_end is not None and n.drive_dir is not None
+                            ],
+                            2,
+                        ),
+                        cfg.nav_tol_m,
+                    )
+                    for lab in data
+                }
+                out["navigation_relative"].by_contact[k] = {lab: float(c.mean()) for lab, c in cov.items()}
+                out["navigation_relative"].maps[k] = (track, cov)
         carried = np.asarray([s.carried for s in states if s.carried is not None])
         if len(carried) and carried.shape[1]:
             smp = arm_samples(carried, sigma, lower, upper, cfg, rng)
@@ -423,6 +477,16 @@ def drift_coverage(
     return out
 
 
+def _offsets(pairs: list[tuple[ContactStates, ContactStates]]) -> FloatArray:
+    """(M, 3) each trajectory's manipulation start minus its own nominal's, yaw wrapped."""
+    d = [a.manip - n.manip for a, n in pairs if a.manip is not None and n.manip is not None]
+    if not d:
+        return np.zeros((0, 3))
+    out = np.asarray(d)
+    out[:, 2] = (out[:, 2] + math.pi) % (2.0 * math.pi) - math.pi
+    return out
+
+
 def _stack(parts: list[FloatArray], dim: int) -> FloatArray:
     parts = [np.asarray(p).reshape(-1, dim) for p in parts if len(p)]
     return np.vstack(parts) if parts else np.zeros((0, dim))
@@ -433,6 +497,8 @@ MAP_AXES = {
     "navigation": ("navigation positions around the target, world axes", ("x", "y")),
     "arm_drift": ("arm joints in navigation: joint index / 10 against offset from the nominal", ("j", "rad")),
     "approach": ("EE approach positions behind the pre-grasp pose", ("depth", "side")),
+    "manipulation_start_relative": ("drift of the target in the base frame from its nominal", ("x", "y")),
+    "navigation_relative": ("navigation positions in the nominal final drive's frame", ("behind", "left")),
 }
 
 

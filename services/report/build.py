@@ -20,6 +20,7 @@ from services.expansion.coverage import (
     occupied_area,
     start_points,
 )
+from services.expansion.drift_coverage import MetricResult, summary
 from services.planning.report import summarize_reports
 from services.planning.trajectory import Trajectory
 from services.rendering.summary import render_summary
@@ -90,6 +91,7 @@ def build_report(
     results: dict[str, list[dict[str, Any]]],
     plan_reports: list[dict[str, Any]],
     trajectories: list[tuple[str, Trajectory]],
+    drift: dict[str, dict[str, MetricResult]] | None = None,
 ) -> dict[str, Any]:
     renders = results.get("render", [])
     packages = results.get("package", [])
@@ -134,6 +136,14 @@ def build_report(
             "expansion_types": dict(Counter(str(t.get("expansion_type", "none")) for t in accepted)),
             "applied": dict(applied),
             "coverage": _coverage_figures(objects, starts),
+            # what a drifting policy reaches that the data covers (services.expansion.drift_coverage)
+            "drift_coverage": {
+                g: {m: v["coverage"].get("") for m, v in summary(r).items()} for g, r in (drift or {}).items()
+            },
+            "drift_coverage_by_contact": {
+                g: {m: {k: c.get("") for k, c in v["by_contact"].items()} for m, v in summary(r).items()}
+                for g, r in (drift or {}).items()
+            },
         },
         "render": render,
         "datasets": [

@@ -109,8 +109,7 @@ def _yield_section(report: dict[str, Any]) -> str:
         for name, h in report["stages"].items()
     ]
     return (
-        out
-        + "<p>Shards per stage (retried = needed more than one attempt; re-executed = ran more than once,"
+        out + "<p>Shards per stage (retried = needed more than one attempt; re-executed = ran more than once,"
         " e.g. after its worker was lost):</p>"
         + _table(["stage", "shards", "retried", "re-executed", "errors met"], health)
     )
@@ -144,7 +143,37 @@ def _cse_section(cse: dict[str, Any]) -> str:
                 for k, c in cov.items()
             ],
         )
+    drift = cse.get("drift_coverage") or {}
+    if drift:
+        metrics = sorted({m for g in drift.values() for m in g})
+        out += (
+            "<p>Drift coverage: of the states a policy drifting off this job's nominal paths reaches "
+            "(its trajectories with their expansions removed), the share that some state of the data lies "
+            "within tolerance of (docs/cse.md).</p>"
+            + _table(
+                ["world robot", *metrics],
+                [
+                    [g, *(f"{v[m]:.3f}" if v.get(m) is not None else None for m in metrics)]
+                    for g, v in drift.items()
+                ],
+            )
+        )
     return out
+
+
+def _completeness_section(render: dict[str, Any] | None) -> str:
+    """Per world and camera, the fraction of rendered pixels neither splats nor the foreground covered
+    (from the renders alone, so real demos get it too); the novel-view sheets are under Figures."""
+    holes = (render or {}).get("hole_fraction") or {}
+    if not holes:
+        return ""
+    cameras = sorted({c for cams in holes.values() for c in cams})
+    rows = [[w, *(f"{cams[c]:.4f}" if c in cams else None for c in cameras)] for w, cams in holes.items()]
+    return (
+        "<h2>World completeness</h2><p class=muted>Hole fraction of the rendered trajectories: pixels that "
+        "neither the world's splats nor the robot and objects cover (0 is a filled world).</p>"
+        + _table(["world", *cameras], rows)
+    )
 
 
 def _datasets_section(datasets: list[dict[str, Any]]) -> str:
@@ -207,6 +236,7 @@ def render_html(report: dict[str, Any], media: list[Media]) -> str:
         + _cost_section(cost)
         + _yield_section(report)
         + _cse_section(report["cse"])
+        + _completeness_section(report.get("render"))
         + (_datasets_section(report["datasets"]) if report["datasets"] else "")
         + ("<h2>Figures and previews</h2>" + _media(media) if media else "")
         + "<h2>report.json</h2><details><summary>raw</summary><pre>"

@@ -21,7 +21,6 @@ from workers.stages.plan import plan_verdict
 
 REPORT_INPUTS = ("configure", "plan", "render", "package")
 MAX_TRAJECTORIES = 400  # coverage figures from at most this many trajectories (evenly spaced)
-MAX_SHEETS = 4
 MAX_VIDEO_BYTES = 8 << 20
 
 
@@ -37,7 +36,9 @@ class ReportStage:
         ]
 
     def run(self, ctx: ShardContext, params: dict[str, Any]) -> dict[str, Any]:
+        from services.expansion.config import CSEConfig
         from services.expansion.coverage import scatter_plot
+        from services.expansion.drift_coverage import CoverageConfig, by_world_and_robot, coverage_maps
         from services.planning.trajectory import Trajectory
         from services.report.build import build_report, coverage_panels
         from services.report.html import Media, render_html
@@ -55,6 +56,9 @@ class ReportStage:
             ctx.check_cancelled()
             data = ctx.storage.get_bytes(artifact_key(ctx.job_id, "plan", p, t["name"]))
             trajectories.append((str(t.get("expansion_type", "none")), Trajectory.from_bytes(data)))
+        spec = ctx.task_spec
+        cse = CSEConfig.from_spec(spec.cse) if spec.cse.enabled else None
+        drift = by_world_and_robot([t for _, t in trajectories], CoverageConfig.for_cse(cse), spec.seed)
         report = build_report(
             job_id=ctx.job_id,
             spec=ctx.spec,
@@ -62,12 +66,15 @@ class ReportStage:
             results=results,
             plan_reports=plan_reports,
             trajectories=trajectories,
+            drift=drift,
         )
         report["cse"]["coverage_trajectories"] = len(trajectories)
         # the same verdict that ends the job (runtime): a job that generated too little says so up top
-        min_accepted = ctx.task_spec.min_accepted
+        min_accepted = spec.min_accepted
         failure = plan_verdict(min_accepted, plan_results) if "plan" in results else None
         report["verdict"] = {"failed": failure is not None, "reason": failure}
+        sheets = novel_view_sheets(results.get("render", []), ctx.job_id)
+        report["novel_views"] = {k: {"sheet": key, "hole_fraction": h} for k, (key, h) in sheets.items()}
 
         media: list[Media] = []
         with tempfile.TemporaryDirectory(prefix="report-") as tmp:
@@ -84,7 +91,12 @@ class ReportStage:
                 ctx.put_file(name, png, "image/png")
                 report["figures"][name] = name
                 media.append(Media(f"{title} (by expansion type)", png.read_bytes(), "image/png"))
-        media += self._stage_figures(ctx, results)
+            for name, png in coverage_maps(drift, work).items():
+                ctx.put_file(name, png, "image/png")
+                report["figures"][name] = name
+                title = f"drift coverage, {name[len('coverage_') : -len('.png')]} (per world and robot)"
+                media.append(Media(title, png.read_bytes(), "image/png"))
+        media += self._stage_figures(ctx, results, sheets)
         report_bytes = json.dumps(report, indent=1).encode()
         ctx.put_bytes("report.json", report_bytes, "application/json")
         ctx.put_bytes("report.html", render_html(report, media).encode(), "text/html; charset=utf-8")
@@ -98,9 +110,15 @@ class ReportStage:
         }
 
     @staticmethod
-    def _stage_figures(ctx: ShardContext, results: dict[str, list[dict[str, Any]]]) -> list[Any]:
+    def _stage_figures(
+        ctx: ShardContext,
+        results: dict[str, list[dict[str, Any]]],
+        sheets: dict[str, tuple[str, dict[str, float]]],
+    ) -> list[Any]:
         """The source world's unobserved space, placement and base-path plots of every configure/plan
-        shard, the first contact sheets and the first preview video small enough to inline."""
+        shard, the source world's completion, one novel-view contact sheet per world and robot and the
+        first preview video small enough to inline."""
+        from services.reconstruction.scene import COMPLETION
         from services.report.html import Media
 
         media: list[Media] = []
@@ -117,15 +135,48 @@ class ReportStage:
             if ctx.storage.exists(key):
                 title = f"base paths: {r.get('world')} {r.get('robot')}"
                 media.append(Media(title, ctx.storage.get_bytes(key), "image/png"))
-        listing = ctx.storage.list(f"jobs/{ctx.job_id}/render/")
-        sheets = [o for o in listing if o.key.endswith("_sheet.png")][:MAX_SHEETS]
-        previews = [o for o in listing if o.key.endswith("_preview.mp4") and o.size <= MAX_VIDEO_BYTES][:1]
-        for o in sheets:
-            media.append(
-                Media(f"contact sheet: {o.key.rsplit('/', 1)[-1]}", ctx.storage.get_bytes(o.key), "image/png")
+        key = artifact_key(ctx.job_id, "reconstruct", 0, COMPLETION)
+        if ctx.storage.exists(key):
+            title = (
+                "source world from above, below the ceiling: its splats (left) and what completion added "
+                "(right: structure tinted blue, object footprints red)"
             )
+            media.append(Media(title, ctx.storage.get_bytes(key), "image/png"))
+        for label, (key, holes) in sheets.items():
+            if ctx.storage.exists(key):
+                fractions = ", ".join(f"{c} {v:.4f}" for c, v in holes.items())
+                title = f"novel views, {label} (hole fraction: {fractions})"
+                media.append(Media(title, ctx.storage.get_bytes(key), "image/png"))
+        listing = ctx.storage.list(f"jobs/{ctx.job_id}/render/")
+        previews = [o for o in listing if o.key.endswith("_preview.mp4") and o.size <= MAX_VIDEO_BYTES][:1]
         for o in previews:
             media.append(
                 Media(f"preview: {o.key.rsplit('/', 1)[-1]}", ctx.storage.get_bytes(o.key), "video/mp4")
             )
         return media
+
+
+def novel_view_sheets(renders: list[dict[str, Any]], job_id: str) -> dict[str, tuple[str, dict[str, float]]]:
+    """One contact sheet per world and robot: ``"<world> <robot>: <trajectory>"`` -> (the artifact key of
+    the group's first rendered trajectory's ``_sheet.png``, that trajectory's hole fraction per camera over
+    all its render shards). ``renders`` are the render shards' results in shard order; the shard that
+    starts a trajectory draws its sheet."""
+    chosen: dict[tuple[str, str], tuple[str, int]] = {}  # (world, robot) -> (trajectory, its first shard)
+    for position, r in enumerate(renders):
+        group = (str(r["world"]), str(r["robot"]))
+        if r["steps"][0] == 0 and group not in chosen:
+            chosen[group] = (str(r["trajectory"]), position)
+    out: dict[str, tuple[str, dict[str, float]]] = {}
+    for (world, robot), (trajectory, position) in chosen.items():
+        shards = [
+            r for r in renders if (r["world"], r["robot"], r["trajectory"]) == (world, robot, trajectory)
+        ]
+        steps = sum(r["steps"][1] - r["steps"][0] for r in shards)
+        holes: dict[str, float] = {}
+        for r in shards:
+            for cam, v in r.get("hole_fraction", {}).items():
+                holes[cam] = holes.get(cam, 0.0) + v * (r["steps"][1] - r["steps"][0]) / max(steps, 1)
+        stem = Path(trajectory).stem
+        key = artifact_key(job_id, "render", position, f"{stem}_sheet.png")
+        out[f"{world} {robot}: {stem}"] = (key, holes)
+    return out

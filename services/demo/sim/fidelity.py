@@ -66,6 +66,7 @@ class ViewPair:
     compared: BoolArray  # not the robot in either image
     holes: BoolArray  # the render's uncovered pixels
     footprint: BoolArray  # compared pixels on the true surface beneath a demo object's standing place
+    scene: BoolArray  # compared pixels that show the world itself: no object in either image
 
 
 def planar(T: FloatArray) -> FloatArray:
@@ -287,10 +288,11 @@ class GroundTruthComparer:
             rgb, depth, seg = self.sim.render_camera(self.setups[c], T_world_cam, K=K)
             robot_px = (seg == self.sim.robot_body) | (f.labels == ROBOT_LABEL)
             compared = ~robot_px
-            footprint = compared & ~np.isin(seg, list(self._object_bodies))
-            footprint &= self._beneath_objects(depth, K, T_world_cam)
+            no_true_object = compared & ~np.isin(seg, list(self._object_bodies))
+            scene = no_true_object & (f.labels < ROBOT_LABEL)
+            footprint = no_true_object & self._beneath_objects(depth, K, T_world_cam)
             ours_depth = f.depth_mm.astype(np.float32) / 1000.0
-            out[c] = ViewPair(c, rgb.copy(), f.rgb, depth, ours_depth, compared, holes(f), footprint)
+            out[c] = ViewPair(c, rgb.copy(), f.rgb, depth, ours_depth, compared, holes(f), footprint, scene)
         return out
 
     def _beneath_objects(
