@@ -30,6 +30,15 @@ endpoint and drive heading before the start cone's co-rotation (and the object b
 the carried posture (the navigation's last frame, which the drift has recovered by). A CSE-off
 trajectory is its own nominal. A coverage figure is the mean over contacts of the covered fraction.
 
+Relative figures (``manipulation_start_relative``, ``navigation_relative``): the same drift measured from
+each trajectory's *own* nominal. When every trajectory parks at a nominal of its own (plain planning here
+picks among many base candidates, so 60 configurations give 60 distinct nominals), a sample about one
+nominal has one nearby state, its own trajectory's, and the absolute figure cannot exceed what that one
+state covers: at best ``P(eps in the box) = erf(0.6/sqrt 2)^2 erf(1/sqrt 2) = 0.14`` when it sits on its
+nominal, which is the CSE-off side. The relative figures pool the offsets instead: ``state - own nominal``
+(x, y, yaw wrapped) against ``eps``, and every navigation frame in its own nominal final drive's
+coordinates (:func:`drive_coordinates`) against the samples' (distance behind the drive's end, sideways).
+
 Pure functions of trajectories (plus the robot's forward kinematics for the approach); the maps are
 drawn with :func:`services.expansion.coverage.scatter_plot`.
 """
