@@ -1,6 +1,7 @@
 """Corrective State Expansion benchmark: drift coverage with CSE off vs on, acceptance, planning cost.
 
-Usage: ``python bench/cse.py --demo DIR [--trajectories 60] [--layout 1] [--out DIR/cse_bench]`` with
+Usage: ``python bench/cse.py --demo DIR [--trajectories 60] [--layout 1] [--out DIR/cse_bench] [--cse JSON]
+[--sides on]`` with
 ``DIR/bundle`` a recorded demo (its reconstruction is made into ``DIR/recon`` when missing, as in
 ``bench/plan.py``). Samples configurations with ``configure`` in the world (the exported sim layout, or
 the source world with ``--layout 0``), then plans them in order, one attempt each (seed ``--seed + i``),
@@ -67,7 +68,7 @@ def plan_sides(args: argparse.Namespace, traj_dir: Path) -> dict[str, Any]:
     source = SourceTask.load(root / "recon" / "source_task")
     robot = load_robot(args.robot)
     planning = PlanningSpec() if args.policy is None else PlanningSpec(policy=args.policy)
-    cfg_on = PlannerConfig.from_spec(planning, CSESpec())
+    cfg_on = PlannerConfig.from_spec(planning, CSESpec.model_validate(json.loads(args.cse)))
     cfg_off = PlannerConfig.from_spec(planning)
     if args.layout == 0:
         world, mesh, frontier = source_world(root / "recon", robot, cfg_off)
@@ -246,6 +247,7 @@ def main() -> None:
     )
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--analyse-only", action="store_true", help="recompute the figures from --out")
+    ap.add_argument("--cse", default="{}", help="the CSE-on side's spec.cse fields (JSON; default: defaults)")
     ap.add_argument(
         "--sides",
         nargs="+",
