@@ -440,6 +440,49 @@ def test_frozen_worker_resumed_after_its_lease_was_taken_writes_nothing(cluster:
     _assert_exactly_once(ctx, job_id, 2)
 
 
+def _real_cluster(pg_url: str, redis_url: str, seaweed: SeaweedServer, tmp_path: Path) -> Cluster:
+    """Workers for the real pipeline. Heartbeat timeout 20 s: the engine's numeric kernels may hold the
+    GIL for seconds."""
+    redis.Redis.from_url(redis_url).flushdb()
+    env = _env(pg_url, redis_url, seaweed.endpoint, seaweed, tmp_path)
+    env.update({"WANDA_HEARTBEAT_TIMEOUT_S": "20", "WANDA_VISIBILITY_TIMEOUT_S": "30"})
+    return Cluster(env, tmp_path)
+
+
+def _submit_real_job(
+    ctx: AppContext, tmp_path: Path, bundle: Path, *, stop_after: str, plan_shard_size: int
+) -> str:
+    """The recorded demo registered and a small real job on it (3 trajectories in sim layout 1)."""
+    from services.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
+    from wanda.local_run import archive_folder
+
+    archive = archive_folder(bundle, tmp_path / "bundle.tar")
+    tenant = _tenant(ctx)
+    demo = register_demo(
+        ctx.factory,
+        ctx.storage,
+        tenant_id=tenant,
+        archive=archive,
+        sha256=hashlib.sha256(archive.read_bytes()).hexdigest(),
+        size_bytes=archive.stat().st_size,
+        scratch=tmp_path / "scratch",
+    ).demo
+    spec = TaskSpec(
+        stop_after=stop_after,
+        robots=["tiago_dual"],
+        scenes=ScenesSpec(source=False, sim_layouts=[1], placements_per_scene=6),
+        trajectories_per_scene=3,
+        plan_shard_size=plan_shard_size,
+        planning=PlanningSpec(attempts_per_trajectory=6),
+        reconstruction=ReconstructionSpec(frame_stride=6, held_out_views=3, splat_spacing_m=0.015),
+        render=RenderSpec(fps=2, cameras=["head", "right_wrist"]),
+        render_frames_per_shard=40,
+    )
+    return create_job(
+        ctx.factory, ctx.dispatcher, tenant_id=tenant, demo_id=demo.id, spec=spec.model_dump(mode="json")
+    ).job_id
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_real_plan_and_render_shards_survive_killed_workers(
@@ -451,44 +494,13 @@ def test_real_plan_and_render_shards_survive_killed_workers(
 ) -> None:
     """The real pipeline through Celery: a worker is SIGKILLed (whole process group) mid plan shard, its
     replacement mid render shard. Each killed shard runs exactly once more, on another worker; nothing
-    under the job changes after it succeeded; storage and artifact rows agree byte for byte. Heartbeat
-    timeout 20 s: the engine's numeric kernels may hold the GIL for seconds."""
-    from services.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
-    from wanda.local_run import archive_folder
-
-    redis.Redis.from_url(redis_url).flushdb()
-    env = _env(pg_url, redis_url, seaweed.endpoint, seaweed, tmp_path)
-    env.update({"WANDA_HEARTBEAT_TIMEOUT_S": "20", "WANDA_VISIBILITY_TIMEOUT_S": "30"})
-    cluster = Cluster(env, tmp_path)
+    under the job changes after it succeeded; storage and artifact rows agree byte for byte."""
+    cluster = _real_cluster(pg_url, redis_url, seaweed, tmp_path)
     try:
         ctx = cluster.context()
-        archive = archive_folder(recorded_demo[0], tmp_path / "bundle.tar")
-        tenant = _tenant(ctx)
-        demo = register_demo(
-            ctx.factory,
-            ctx.storage,
-            tenant_id=tenant,
-            archive=archive,
-            sha256=hashlib.sha256(archive.read_bytes()).hexdigest(),
-            size_bytes=archive.stat().st_size,
-            scratch=tmp_path / "scratch",
-        ).demo
-        spec = TaskSpec(
-            stop_after="render",
-            robots=["tiago_dual"],
-            scenes=ScenesSpec(source=False, sim_layouts=[1], placements_per_scene=6),
-            trajectories_per_scene=3,
-            plan_shard_size=1,
-            planning=PlanningSpec(attempts_per_trajectory=6),
-            reconstruction=ReconstructionSpec(frame_stride=6, held_out_views=3, splat_spacing_m=0.015),
-            render=RenderSpec(fps=2, cameras=["head", "right_wrist"]),
-            render_frames_per_shard=40,
-        )
         first = cluster.start_worker(concurrency=1, queues="cpu,gpu")
         cluster.wait_ready()
-        job_id = create_job(
-            ctx.factory, ctx.dispatcher, tenant_id=tenant, demo_id=demo.id, spec=spec.model_dump(mode="json")
-        ).job_id
+        job_id = _submit_real_job(ctx, tmp_path, recorded_demo[0], stop_after="render", plan_shard_size=1)
         victims = []
         killer = first
         for stage in ("plan", "render"):
@@ -535,5 +547,67 @@ def test_real_plan_and_render_shards_survive_killed_workers(
                 )
             ).all()
             assert sum(e > 1 for e in others) == len(victims)  # no other shard ran twice
+    finally:
+        cluster.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_multi_trajectory_plan_shard_killed_midway_duplicates_nothing(
+    pg_url: str,
+    redis_url: str,
+    seaweed: SeaweedServer,
+    tmp_path: Path,
+    recorded_demo: tuple[Path, Path],
+) -> None:
+    """One plan shard carries all 3 trajectories; its worker is SIGKILLed after the shard staged its
+    first trajectory. The shard runs once more from the start on another worker, the half-written
+    execution's staging is dropped, and the job packages exactly 3 episodes from 3 distinct trajectories:
+    nothing from the dead execution reaches the job."""
+    cluster = _real_cluster(pg_url, redis_url, seaweed, tmp_path)
+    try:
+        ctx = cluster.context()
+        first = cluster.start_worker(concurrency=1, queues="cpu,gpu")
+        cluster.wait_ready()
+        job_id = _submit_real_job(ctx, tmp_path, recorded_demo[0], stop_after="package", plan_shard_size=3)
+
+        def staged_trajectories() -> list[str]:
+            return [
+                o.key
+                for o in ctx.storage.list(f"staging/{job_id}/plan/")
+                if o.key.rsplit("/", 1)[-1].startswith("trajectory_")
+            ]
+
+        wait_for(
+            lambda: len(staged_trajectories()) >= 1, 900, "a staged trajectory of the plan shard", poll_s=0.2
+        )
+        [shard] = _shards(ctx, job_id, "plan")
+        assert shard.status == "running" and len(staged_trajectories()) < 3, "killed too late: not midway"
+        first.kill()
+        cluster.start_worker(concurrency=1, queues="cpu,gpu")
+        job = _wait_finished(ctx, job_id, 1500, cluster)
+        assert job.status == "succeeded", job.error
+        _assert_storage_matches_rows(ctx, job_id)
+        assert not ctx.storage.list(f"staging/{job_id}/")
+        with ctx.factory() as s:
+            plan = s.scalars(select(Shard).where(Shard.job_id == job_id, Shard.stage_name == "plan")).one()
+            runs = list(
+                s.scalars(
+                    select(ShardExecution)
+                    .where(ShardExecution.shard_id == plan.id)
+                    .order_by(ShardExecution.token)
+                )
+            )
+            assert [r.outcome for r in runs] == ["lost", "succeeded"]
+            assert plan.result is not None
+            names = [t["name"] for t in plan.result["trajectories"]]
+            packages = s.scalars(
+                select(Shard).where(Shard.job_id == job_id, Shard.stage_name == "package")
+            ).all()
+            episodes = sum(int((p.result or {}).get("episodes", 0)) for p in packages)
+        assert len(names) == len(set(names)) == 3
+        assert episodes == 3  # the case that must fail: a re-run that kept the dead execution's trajectory
+        stored = [o.key for o in ctx.storage.list(f"jobs/{job_id}/plan/") if o.key.endswith(".npz")]
+        assert sorted(k.rsplit("/", 1)[-1] for k in stored) == sorted(names)
     finally:
         cluster.stop()
