@@ -156,6 +156,16 @@ def test_contact_states_read_the_trajectory() -> None:
     assert np.linalg.norm(ee[0]) > 0.05
 
 
+def test_a_target_carried_in_is_left_out() -> None:
+    # the box brought to its place in both hands: no expansion applies to that contact
+    traj = _traj()
+    traj.objects["can"][:30, 0, 3] += np.linspace(-0.5, 0.0, 30)  # carried during the navigation
+    assert contact_states(traj, _robot()) == {}
+    still = _traj()
+    still.objects["can"][:30, 0, 3] += 0.004  # within STATIC_M: still standing there
+    assert set(contact_states(still, _robot())) == {0}
+
+
 def test_nominals_remove_the_recorded_cone_co_rotation_and_object_perturbation() -> None:
     nominal = contact_states(_traj(), _robot())[0]
     # the cone co-rotated the object and the endpoint by dpsi about the object; then OSE moved the object

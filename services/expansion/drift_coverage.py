@@ -72,6 +72,7 @@ BoolArray = NDArray[np.bool_]
 METRICS = ("manipulation_start", "navigation", "arm_drift", "approach")
 # the same drift measured from each trajectory's own nominal (module docstring, relative figures)
 RELATIVE = ("manipulation_start_relative", "navigation_relative")
+STATIC_M = 0.005  # a contact's target stood still until its approach when it moved no more than this
 
 
 @dataclass(frozen=True)
@@ -135,7 +136,10 @@ def _events(traj: Any, kind: str) -> dict[int, dict[str, Any]]:
 
 def contact_states(traj: Any, robot: Any, nominal: bool = False) -> dict[int, ContactStates]:
     """Contact index -> the trajectory's :class:`ContactStates`; ``nominal`` removes its recorded
-    expansions (module docstring)."""
+    expansions (module docstring). A contact whose target moved before its approach (more than
+    ``STATIC_M``: a box the hands carry to its place) is left out: no expansion applies to it (Object
+    State Expansion and the start cone need a target that stood still since the first frame, and the
+    hands arrive holding it)."""
     from services.robots.kinematics import ee_pose
 
     ose = _events(traj, OBJECT_STATE) if nominal else {}
@@ -143,16 +147,21 @@ def contact_states(traj: Any, robot: Any, nominal: bool = False) -> dict[int, Co
     arms_j = arm_indices(robot)
     data = robot.new_data()
     out: dict[int, ContactStates] = {}
+    carried_in: set[int] = set()
     segs = traj.segments
     for i, s in enumerate(segs):
         if s.kind != "contact" or s.contact is None or s.object is None:
             continue
-        if s.contact in out:  # a contact split over several segments: its first one
+        if s.contact in out or s.contact in carried_in:  # a contact split over segments: its first one
             continue
-        st = out.setdefault(s.contact, ContactStates())
         k = s.contact
         approach = next((a for a in segs[:i] if a.kind == "approach" and a.contact == k), None)
         first = approach.start if approach is not None else s.start
+        track = np.asarray(traj.objects[s.object][: first + 1, :3, 3])
+        if float(np.linalg.norm(track - track[0], axis=1).max()) > STATIC_M:
+            carried_in.add(k)  # no expansion applies to a target brought in by the hands
+            continue
+        st = out.setdefault(k, ContactStates())
         b = traj.base[first]
         T_obj = np.asarray(traj.objects[s.object][first])
         p = _rot2(-float(b[2])) @ (T_obj[:2, 3] - b[:2])
