@@ -293,6 +293,21 @@ def test_failed_shard_then_retry_reruns_only_it(cluster: Cluster) -> None:
     _assert_exactly_once(ctx, job_id, n)
 
 
+def _register(ctx: AppContext, archive: Path, tmp_path: Path) -> tuple[str, str]:
+    """A new tenant and the demo ``archive`` registered for it: ``(tenant_id, demo_id)``."""
+    tenant = _tenant(ctx)
+    demo = register_demo(
+        ctx.factory,
+        ctx.storage,
+        tenant_id=tenant,
+        archive=archive,
+        sha256=hashlib.sha256(archive.read_bytes()).hexdigest(),
+        size_bytes=archive.stat().st_size,
+        scratch=tmp_path / "scratch",
+    ).demo
+    return tenant, demo.id
+
+
 def test_real_ingest_through_celery(cluster: Cluster, tmp_path: Path) -> None:
     from tests.bundle_factory import make_bundle
 
@@ -302,23 +317,11 @@ def test_real_ingest_through_celery(cluster: Cluster, tmp_path: Path) -> None:
     archive = tmp_path / "bundle.tar"
     with tarfile.open(archive, "w") as tar:
         tar.add(bundle.path, arcname="bundle")
-    import hashlib
-
-    sha = hashlib.sha256(archive.read_bytes()).hexdigest()
-    tenant = _tenant(ctx)
-    demo = register_demo(
-        ctx.factory,
-        ctx.storage,
-        tenant_id=tenant,
-        archive=archive,
-        sha256=sha,
-        size_bytes=archive.stat().st_size,
-        scratch=tmp_path / "scratch",
-    ).demo
+    tenant, demo_id = _register(ctx, archive, tmp_path)
     cluster.wait_ready()
     # the factory bundle is valid but not reconstructible (random depth): stop after ingest
     spec = {"stop_after": "ingest"}
-    job_id = create_job(ctx.factory, ctx.dispatcher, tenant_id=tenant, demo_id=demo.id, spec=spec).job_id
+    job_id = create_job(ctx.factory, ctx.dispatcher, tenant_id=tenant, demo_id=demo_id, spec=spec).job_id
     job = _wait_finished(ctx, job_id, 90, cluster)
     assert job.status == "succeeded", job.error
     import json
@@ -456,17 +459,7 @@ def _submit_real_job(
     from services.spec import PlanningSpec, ReconstructionSpec, RenderSpec, ScenesSpec, TaskSpec
     from wanda.local_run import archive_folder
 
-    archive = archive_folder(bundle, tmp_path / "bundle.tar")
-    tenant = _tenant(ctx)
-    demo = register_demo(
-        ctx.factory,
-        ctx.storage,
-        tenant_id=tenant,
-        archive=archive,
-        sha256=hashlib.sha256(archive.read_bytes()).hexdigest(),
-        size_bytes=archive.stat().st_size,
-        scratch=tmp_path / "scratch",
-    ).demo
+    tenant, demo_id = _register(ctx, archive_folder(bundle, tmp_path / "bundle.tar"), tmp_path)
     spec = TaskSpec(
         stop_after=stop_after,
         robots=["tiago_dual"],
@@ -479,7 +472,7 @@ def _submit_real_job(
         render_frames_per_shard=40,
     )
     return create_job(
-        ctx.factory, ctx.dispatcher, tenant_id=tenant, demo_id=demo.id, spec=spec.model_dump(mode="json")
+        ctx.factory, ctx.dispatcher, tenant_id=tenant, demo_id=demo_id, spec=spec.model_dump(mode="json")
     ).job_id
 
 

@@ -390,8 +390,9 @@ def drift_coverage(
     cfg = cfg or CoverageConfig()
     rng = np.random.default_rng([seed, 0xC0E])
     nom = gather(nominals, robot, nominal=nominal_from_events)
-    data = {label: gather(trajs, robot) for label, trajs in datasets.items()}
     pairs = {label: gather_pairs(trajs, robot) for label, trajs in datasets.items()}
+    # each dataset's states are the first of its pairs (one forward-kinematics pass, not two)
+    data = {label: {k: [a for a, _ in v] for k, v in p.items()} for label, p in pairs.items()}
     arm_j = arm_indices(robot)
     sigma = arm_sigmas(robot, cfg.arm_drift)
     lower, upper = robot.lower_limits[arm_j], robot.upper_limits[arm_j]
