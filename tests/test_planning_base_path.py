@@ -381,3 +381,48 @@ def test_cell_centres_and_containment() -> None:
     assert rc.tolist() == [[0, 0], [19, 29], [5, -1]]
     assert grid.contains(rc).tolist() == [True, True, False]
     np.testing.assert_allclose(grid.centre_of(rc[:2]), [[-0.95, 2.05], [1.95, 3.95]], atol=1e-12)
+
+
+def test_holonomic_drive_slides_sideways_where_turn_drive_turn_turns() -> None:
+    """A base 1.5 m to the robot's left, same heading at the end: the holonomic base slides there without
+    turning, in less time; the differential one turns a quarter turn each way. The checker's
+    differential-drive rule passes the turn-drive-turn motion and rejects the slide."""
+    from services.planning.check_report import CheckConfig, Messages
+    from services.planning.kinematic_checks import check_base_limits
+    from services.robots.registry import get_robot_spec
+
+    w = np.array([[0.0, 0.0], [0.0, 1.5]])
+    diff = retime_base_path(w, 0.0, 0.0, FPS, V, W, A, ALPHA)
+    holo = retime_base_path(w, 0.0, 0.0, FPS, V, W, A, ALPHA, holonomic=True)
+    v_diff, v_holo = base_velocities(diff, FPS), base_velocities(holo, FPS)
+    assert np.max(np.abs(v_diff[:, 1])) < 1e-9 and cumulative_yaw(diff) == pytest.approx(np.pi)
+    assert np.max(np.abs(v_holo[:, 1])) == pytest.approx(V) and cumulative_yaw(holo) == 0.0
+    assert len(holo) < len(diff) - 2 * FPS  # the two quarter turns took over two seconds
+    np.testing.assert_array_equal(holo[-1], [0.0, 1.5, 0.0])
+
+    def sideways(drive: str, base: np.ndarray) -> int:
+        spec = get_robot_spec("tiago_dual").base.model_copy(update={"drive": drive})
+        msgs = Messages(CheckConfig())
+        check_base_limits(spec, base, FPS, CheckConfig(), msgs)
+        return sum("sideways" in t for t in msgs.text["base_limits"])
+
+    assert sideways("differential", diff) == 0
+    assert sideways("differential", holo) > 0  # must fail: a differential drive cannot slide
+    assert sideways("holonomic", holo) == 0
+
+
+def test_holonomic_drive_turns_while_it_drives_within_limits() -> None:
+    w = np.array([[0.0, 0.0], [1.0, 0.5], [1.0, 2.0]])
+    traj = retime_base_path(w, 3.0, -2.5, FPS, V, W, A, ALPHA, holonomic=True)
+    np.testing.assert_array_equal(traj[0], [0.0, 0.0, 3.0])
+    np.testing.assert_array_equal(traj[-1, :2], w[-1])
+    assert abs(float(wrap_angle(traj[-1, 2] + 2.5))) < 1e-9
+    dt, tol = 1.0 / FPS, 1e-6
+    dp, dyaw = np.diff(traj[:, :2], axis=0), np.diff(traj[:, 2])
+    assert np.max(np.linalg.norm(dp, axis=1)) / dt <= V + tol
+    assert np.max(np.abs(dyaw)) / dt <= W + tol
+    assert np.max(np.linalg.norm(np.diff(dp, axis=0), axis=1)) / dt**2 <= A + tol
+    assert np.max(np.abs(np.diff(dyaw))) / dt**2 <= ALPHA + tol
+    assert np.any((np.linalg.norm(dp, axis=1) > 1e-6) & (np.abs(dyaw) > 1e-6))  # both in one step
+    assert path_length_xy(traj) == pytest.approx(float(np.linalg.norm(np.diff(w, axis=0), axis=1).sum()))
+    assert cumulative_yaw(traj) == pytest.approx(abs(float(wrap_angle(-2.5 - 3.0))), abs=1e-9)

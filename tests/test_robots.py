@@ -17,7 +17,7 @@ from services.robots.model import Robot, camera_intrinsics, load_robot
 from services.robots.pybullet_urdf import load_pybullet_robot, set_pybullet_state
 from services.robots.registry import UnknownRobotError, get_robot_spec, known_robots
 
-ROBOTS = ["tiago_dual", "tiago"]
+ROBOTS = ["tiago_dual", "tiago", "pr2"]
 
 
 def test_registry_lists_both_robots() -> None:
@@ -355,3 +355,56 @@ def test_null_space_lift_raises_elbows_and_keeps_the_target() -> None:
         q = res.q
     assert frame_pose(robot, data, q, elbow)[2, 3] > z0 + 0.02
     assert np.linalg.norm(ee_pose(robot, data, q, "right")[:3, 3] - target["right"][:3, 3]) <= cfg.pos_tol_m
+
+
+def test_continuous_joints_are_one_angle_each() -> None:
+    """PR2's forearm and wrist rolls (URDF continuous, pinocchio nq 2 / nv 1) are one angle per DoF over
+    more than a turn each way, and a whole turn is the same posture."""
+    robot = load_robot("pr2")
+    assert set(robot.continuous_joints) == {
+        f"{s}_{j}_roll_joint" for s in ("l", "r") for j in ("forearm", "wrist")
+    }
+    assert robot.model.nq == 4 + robot.n_joints == robot.model.nv + 1  # only the planar root has (cos, sin)
+    idx = robot.continuous_idx
+    assert np.all(robot.lower_limits[idx] <= -2 * np.pi + 1e-9) and np.all(
+        robot.upper_limits[idx] >= 2 * np.pi - 1e-9
+    )
+    data = robot.new_data()
+    joints = robot.carried_joints()
+    turned = joints.copy()
+    turned[idx] += 2 * np.pi * np.where(joints[idx] >= 0.0, -1.0, 1.0)  # a turn, toward the range's middle
+    assert robot.within_limits(turned)
+    for arm in robot.spec.arms:
+        np.testing.assert_allclose(
+            ee_pose(robot, data, robot.q((0, 0, 0), joints), arm),
+            ee_pose(robot, data, robot.q((0, 0, 0), turned), arm),
+            atol=1e-9,
+        )
+    np.testing.assert_allclose(robot.nearest_equivalent(turned, joints), joints, atol=1e-12)
+
+
+def test_ik_keeps_a_roll_on_the_turn_nearest_its_seed() -> None:
+    """A target whose wrist roll is 3.3 rad, reached from a seed at 3.0 rad and from random seeds: the answer
+    is 3.3 (0.3 rad from the seed), never its equivalent -2.98 rad (a needless turn back)."""
+    robot = load_robot("pr2")
+    data = robot.new_data()
+    roll = robot.joint_index("r_wrist_roll_joint")
+    goal = robot.carried_joints()
+    goal[roll] = 3.3
+    target = {"right": ee_pose(robot, data, robot.q((0, 0, 0), goal), "right")}
+    seed = goal.copy()
+    seed[roll] = 3.0
+    res = solve_ik(robot, data, target, robot.q((0, 0, 0), seed), IKConfig(use_torso=False))
+    assert res.success and robot.split(res.q)[1][roll] == pytest.approx(3.3, abs=0.1)  # IK tolerances
+    # the first seed far off (the elbow straight): the random seeds answer, wrapped toward the first seed
+    far = seed.copy()
+    far[robot.joint_index("r_elbow_flex_joint")] = 0.0
+    rng = np.random.default_rng(0)
+    many = solve_ik_multiseed(
+        robot, data, target, [robot.q((0, 0, 0), far)], IKConfig(use_torso=False, n_random_seeds=60), rng
+    )
+    assert many.success
+    got = robot.split(many.q)[1]
+    assert abs(got[roll] - far[roll]) <= np.pi + 1e-9
+    raw = got[roll] - 2 * np.pi  # the same posture a turn away: what an unwrapped answer could be
+    assert abs(raw - far[roll]) > np.pi  # must fail as an answer: it spins the wrist by a needless turn

@@ -118,6 +118,47 @@ def turn_drive_turn(
     return traj
 
 
+def drive_while_turning(
+    waypoints: list[tuple[float, float]],
+    start_yaw: float,
+    end_yaw: float | None,
+    fps: float,
+    v_max: float,
+    w_max: float,
+    a_max: float,
+    alpha_max: float,
+) -> FloatArray:
+    """Holonomic base trajectory (N, 3) through xy ``waypoints``: each edge driven straight whatever the
+    heading (rest-to-rest trapezoids, as :func:`turn_drive_turn`'s drives), while one rest-to-rest turn from
+    ``start_yaw`` to ``end_yaw`` (None: keep the start heading) runs from the first sample on at the same
+    time; the shorter of the two motions holds its end until the longer one is done.
+
+    Row 0 is the first sample after the start (as :func:`turn_drive_turn`); yaw is unwrapped."""
+    dt = 1.0 / fps
+    segments: list[FloatArray] = []
+    x, y = waypoints[0]
+    for nx, ny in waypoints[1:]:
+        dist = math.hypot(nx - x, ny - y)
+        if dist < 1e-6:
+            continue
+        T = trapezoid_duration(dist, v_max, a_max)
+        t = np.arange(1, int(math.ceil(T / dt)) + 1) * dt
+        s = trapezoid_progress(t, dist, v_max, a_max)
+        segments.append(np.column_stack([x + s * (nx - x), y + s * (ny - y)]))
+        x, y = nx, ny
+    xy = np.concatenate(segments) if segments else np.empty((0, 2))
+    dyaw = 0.0 if end_yaw is None else float(wrap_angle(end_yaw - start_yaw))
+    T_turn = trapezoid_duration(dyaw, w_max, alpha_max)
+    n = max(len(xy), int(math.ceil(T_turn / dt)) if T_turn > 0.0 else 0)
+    if n == 0:
+        return np.array([[x, y, start_yaw]])
+    if len(xy) < n:
+        xy = np.vstack([xy, np.tile([x, y], (n - len(xy), 1))])
+    t = np.arange(1, n + 1) * dt
+    yaw = start_yaw + trapezoid_progress(t, dyaw, w_max, alpha_max) * dyaw
+    return np.column_stack([xy, yaw])
+
+
 def interpolate_poses(T_a: FloatArray, T_b: FloatArray, s: FloatArray) -> FloatArray:
     """(N, 4, 4) poses between ``T_a`` and ``T_b``: linear translation, slerp rotation, at fractions ``s``."""
     rots = Rotation.from_matrix(np.stack([T_a[:3, :3], T_b[:3, :3]]))

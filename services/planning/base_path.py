@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from services.geometry.motion import turn_drive_turn
+from services.geometry.motion import drive_while_turning, turn_drive_turn
 from services.planning.occupancy import OccupancyGrid2D, PlanningInputError
 
 FloatArray = NDArray[np.float64]
@@ -266,13 +266,17 @@ def retime_base_path(
     w_max: float,
     a_max: float,
     alpha_max: float,
+    holonomic: bool = False,
 ) -> FloatArray:
     """Base trajectory (N, 3) of world ``(x, y, yaw)`` samples at ``fps`` along xy ``waypoints`` (K, 2).
 
     Turn in place to face each edge, drive it straight, and finally turn to ``end_yaw`` (None: keep
-    the last heading); each primitive is rest-to-rest with trapezoidal limits (v_max, a_max for
-    translation; w_max, alpha_max for rotation). Row 0 is the start pose ``(waypoints[0], start_yaw)``,
-    the last row is exactly the goal position; yaw is unwrapped (continuous).
+    the last heading). ``holonomic`` (a base that moves sideways): drive each edge straight at whatever
+    heading while turning from ``start_yaw`` to ``end_yaw`` at the same time
+    (:func:`~services.geometry.motion.drive_while_turning`), no turn in place. Each primitive is
+    rest-to-rest with trapezoidal limits (v_max, a_max for translation; w_max, alpha_max for rotation).
+    Row 0 is the start pose ``(waypoints[0], start_yaw)``, the last row is exactly the goal position;
+    yaw is unwrapped (continuous).
     """
     wp = np.asarray(waypoints, dtype=np.float64)
     if wp.ndim != 2 or wp.shape[1] != 2 or len(wp) == 0:
@@ -282,17 +286,11 @@ def retime_base_path(
             "fps, v_max, w_max, a_max, alpha_max must all be > 0, got "
             f"{fps}, {v_max}, {w_max}, {a_max}, {alpha_max}"
         )
-    traj = turn_drive_turn(
-        [(float(x), float(y)) for x, y in wp],
-        start_yaw,
-        end_yaw,
-        fps,
-        v_max,
-        w_max,
-        a_max,
-        alpha_max,
-        pause_s=0.0,
-    )
+    pts = [(float(x), float(y)) for x, y in wp]
+    if holonomic:
+        traj = drive_while_turning(pts, start_yaw, end_yaw, fps, v_max, w_max, a_max, alpha_max)
+    else:
+        traj = turn_drive_turn(pts, start_yaw, end_yaw, fps, v_max, w_max, a_max, alpha_max, pause_s=0.0)
     start = np.array([wp[0, 0], wp[0, 1], start_yaw])
     if not np.allclose(traj[0], start, rtol=0.0, atol=1e-12):
         traj = np.vstack([start, traj])

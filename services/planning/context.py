@@ -206,7 +206,8 @@ class PlannerContext:
         )
 
     def retime(self, waypoints: FloatArray, start_yaw: float, end_yaw: float) -> FloatArray:
-        """Turn-drive-turn motion along ``waypoints`` at the (capped) base limits."""
+        """The base's motion along ``waypoints`` at the (capped) base limits: turn-drive-turn for a
+        differential drive, driving while turning for a holonomic one (the registry's ``base.drive``)."""
         cfg = self.cfg
         return retime_base_path(
             waypoints,
@@ -217,6 +218,7 @@ class PlannerContext:
             cfg.base_w_max,
             cfg.base_a_max,
             cfg.base_alpha_max,
+            holonomic=self.robot.spec.base.drive == "holonomic",
         )
 
     # ---- the world as a state has it ---------------------------------------------------------------

@@ -20,6 +20,8 @@ from services.robots.spec import Base
 
 FloatArray = NDArray[np.float64]
 _LIMIT_EPS = 1e-6  # rad or m: float noise allowed past a position limit
+# m/s across a differential drive's heading: wheel slip and float noise, far below any sideways drive
+LATERAL_TOL_M_S = 0.01
 
 
 def check_limits(
@@ -93,11 +95,23 @@ def check_limits(
 
 
 def check_base_limits(spec: Base, base: FloatArray, fps: float, cfg: CheckConfig, msgs: Messages) -> None:
-    """Base speed, yaw rate and their accelerations (finite differences at ``fps``) against ``spec``."""
+    """Base speed, yaw rate and their accelerations (finite differences at ``fps``) against ``spec``; a
+    differential drive's sideways speed (across its heading halfway through the step, so an arc passes)
+    against :data:`LATERAL_TOL_M_S`."""
     if len(base) < 2:
         return
     v_xy = np.diff(base[:, :2], axis=0) * fps  # world frame, m/s
     w = wrap(np.diff(base[:, 2])) * fps
+    if spec.drive == "differential":
+        yaw_mid = base[:-1, 2] + 0.5 * w / fps
+        v_side = -np.sin(yaw_mid) * v_xy[:, 0] + np.cos(yaw_mid) * v_xy[:, 1]
+        for i in np.flatnonzero(np.abs(v_side) > LATERAL_TOL_M_S):
+            msgs.add(
+                "base_limits",
+                f"frame {i}->{i + 1}: the base moves sideways at {abs(v_side[i]):.3f} m/s; a differential "
+                "drive moves along its heading only",
+                frame=int(i),
+            )
     speed = np.linalg.norm(v_xy, axis=1)
     for i in np.flatnonzero(speed > spec.max_linear_velocity * cfg.velocity_tol):
         msgs.add(

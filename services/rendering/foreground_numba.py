@@ -56,7 +56,7 @@ from services.rendering.mesh_raster import (
 )
 from services.robots.model import Robot
 from services.robots.pybullet_urdf import decimated_mesh
-from services.robots.registry import example_robot_data_share, urdf_path
+from services.robots.registry import example_robot_data_share, model_urdf
 
 CYLINDER_SECTIONS = 32  # pybullet tessellates URDF cylinders with 32 steps
 SPHERE_SUBDIVISIONS = 2
@@ -134,10 +134,12 @@ class _RobotVisuals:
     every renderer of that robot: immutable)."""
 
     def __init__(self, robot: Robot):
-        urdf = str(urdf_path(robot.spec))
+        urdf, _ = model_urdf(robot.spec)
         share = str(example_robot_data_share())
-        self.model = pin.buildModelFromUrdf(urdf, pin.JointModelPlanar())
-        self.visual = pin.buildGeomFromUrdf(self.model, urdf, pin.GeometryType.VISUAL, package_dirs=[share])
+        self.model = pin.buildModelFromXML(urdf, pin.JointModelPlanar())
+        self.visual = pin.buildGeomFromUrdfString(
+            self.model, urdf, pin.GeometryType.VISUAL, package_dirs=[share]
+        )
         self.q_index: dict[str, int] = {}
         for jid in range(2, self.model.njoints):  # 0 universe, 1 planar root
             if self.model.joints[jid].nq == 1:

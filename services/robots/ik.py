@@ -220,7 +220,9 @@ def solve_ik(
     )
     q0 = q_seed.copy()
     q0[BASE_NQ:] = np.clip(q0[BASE_NQ:], robot.lower_limits, robot.upper_limits)
-    return _solve_from(robot, data, prob, q0, cfg)
+    res = _solve_from(robot, data, prob, q0, cfg)
+    res.q[BASE_NQ:] = robot.nearest_equivalent(res.q[BASE_NQ:], q0[BASE_NQ:])
+    return res
 
 
 def solve_ik_multiseed(
@@ -267,6 +269,8 @@ def solve_ik_multiseed(
             rand = robot.random_joints(rng)
             q0[BASE_NQ + np.asarray(active_joint_idx)] = rand[active_joint_idx]
         res = solve_ik(robot, data, targets, q0, cfg)
+        if k >= len(candidates):  # a random seed: its rolls the turns nearest the current posture's
+            res.q[BASE_NQ:] = robot.nearest_equivalent(res.q[BASE_NQ:], seeds[0][BASE_NQ:])
         res.seeds_tried, res.seed_index = k + 1, k
         if res.success:
             if accept is None or accept(res.q):

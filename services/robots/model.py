@@ -20,7 +20,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from services.robots.registry import example_robot_data_share, get_robot_spec, urdf_path
+from services.robots.registry import example_robot_data_share, get_robot_spec, model_urdf
 from services.robots.spec import CameraMount, RobotSpec
 
 FloatArray = NDArray[np.float64]
@@ -56,16 +56,19 @@ class Robot:
     joint_names: tuple[str, ...]
     locked_values: dict[str, float]
     _joint_q_index: dict[str, int] = field(repr=False)
+    continuous_joints: tuple[
+        str, ...
+    ] = ()  # URDF continuous joints, revolute over +-continuous_joint_range_rad
     _frame_ids: dict[str, int] = field(default_factory=dict, repr=False, compare=False)  # looked up once
 
     # ---- construction -------------------------------------------------
     @staticmethod
     def from_spec(spec: RobotSpec) -> Robot:
-        urdf = str(urdf_path(spec))
+        urdf, continuous = model_urdf(spec)
         share = str(example_robot_data_share())
-        full = pin.buildModelFromUrdf(urdf, pin.JointModelPlanar())
-        collision = pin.buildGeomFromUrdf(full, urdf, pin.GeometryType.COLLISION, package_dirs=[share])
-        visual = pin.buildGeomFromUrdf(full, urdf, pin.GeometryType.VISUAL, package_dirs=[share])
+        full = pin.buildModelFromXML(urdf, pin.JointModelPlanar())
+        collision = pin.buildGeomFromUrdfString(full, urdf, pin.GeometryType.COLLISION, package_dirs=[share])
+        visual = pin.buildGeomFromUrdfString(full, urdf, pin.GeometryType.VISUAL, package_dirs=[share])
         q_ref = pin.neutral(full)
         locked_ids: list[int] = []
         locked_values: dict[str, float] = {}
@@ -87,7 +90,16 @@ class Robot:
                     f"robot {spec.id}: joint {model.names[j]} is not 1-DoF; lock it in the registry"
                 )
         q_index = {model.names[j]: model.joints[j].idx_q for j in range(2, model.njoints)}
-        robot = Robot(spec, model, collision_red, visual_red, names, locked_values, q_index)
+        robot = Robot(
+            spec,
+            model,
+            collision_red,
+            visual_red,
+            names,
+            locked_values,
+            q_index,
+            tuple(j for j in continuous if j in q_index),
+        )
         robot._check_spec()
         return robot
 
@@ -181,6 +193,27 @@ class Robot:
             if arm.navigation_posture is not None:
                 q[self.arm_joint_indices(arm_name)] = arm.navigation_posture
         return q
+
+    @functools.cached_property
+    def continuous_idx(self) -> FloatArray:
+        """Indices in the joint vector of :attr:`continuous_joints` (int array, read-only)."""
+        idx = np.asarray(self.joint_indices(self.continuous_joints), dtype=int)
+        idx.flags.writeable = False
+        return idx
+
+    def nearest_equivalent(self, joints: FloatArray, ref: FloatArray) -> FloatArray:
+        """``joints`` with each continuous joint moved by whole turns to the angle nearest ``ref``'s within
+        its range (the same posture; a move from ``ref`` then never spins a roll by a needless turn)."""
+        idx = self.continuous_idx
+        if idx.size == 0:
+            return joints
+        out = joints.copy()
+        q, r = out[idx], ref[idx]
+        near = q + 2.0 * np.pi * np.round((r - q) / (2.0 * np.pi))
+        lo, hi = self.lower_limits[idx], self.upper_limits[idx]
+        near = np.where(near > hi, near - 2.0 * np.pi, np.where(near < lo, near + 2.0 * np.pi, near))
+        out[idx] = np.where((near >= lo) & (near <= hi), near, q)
+        return out
 
     def random_joints(self, rng: np.random.Generator) -> FloatArray:
         return rng.uniform(self.lower_limits, self.upper_limits)

@@ -24,7 +24,7 @@ from pathlib import Path
 import pybullet as p
 
 from services.robots.model import FloatArray, Robot
-from services.robots.registry import example_robot_data_share, urdf_path
+from services.robots.registry import example_robot_data_share, model_urdf
 from services.robots.spec import RobotSpec
 
 
@@ -137,7 +137,7 @@ def pybullet_urdf(spec: RobotSpec, planar_base: bool = False) -> Path:
     """Path of a pybullet-loadable URDF for ``spec`` (absolute mesh paths, dropped links removed); with
     ``planar_base`` its root link on the ``PLANAR_BASE_JOINTS`` (load it with a fixed base)."""
     share = str(example_robot_data_share())
-    text = urdf_path(spec).read_text().replace("package://", share + "/")
+    text = model_urdf(spec)[0].replace("package://", share + "/")
     key = hashlib.sha256(
         (
             text

@@ -11,6 +11,7 @@ import functools
 import os
 import site
 import sysconfig
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import yaml
@@ -89,3 +90,31 @@ def urdf_path(spec: RobotSpec) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"robot {spec.id}: URDF {path} not found")
     return path
+
+
+@functools.lru_cache(maxsize=16)
+def _model_urdf(path: Path, range_rad: float) -> tuple[str, tuple[str, ...]]:
+    root = ET.fromstring(path.read_text())
+    continuous = []
+    for joint in root.findall("joint"):
+        if joint.get("type") != "continuous":
+            continue
+        continuous.append(joint.get("name", ""))
+        joint.set("type", "revolute")
+        limit = joint.find("limit")
+        if limit is None:
+            limit = ET.SubElement(joint, "limit", {"effort": "0", "velocity": "0"})
+        limit.set("lower", repr(-range_rad))
+        limit.set("upper", repr(range_rad))
+    return ET.tostring(root, encoding="unicode"), tuple(continuous)
+
+
+def model_urdf(spec: RobotSpec) -> tuple[str, tuple[str, ...]]:
+    """The URDF every model of ``spec`` is built from (kinematics, collision, renderers) and the names of
+    the joints it turned from continuous into revolute over ``+-spec.continuous_joint_range_rad``.
+
+    Why: pinocchio models a continuous joint by ``(cos, sin)`` (nq 2, nv 1), so a configuration would no
+    longer be the base plus one value per joint. An angle over more than a full turn each way keeps one
+    value per DoF and lets a trajectory roll through +-pi without a 2 pi jump (IK picks the equivalent angle
+    nearest its seed: :meth:`services.robots.model.Robot.nearest_equivalent`)."""
+    return _model_urdf(urdf_path(spec), spec.continuous_joint_range_rad)

@@ -12,6 +12,7 @@ z forward).
 from __future__ import annotations
 
 import fnmatch
+import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -93,6 +94,14 @@ class Arm(_Strict):
 
 class Base(_Strict):
     type: Literal["planar"] = "planar"
+    drive: Literal["differential", "holonomic"] = Field(
+        default="differential",
+        description=(
+            "differential: the base moves along its heading only (turn in place, drive straight; the checker "
+            "rejects sideways motion); holonomic: it translates in any direction while it turns (PR2's "
+            "casters, TIAGo Pro's omni wheels)"
+        ),
+    )
     frame: str = "base_footprint"
     footprint: list[tuple[float, float]] = Field(
         min_length=3, description="polygon in the base frame, metres"
@@ -118,6 +127,12 @@ class RobotSpec(_Strict):
         default_factory=dict, description="joint values for the default posture"
     )
     joint_velocity_scale: float = Field(default=1.0, gt=0.0, le=1.0)
+    continuous_joint_range_rad: float = Field(
+        default=2.0 * math.pi,
+        gt=math.pi,
+        description="a URDF continuous joint (PR2's forearm and wrist rolls) becomes a revolute joint over "
+        "[-range, range]: one angle per DoF (pinocchio nq == nv), unwrapped along a trajectory",
+    )
     joint_acceleration_limit: float = Field(default=2.0, gt=0.0, description="rad/s^2 (m/s^2 for prismatic)")
     pybullet_drop_links: list[str] = Field(
         default_factory=list,
