@@ -5,15 +5,17 @@ Prints the two postures of every arm as YAML lines for the robot's registry entr
 
 * carried: the arm holds the hand where the source robot carries it, as a pose in the base frame (base
   frame: x forward, z up, on the floor): IK of every arm to the source robot's end-effector pose in its own
-  carried posture (the same arm name), from several seeds, the first self-collision-free answer; where
+  carried posture (the same arm name), from several seeds, the first self-collision-free answer (the
+  planner's meshes at the registry's ``self_collision_margin_m`` and the checker's convex hulls); where
   it is out of reach, the reachable posture nearest to it in position.
 * navigation: a compact tuck so the robot sweeps a small disc when it turns: random postures 0.05 rad
-  inside the joint limits, self-collision free at every head pan and tilt on a 5 x 4 grid, the gripper
-  0.6-1.0 m up (below the head, above the base) and not in front of the torso (``|y| >= 0.15`` m, where
-  the other arm reaches); of those the one with the smallest swept radius (the farthest robot point from
-  the base axis, ``services.planning.world.swept_radius``), each arm searched with the other one held in
-  its own best tuck so far (twice round; the first pass starts from the carried postures, so where no
-  sample beats them an arm keeps its carried posture).
+  inside the joint limits, self-collision free (the planner's meshes with its margin, the checker's hulls)
+  at every head pan and tilt on a 5 x 4 grid, the gripper 0.6-1.0 m up (below the head, above the base),
+  on its own side and not in front of the torso (``|y| >= 0.15`` m, where the other arm reaches), no
+  farther forward than the base's front edge; of those the one with the smallest swept radius (the
+  farthest robot point from the base axis, ``services.planning.world.swept_radius``), each arm searched
+  with the other one held in its own best tuck so far (twice round; the first pass starts from the
+  carried postures, so where no sample beats them an arm keeps its carried posture).
 """
 
 from __future__ import annotations
@@ -37,6 +39,9 @@ def _fmt(values: np.ndarray) -> str:
 
 
 def main() -> None:
+    import pinocchio as pin
+
+    from services.planning.checker import TrajectoryChecker
     from services.planning.world import swept_radius
     from services.robots.collision import SelfCollisionChecker
     from services.robots.ik import IKConfig, solve_ik_multiseed
@@ -52,8 +57,23 @@ def main() -> None:
     robot, source = load_robot(args.robot), load_robot(args.source)
     data, sdata = robot.new_data(), source.new_data()
     rng = np.random.default_rng(args.seed)
-    selfcol = SelfCollisionChecker(robot)
     origin = (0.0, 0.0, 0.0)
+    selfcol = SelfCollisionChecker(robot)
+    # the planner keeps every pair self_collision_margin_m apart except those that close in its reference
+    # postures (services.planning.collision_world): a posture searched here must keep that margin on every
+    # pair not already that close in the neutral posture, or it would switch a pair's margin off
+    gd = selfcol.geom_data
+    for k in range(len(gd.collisionRequests)):
+        gd.collisionRequests[k].security_margin = robot.spec.self_collision_margin_m
+    pin.computeCollisions(
+        robot.model, data, selfcol.geom_model, gd, robot.q(origin, robot.neutral_joints()), False
+    )
+    for k, res in enumerate(gd.collisionResults):
+        if res.isCollision():
+            gd.collisionRequests[k].security_margin = 0.0
+    # the trajectory checker's own self test (pybullet, the links' convex hulls: larger than the meshes)
+    floor = np.array([[-5.0, -5.0, 0.0], [5.0, -5.0, 0.0], [5.0, 5.0, 0.0], [-5.0, 5.0, 0.0]])
+    check = TrajectoryChecker(robot, floor, np.array([[0, 1, 2], [0, 2, 3]]), {})
 
     # ---- carried ---------------------------------------------------------------------------------------
     carried = robot.neutral_joints()
@@ -68,7 +88,9 @@ def main() -> None:
             [robot.q(origin, carried)],
             IKConfig(use_torso=False, n_random_seeds=200),
             rng,
-            accept=lambda q: not selfcol.in_collision(q),
+            accept=lambda q: (
+                not selfcol.in_collision(q) and check.self_overlap(robot.split(q)[1])[0] == np.inf
+            ),
         )
         carried = robot.split(res.q)[1]
         print(
@@ -91,6 +113,11 @@ def main() -> None:
         ).reshape(-1, len(head_idx))
     ]
     tuck = carried.copy()
+    # each hand stays on its own side (the side it carries on), and over the base (not ahead of its front)
+    front_m = max(x for x, _ in robot.spec.base.footprint)
+    side = {
+        a: float(np.sign(ee_pose(robot, data, robot.q(origin, carried), a)[1, 3])) for a in robot.spec.arms
+    }
     # twice round: the first pass's arms are searched against the other arm's carried posture, whose
     # reach may bound the swept radius on its own
     for arm in [*robot.spec.arms, *robot.spec.arms]:
@@ -100,7 +127,11 @@ def main() -> None:
             joints = tuck.copy()
             joints[idx] = rng.uniform(lo[idx], hi[idx])
             p = ee_pose(robot, data, robot.q(origin, joints), arm)[:3, 3]
-            if not (HAND_Z_M[0] <= p[2] <= HAND_Z_M[1] and abs(p[1]) >= HAND_MIN_ABS_Y_M):
+            if not (
+                HAND_Z_M[0] <= p[2] <= HAND_Z_M[1]
+                and side[arm] * p[1] >= HAND_MIN_ABS_Y_M
+                and p[0] <= front_m
+            ):
                 continue
             r = swept_radius(robot, data, joints)
             if r >= best_r - 1e-4:
@@ -108,7 +139,7 @@ def main() -> None:
             ok = True
             for h in head_grid:
                 joints[head_idx] = h
-                if selfcol.in_collision(robot.q(origin, joints)):
+                if selfcol.in_collision(robot.q(origin, joints)) or check.self_overlap(joints)[0] < np.inf:
                     ok = False
                     break
             if ok:

@@ -15,7 +15,6 @@ import pytest
 import trimesh
 
 from services.planning.collision_world import (
-    SELF_MARGIN_M,
     CollisionConfig,
     CollisionWorld,
     joint_bodies,
@@ -55,7 +54,7 @@ def _reference(
     checker = SelfCollisionChecker(robot)
     gm = checker.geom_model.copy()
     n = len(gm.geometryObjects)
-    margins = [SELF_MARGIN_M] * len(gm.collisionPairs)
+    margins = [robot.spec.self_collision_margin_m] * len(gm.collisionPairs)
     links = [str(robot.model.frames[g.parentFrame].name) for g in gm.geometryObjects]
     tiles = [
         gm.addGeometryObject(pin.GeometryObject(f"t{k}", 0, 0, pin.SE3.Identity(), bvh_from_arrays(v, f)))

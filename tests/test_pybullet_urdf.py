@@ -77,3 +77,30 @@ def test_mirrored_visual_meshes_are_baked_and_rewound() -> None:
     # an unscaled visual keeps its (possibly decimated) mesh
     palm = Path(prepared[("hand_right_palm_link", 0)].get("filename", ""))
     assert "scaled" not in palm.name and palm.is_file()
+
+
+def test_a_concave_link_collides_as_its_convex_parts() -> None:
+    """PR2's base collision mesh holds its rear column: as one hull it fills the space over the base plate,
+    and the checker saw the right fingertip 16 cm above the plate (meshes apart) as inside the base. As
+    V-HACD parts (``pybullet_convex_decomposition``) the posture is free; without them it must fail."""
+    from services.planning.checker import TrajectoryChecker
+    from services.robots.model import Robot
+
+    robot = load_robot("pr2")
+    joints = robot.navigation_joints()
+    # the right hand low over the base's front (a retreat the planner made), head turned away
+    for name, v in {
+        "torso_lift_joint": 0.063, "head_pan_joint": -0.515, "head_tilt_joint": 1.089,
+        "r_shoulder_pan_joint": -0.512, "r_shoulder_lift_joint": 0.508, "r_upper_arm_roll_joint": -2.429,
+        "r_elbow_flex_joint": -1.889, "r_forearm_roll_joint": -1.122, "r_wrist_flex_joint": -1.885,
+        "r_wrist_roll_joint": 1.583,
+    }.items():  # fmt: skip
+        joints[robot.joint_index(name)] = v
+    floor = np.array([[-5.0, -5.0, 0.0], [5.0, -5.0, 0.0], [5.0, 5.0, 0.0], [-5.0, 5.0, 0.0]])
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    with TrajectoryChecker(robot, floor, tris, {}) as parts:
+        assert parts.self_overlap(joints)[0] == np.inf
+    one_hull = Robot.from_spec(robot.spec.model_copy(update={"pybullet_convex_decomposition": []}))
+    with TrajectoryChecker(one_hull, floor, tris, {}) as hull:
+        depth, a, b = hull.self_overlap(joints)
+    assert depth < -0.005 and {a, b} == {"base_link", "r_gripper_r_finger_tip_link"}, (depth, a, b)

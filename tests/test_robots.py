@@ -6,6 +6,7 @@ import itertools
 import math
 
 import numpy as np
+import pinocchio as pin
 import pybullet as p
 import pytest
 import yaml
@@ -17,7 +18,7 @@ from services.robots.model import Robot, camera_intrinsics, load_robot
 from services.robots.pybullet_urdf import load_pybullet_robot, set_pybullet_state
 from services.robots.registry import UnknownRobotError, get_robot_spec, known_robots
 
-ROBOTS = ["tiago_dual", "tiago", "pr2"]
+ROBOTS = ["tiago_dual", "tiago", "pr2", "tiago_pro"]
 
 
 def test_registry_lists_both_robots() -> None:
@@ -88,6 +89,9 @@ def test_fk_matches_pybullet(robot_id: str, planar_base: bool) -> None:
             assert np.abs(T[:3, :3] - T_ref[:3, :3]).max() <= 1e-6, link
             checked += 1
         assert checked >= 20
+        for frame in robot.spec.frames:  # registry frames (grasp frames): a URDF link times their offset
+            link, T_link_frame = robot.urdf_anchor(frame)
+            np.testing.assert_allclose(frame_pose(robot, data, q, frame), ref[link] @ T_link_frame, atol=1e-6)
 
 
 def test_camera_pose_is_optical_and_intrinsics() -> None:
@@ -408,3 +412,45 @@ def test_ik_keeps_a_roll_on_the_turn_nearest_its_seed() -> None:
     assert abs(got[roll] - far[roll]) <= np.pi + 1e-9
     raw = got[roll] - 2 * np.pi  # the same posture a turn away: what an unwrapped answer could be
     assert abs(raw - far[roll]) > np.pi  # must fail as an answer: it spins the wrist by a needless turn
+
+
+# the links a gripper closes with (opposing sides) and one on its palm, per robot
+_GRASP_LINKS = {
+    "tiago_dual": (
+        "hand_right_thumb_flex_2_link",
+        "hand_right_little_flex_3_link",
+        "wrist_right_ft_tool_link",
+    ),
+    "pr2": ("r_gripper_l_finger_tip_link", "r_gripper_r_finger_tip_link", "r_gripper_palm_link"),
+    "tiago_pro": (
+        "gripper_right_fingertip_left_link",
+        "gripper_right_fingertip_right_link",
+        "arm_right_7_link",
+    ),
+}
+
+
+@pytest.mark.parametrize("robot_id", sorted(_GRASP_LINKS))
+def test_grasp_frames_share_the_tiago_convention(robot_id: str) -> None:
+    """docs/robots.md "Grasp frames": in every robot's ee frame the palm lies back along -x (x the approach)
+    and the gripper closes along z, so a TIAGo++ grasp (end effector relative to the object) maps onto it;
+    the frame turned a quarter turn about x (closing along y) fails."""
+    robot = load_robot(robot_id)
+    data = robot.new_data()
+    q = robot.q((0.0, 0.0, 0.0), robot.carried_joints())
+    a, b, palm = _GRASP_LINKS[robot_id]
+    T_ee = ee_pose(robot, data, q, "right")
+
+    def in_ee(T: np.ndarray, link: str) -> np.ndarray:
+        return (np.linalg.inv(T) @ frame_pose(robot, data, q, link))[:3, 3]
+
+    def closing_axis(T: np.ndarray) -> np.ndarray:
+        d = in_ee(T, a) - in_ee(T, b)
+        return np.abs(d) / np.linalg.norm(d)
+
+    assert closing_axis(T_ee)[2] > 0.85, closing_axis(T_ee)
+    p_palm = in_ee(T_ee, palm)
+    assert p_palm[0] < -0.08 and np.hypot(p_palm[1], p_palm[2]) < 0.5 * abs(p_palm[0]), p_palm
+    turned = T_ee.copy()
+    turned[:3, :3] = T_ee[:3, :3] @ pin.rpy.rpyToMatrix(math.pi / 2, 0.0, 0.0)
+    assert closing_axis(turned)[2] < 0.5  # must fail the convention

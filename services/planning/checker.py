@@ -369,6 +369,18 @@ class TrajectoryChecker:
                 d, a, b = df, la, lb
         return d, a, b
 
+    def self_overlap(self, joints: FloatArray) -> tuple[float, str, str]:
+        """The check's self-collision verdict on one posture (base at the origin, hands open): the deepest
+        overlap of two robot links beyond the self tolerance (metres, negative; inf when none) and their
+        names. For tools that pick postures (scripts/robot_postures.py) by what the check accepts."""
+        self._reset_posture()
+        idx = [self.joint_index[n] for n in self.robot.joint_names if n in self.joint_index]
+        keep = [k for k, n in enumerate(self.robot.joint_names) if n in self.joint_index]
+        self._set_robot(np.zeros(3), np.asarray(joints, dtype=float)[keep], idx)
+        p.performCollisionDetection(physicsClientId=self.client)
+        d, a, b = self._self(self.cfg.self_penetration_tol_m)
+        return d, self.link_name.get(a, ""), self.link_name.get(b, "")
+
     # ---- the check ----------------------------------------------------------------------------------
     def check(
         self, traj: Trajectory, source: SourceTask, visibility_target: dict[str, str] | None = None
@@ -393,7 +405,9 @@ class TrajectoryChecker:
         limits = [self._limits[self.joint_index[name]] for name in traj.joint_names]
         check_limits(traj, self.robot, limits, cfg, msgs, source)
 
-        ee_links = {arm: self.link_index[spec.ee_frame] for arm, spec in self.robot.spec.arms.items()}
+        # an end effector the registry adds (a grasp frame) is its URDF link's pose times a fixed offset
+        ee_anchor = {arm: self.robot.urdf_anchor(spec.ee_frame) for arm, spec in self.robot.spec.arms.items()}
+        ee_links = {arm: self.link_index[link] for arm, (link, _) in ee_anchor.items()}
         cam_links = {cam: self.link_index[self.robot.camera(cam).frame] for cam in traj.cameras}
         head = self.robot.spec.head_camera
         fk_links = sorted(
@@ -464,7 +478,7 @@ class TrajectoryChecker:
                     checked += 1
                     self._check_robot_state(f"between frames {i} and {i + 1} (at {s:.2f})", msgs, between=i)
 
-        T_ee = {arm: T_links[:, fk_pos[link]] for arm, link in ee_links.items()}
+        T_ee = {arm: T_links[:, fk_pos[link]] @ ee_anchor[arm][1] for arm, link in ee_links.items()}
         max_pos, max_rot = check_replay(traj, source, T_ee, self.robot.id, cfg, msgs)
         chain = check_closed_chain(traj, T_ee, cfg, msgs)
         T_cam = {

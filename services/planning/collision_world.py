@@ -41,7 +41,6 @@ from services.scenes.mesh_collision import MeshBody, bvh_from_arrays
 
 IntArray = NDArray[np.int64]
 
-SELF_MARGIN_M = 0.01
 NAV_TOP_MARGIN_M = 0.05  # unobserved space this far above the driving robot's top still blocks the grid
 
 
@@ -466,18 +465,20 @@ class _SelfPairs:
 
 def _self_margins(robot: Robot, checker: SelfCollisionChecker) -> list[float]:
     """Per self-collision pair (the checker (and a real controller) sees convex hulls of the links, which
-    are larger than their meshes): ``SELF_MARGIN_M``, or 0 for pairs already that close in the neutral, the
-    carried or the navigation posture (links two joints apart along an arm, always near each other)."""
+    are larger than their meshes): the registry's ``self_collision_margin_m`` (how much larger, per robot;
+    1 cm by default), or 0 for pairs already that close in the neutral, the carried or the
+    navigation posture (links two joints apart along an arm, always near each other)."""
+    margin = robot.spec.self_collision_margin_m
     gm = checker.geom_model.copy()
     gd = pin.GeometryData(gm)
     for k in range(len(gm.collisionPairs)):
-        gd.collisionRequests[k].security_margin = SELF_MARGIN_M
+        gd.collisionRequests[k].security_margin = margin
     data = robot.new_data()
     close: set[int] = set()
     for joints in (robot.neutral_joints(), robot.carried_joints(), robot.navigation_joints()):
         pin.computeCollisions(robot.model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints), False)
         close |= {k for k, r in enumerate(gd.collisionResults) if r.isCollision()}
-    return [0.0 if k in close else SELF_MARGIN_M for k in range(len(gm.collisionPairs))]
+    return [0.0 if k in close else margin for k in range(len(gm.collisionPairs))]
 
 
 def _hand_joints(robot: Robot, arm: str) -> set[int]:

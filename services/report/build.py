@@ -83,6 +83,44 @@ def _coverage_figures(objects: Panels, starts: Panels) -> dict[str, Any]:
     }
 
 
+def robot_table(
+    planning: dict[str, Any] | None, renders: list[dict[str, Any]], packages: list[dict[str, Any]]
+) -> dict[str, dict[str, Any]]:
+    """Per robot (a job generates one dataset per robot): trajectories requested and accepted over every
+    world, yield, planning CPU-seconds, render wall-seconds and steps, packaged episodes and data-seconds,
+    and planning + rendering seconds per data-second."""
+    out: dict[str, dict[str, Any]] = {}
+
+    def row(robot: str) -> dict[str, Any]:
+        return out.setdefault(
+            robot,
+            {"requested": 0, "accepted": 0, "plan_cpu_s": 0.0, "render_s": 0.0, "render_steps": 0}
+            | {"episodes": 0, "data_s": 0.0},
+        )
+
+    for key, g in (planning or {}).get("by_world_robot", {}).items():
+        r = row(key.rsplit(" ", 1)[1])
+        r["requested"] += g["requested"]
+        r["accepted"] += g["accepted"]
+        r["plan_cpu_s"] += g["cpu_s"]
+    for rec in renders:
+        r = row(rec["robot"])
+        r["render_s"] += float(rec["wall_s"])
+        r["render_steps"] += rec["steps"][1] - rec["steps"][0]
+    for pkg in packages:
+        r = row(pkg["robot"])
+        r["episodes"] += int(pkg.get("episodes", 0))
+        r["data_s"] += float(pkg.get("data_s", 0.0))
+    for r in out.values():
+        r["yield"] = round(r["accepted"] / r["requested"], 4) if r["requested"] else None
+        r["plan_cpu_s"], r["render_s"], r["data_s"] = (
+            round(r[k], 2) for k in ("plan_cpu_s", "render_s", "data_s")
+        )
+        spent = r["plan_cpu_s"] + r["render_s"]
+        r["s_per_data_s"] = round(spent / r["data_s"], 3) if r["data_s"] > 0 else None
+    return dict(sorted(out.items()))
+
+
 def build_report(
     *,
     job_id: str,
@@ -130,6 +168,7 @@ def build_report(
             "render": {"trajectories": render["trajectories"] if render else 0},
             "package": {"episodes": sum(int(p.get("episodes", 0)) for p in packages)},
         },
+        "by_robot": robot_table(planning, renders, packages),
         "stages": stage_health(shards),
         "cse": {
             "enabled": bool(spec.get("cse", {}).get("enabled", False)),

@@ -176,6 +176,27 @@ def _completeness_section(render: dict[str, Any] | None) -> str:
     )
 
 
+def _robots_section(by_robot: dict[str, dict[str, Any]]) -> str:
+    if not by_robot:
+        return ""
+    rows = [
+        [
+            robot,
+            f"{r['accepted']} / {r['requested']}",
+            _fmt(r["yield"]),
+            r["plan_cpu_s"],
+            r["render_s"],
+            r["episodes"],
+            r["data_s"],
+            _fmt(r["s_per_data_s"]),
+        ]
+        for robot, r in by_robot.items()
+    ]
+    return "<h2>Per robot</h2>" + _table(
+        ["robot", "accepted", "yield", "plan CPU-s", "render s", "episodes", "data s", "s per data s"], rows
+    )
+
+
 def _datasets_section(datasets: list[dict[str, Any]]) -> str:
     rows = [
         [
@@ -235,6 +256,7 @@ def render_html(report: dict[str, Any], media: list[Media]) -> str:
         + f"<div class=cards>{card_html}</div>"
         + _cost_section(cost)
         + _yield_section(report)
+        + _robots_section(report.get("by_robot") or {})
         + _cse_section(report["cse"])
         + _completeness_section(report.get("render"))
         + (_datasets_section(report["datasets"]) if report["datasets"] else "")

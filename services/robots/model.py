@@ -90,6 +90,19 @@ class Robot:
                     f"robot {spec.id}: joint {model.names[j]} is not 1-DoF; lock it in the registry"
                 )
         q_index = {model.names[j]: model.joints[j].idx_q for j in range(2, model.njoints)}
+        for name, mount in spec.frames.items():
+            if model.existFrame(name):
+                raise ValueError(f"robot {spec.id}: frame {name} is in the URDF already")
+            if not model.existFrame(mount.parent):
+                raise UnknownFrameError(spec.id, mount.parent)
+            parent_id = model.getFrameId(mount.parent)
+            parent = model.frames[parent_id]
+            T_parent_frame = pin.SE3(offset_matrix(mount.offset.xyz, mount.offset.rpy))
+            model.addFrame(
+                pin.Frame(
+                    name, parent.parentJoint, parent_id, parent.placement * T_parent_frame, pin.OP_FRAME
+                )
+            )
         robot = Robot(
             spec,
             model,
@@ -239,6 +252,17 @@ class Robot:
         return {j: (1 - c) * o + c * k for j, o, k in zip(g.joints, g.open, g.closed, strict=True)}
 
     # ---- cameras ----------------------------------------------------------
+    def urdf_anchor(self, frame: str) -> tuple[str, FloatArray]:
+        """``(urdf_frame, T_urdf_frame)``: the URDF frame a frame hangs from and its fixed offset (identity
+        for a URDF frame; the registry's ``frames`` resolved). For tools that load the URDF themselves
+        (pybullet) and know only its links."""
+        T = np.eye(4)
+        while frame in self.spec.frames:
+            mount = self.spec.frames[frame]
+            T = offset_matrix(mount.offset.xyz, mount.offset.rpy) @ T
+            frame = mount.parent
+        return frame, T
+
     def camera(self, name: str) -> CameraMount:
         return self.spec.cameras[name]
 

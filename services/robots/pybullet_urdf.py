@@ -2,7 +2,8 @@
 
 pybullet resolves ``package://`` URIs poorly and its shared-memory state
 caps the number of joints; this writes (once, cached by content hash) a copy
-with absolute mesh paths and the registry's ``pybullet_drop_links`` removed.
+with absolute mesh paths and the registry's ``pybullet_drop_links`` removed, and
+the collision meshes of its ``pybullet_convex_decomposition`` links as convex parts.
 Link frames of every kept link are unchanged, so FK agrees with pinocchio.
 
 Visual meshes with a non-unit ``scale`` are replaced by scaled copies (scale 1): pybullet's renderers
@@ -133,6 +134,29 @@ def _add_planar_base(root: ET.Element) -> None:
         )
 
 
+def convex_parts(path: Path) -> Path:
+    """An OBJ of mesh ``path`` as approximately convex parts (pybullet's V-HACD), cached: pybullet collides a
+    robot link's mesh as its one convex hull, and a concave link's hull fills space the link leaves free
+    (the PR2 base's hull spans from its rear column to its front corners, 16 cm above the base plate). An
+    OBJ of several objects loads as a compound of their hulls."""
+    key = hashlib.sha256(f"{path}:{path.stat().st_size}:vhacd-v1".encode()).hexdigest()[:12]
+    out = _cache_dir() / "meshes" / f"{path.stem}-parts-{key}.obj"
+    if out.is_file():
+        return out
+    import trimesh
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    src = out.with_suffix(f".src{os.getpid()}.obj")
+    trimesh.load(str(path), force="mesh").export(str(src))
+    tmp = out.with_suffix(f".tmp{os.getpid()}.obj")
+    log = out.with_suffix(f".log{os.getpid()}")
+    p.vhacd(str(src), str(tmp), str(log), resolution=200000)
+    src.unlink(missing_ok=True)
+    log.unlink(missing_ok=True)
+    tmp.replace(out)
+    return out
+
+
 def pybullet_urdf(spec: RobotSpec, planar_base: bool = False) -> Path:
     """Path of a pybullet-loadable URDF for ``spec`` (absolute mesh paths, dropped links removed); with
     ``planar_base`` its root link on the ``PLANAR_BASE_JOINTS`` (load it with a fixed base)."""
@@ -144,6 +168,7 @@ def pybullet_urdf(spec: RobotSpec, planar_base: bool = False) -> Path:
             + repr(spec.pybullet_drop_links)
             + repr(spec.pybullet_visual_max_faces)
             + "scaled-v1"
+            + repr(spec.pybullet_convex_decomposition)
             + ("planar-v1" if planar_base else "")
         ).encode()
     ).hexdigest()[:16]
@@ -171,6 +196,10 @@ def pybullet_urdf(spec: RobotSpec, planar_base: bool = False) -> Path:
     for link in root.findall("link"):
         if link.get("name") in drop:
             root.remove(link)
+    for link in root.findall("link"):
+        if any(fnmatch.fnmatchcase(link.get("name", ""), pat) for pat in spec.pybullet_convex_decomposition):
+            for mesh in (m for c in link.findall("collision") for m in c.iter("mesh")):
+                mesh.set("filename", str(convex_parts(Path(mesh.get("filename", "")))))
     for mesh in root.iter("mesh"):
         if not _is_visual(root, mesh):
             continue

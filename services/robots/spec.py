@@ -48,6 +48,14 @@ class CameraMount(_Strict):
     depth_max_m: float = Field(default=6.0, gt=0.0)
 
 
+class FrameMount(_Strict):
+    """A frame the registry adds to the robot's model: ``offset`` is ``T_parent_frame`` from URDF frame
+    ``parent`` (e.g. a grasp frame where a URDF has none in the TIAGo convention, docs/robots.md)."""
+
+    parent: str
+    offset: Offset = Offset()
+
+
 class Gripper(_Strict):
     """Gripper as one scalar in [0, 1] (0 open, 1 closed) mapped linearly to hand joints."""
 
@@ -120,6 +128,9 @@ class RobotSpec(_Strict):
     base: Base
     torso: list[str] = Field(default_factory=list)
     head: list[str] = Field(default_factory=list)
+    frames: dict[str, FrameMount] = Field(
+        default_factory=dict, description="frames added to the model (grasp frames), by name"
+    )
     arms: dict[str, Arm] = Field(min_length=1)
     cameras: dict[str, CameraMount] = Field(min_length=1)
     head_camera: str
@@ -139,10 +150,22 @@ class RobotSpec(_Strict):
         description="link-name globs removed (with their subtrees) from the URDF given to pybullet, "
         "whose shared-memory state holds at most ~121 joints",
     )
+    pybullet_convex_decomposition: list[str] = Field(
+        default_factory=list,
+        description="link-name globs whose collision meshes pybullet (the checker) gets as convex parts "
+        "(V-HACD) instead of one convex hull: concave links whose hull fills space they leave free",
+    )
     pybullet_visual_max_faces: int | None = Field(
         default=3000,
         ge=100,
         description="visual STL meshes given to pybullet are decimated to this many faces",
+    )
+    self_collision_margin_m: float = Field(
+        default=0.01,
+        ge=0.0,
+        le=0.1,
+        description="the planner keeps robot links this far apart: the checker (and a real controller) "
+        "collides the links' convex hulls, larger than the planner's meshes by up to about this much",
     )
     self_collision_skip_pairs: list[tuple[str, str]] = Field(
         default_factory=list, description="extra link pairs (beyond adjacent ones) never checked"

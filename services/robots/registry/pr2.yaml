@@ -18,15 +18,22 @@ base:
   max_angular_acceleration: 1.0
 torso: [torso_lift_joint]
 head: [head_pan_joint, head_tilt_joint]
+# grasp frames in the TIAGo convention (docs/robots.md, "Grasp frames": x the approach out of the palm, z the
+# axis the gripper closes along, the grasp centre at the origin): r_gripper_tool_frame lies between the
+# fingertips with x out of the palm and the fingers closing along its y, so the grasp frame is it turned
+# -90 deg about x (grasp z = tool y, grasp y = -tool z)
+frames:
+  r_grasp_frame:
+    parent: r_gripper_tool_frame
+    offset: {xyz: [0.0, 0.0, 0.0], rpy: [-1.570796, 0.0, 0.0]}
+  l_grasp_frame:
+    parent: l_gripper_tool_frame
+    offset: {xyz: [0.0, 0.0, 0.0], rpy: [-1.570796, 0.0, 0.0]}
 arms:
   right:
     joints: [r_shoulder_pan_joint, r_shoulder_lift_joint, r_upper_arm_roll_joint, r_elbow_flex_joint,
              r_forearm_roll_joint, r_wrist_flex_joint, r_wrist_roll_joint]
-    # r_gripper_tool_frame: x out of the palm between the fingertips, y the fingers' closing axis, z normal
-    # to both; the TIAGo hand_grasping_frame's axes are the same (x out of the palm, z along the spread
-    # fingers, the fingers curling toward +y), so a TIAGo contact (end effector relative to the object)
-    # maps with identity (docs/robots.md, "Grasp frames")
-    ee_frame: r_gripper_tool_frame
+    ee_frame: r_grasp_frame
     wrist_link: r_wrist_roll_link
     elbow_link: r_elbow_flex_link
     gripper:
@@ -37,14 +44,14 @@ arms:
       open: [0.548, 0.548, 0.548, 0.548, 0.548, 0.548]
       closed: [0.37, 0.37, 0.37, 0.37, 0.37, 0.37]
     # the hand where TIAGo++ carries it (the same pose in the base frame), and a tuck that turns in a
-    # 0.66 m disc instead of 0.84 m: scripts/robot_postures.py --robot pr2 --samples 6000
-    carried_posture: [-1.587, -0.488, -1.168, -2.041, 1.025, -0.401, 1.139]
-    navigation_posture: [-0.560, 1.136, -1.188, -1.887, 1.319, -1.421, 0.642]
+    # 0.69 m disc instead of 0.82 m: scripts/robot_postures.py --robot pr2 --samples 6000
+    carried_posture: [-0.326, -0.024, 0.699, -2.096, -1.602, -2.094, -1.251]
+    navigation_posture: [-0.592, 0.735, -3.768, -1.800, -0.917, -1.795, 2.796]
     approach_axis: [1.0, 0.0, 0.0]
   left:
     joints: [l_shoulder_pan_joint, l_shoulder_lift_joint, l_upper_arm_roll_joint, l_elbow_flex_joint,
              l_forearm_roll_joint, l_wrist_flex_joint, l_wrist_roll_joint]
-    ee_frame: l_gripper_tool_frame
+    ee_frame: l_grasp_frame
     wrist_link: l_wrist_roll_link
     elbow_link: l_elbow_flex_link
     gripper:
@@ -52,8 +59,8 @@ arms:
                l_gripper_r_finger_tip_joint, l_gripper_l_parallel_root_joint, l_gripper_r_parallel_root_joint]
       open: [0.548, 0.548, 0.548, 0.548, 0.548, 0.548]
       closed: [0.37, 0.37, 0.37, 0.37, 0.37, 0.37]
-    carried_posture: [1.422, -0.025, 0.395, -2.149, 1.204, -0.804, 2.728]
-    navigation_posture: [-0.196, 0.270, 2.731, -2.033, 0.584, -1.648, 2.042]
+    carried_posture: [1.824, -0.412, 0.909, -2.089, -0.205, -0.316, -0.620]
+    navigation_posture: [1.492, 1.258, 1.593, -1.387, 0.405, -1.752, -1.014]
     approach_axis: [1.0, 0.0, 0.0]
 head_camera: head
 cameras:
@@ -93,3 +100,18 @@ neutral:
   l_gripper_r_parallel_root_joint: 0.548
 joint_velocity_scale: 1.0
 joint_acceleration_limit: 2.0
+# the base's collision mesh holds its rear column (to 0.66 m): as one hull it fills the space over the base
+# plate where the hands work (16 cm of it over the front); as V-HACD parts it does not
+pybullet_convex_decomposition: [base_link]
+# Pairs that never touch but come within the planner's 1 cm self margin, or whose convex hulls (what the
+# checker collides) overlap where the meshes do not: the head's tilt link and the torso lift (a 61 x 41
+# grid of the head's pan and tilt: never touching); the upper arm's elbow clevis around the forearm, and the
+# forearm's wrist clevis around the fingers (3000 random arm postures within the limits: the meshes never
+# closer than 6.8 mm; their hulls overlap at most elbow and wrist bends)
+self_collision_skip_pairs: [[torso_lift_link, head_tilt_link],
+                            [r_upper_arm_link, r_forearm_link], [l_upper_arm_link, l_forearm_link],
+                            [r_forearm_link, r_gripper_l_finger_link], [r_forearm_link, r_gripper_r_finger_link],
+                            [l_forearm_link, l_gripper_l_finger_link], [l_forearm_link, l_gripper_r_finger_link]]
+# the PR2's link hulls are fatter than TIAGo's (its clevises and the base's top plate): the checker found
+# hull overlaps of up to 1.2 cm where the planner's meshes kept the default 1 cm apart
+self_collision_margin_m: 0.025
