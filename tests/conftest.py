@@ -175,7 +175,8 @@ def recorded_demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
 @pytest.fixture(scope="session")
 def planned_job(recorded_demo: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> dict:
     """One embedded job on the recorded demo through configure, plan, render and package, in the source
-    world and a generated layout, for the demo's robot and the one-armed ``tiago`` (cross-embodiment).
+    world and a generated layout, for the demo's robot, the one-armed ``tiago`` and the ``pr2``
+    (cross-embodiment).
     Rendering is kept small: 2 fps, two cameras, policy resolution, depth on."""
     from rich.console import Console
 
@@ -186,7 +187,8 @@ def planned_job(recorded_demo: tuple[Path, Path], tmp_path_factory: pytest.TempP
     out = tmp_path_factory.mktemp("plan_run")
     spec = TaskSpec(
         stop_after="report",
-        robots=["tiago_dual", "tiago"],  # the demo's robot and a cross-embodiment target
+        # the demo's robot, the one-armed tiago and the PR2 (holonomic, continuous rolls, parallel grippers)
+        robots=["tiago_dual", "tiago", "pr2"],
         scenes=ScenesSpec(source=True, sim_layouts=[1], placements_per_scene=8),  # + cross-environment
         trajectories_per_scene=1,
         plan_shard_size=1,

@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 from services.demo.lerobot_dataset import open_episode
 from services.demo.media import probe_video
 from services.planning.trajectory import Trajectory, resample
+from services.robots.model import load_robot
 from services.spec import TaskSpec
 
 
@@ -62,6 +63,14 @@ def test_each_robot_gets_a_v3_and_a_v21_dataset_of_its_trajectories(planned_job:
             state = np.asarray(ep.data.column("observation.state").to_pylist(), dtype=np.float64)
             assert state.shape[0] == traj.n_frames
             np.testing.assert_allclose(state[:, : len(traj.joint_names)], traj.joints, atol=1e-5)
+            rolls = load_robot(robot).continuous_joints  # PR2's forearm and wrist rolls
+            if rolls:
+                idx = [traj.joint_names.index(j) for j in rolls]
+                full = Trajectory.load(plans[(m["world"], robot)] / m["trajectory"])
+                # unwrapped: a roll turns at most its speed limit per planned frame, never 2 pi at once
+                v = np.abs(np.diff(full.joints[:, idx], axis=0)).max() * full.fps
+                assert v <= load_robot(robot).velocity_limits[idx].max() * 1.05, (m["trajectory"], v)
+                assert np.abs(np.diff(state[:, idx], axis=0)).max() < np.pi, m["trajectory"]
             np.testing.assert_allclose(
                 state[:, len(traj.joint_names) : len(traj.joint_names) + 2], traj.base[:, :2], atol=1e-5
             )

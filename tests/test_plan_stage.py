@@ -43,8 +43,8 @@ def test_job_runs_through_every_stage(planned: dict) -> None:
         "report",
     ]
     assert len(_artifacts(planned, "configure", "placements.json")) == 2  # source + layout 1
-    assert len(_artifacts(planned, "plan", "plan_report.json")) == 4  # 2 worlds x 2 robots x 1 shard
-    assert len(_artifacts(planned, "plan", "base_paths.png")) == 4
+    assert len(_artifacts(planned, "plan", "plan_report.json")) == 6  # 2 worlds x 3 robots x 1 shard
+    assert len(_artifacts(planned, "plan", "base_paths.png")) == 6
 
 
 def test_placements_stand_on_support_surfaces(planned: dict) -> None:
@@ -102,10 +102,11 @@ def test_every_attempt_is_accounted_for_and_accepted_trajectories_recheck(planne
             ) as checker:
                 assert checker.check(traj, source).ok
     print(f"accepted trajectories: {accepted}")
-    # drop_trash generated in the exported second world (cross-environment), for the demo's robot and
-    # for the one-armed tiago (cross-embodiment)
+    # drop_trash generated in the exported second world (cross-environment), for the demo's robot, the
+    # one-armed tiago and the PR2 (cross-embodiment)
     assert accepted[("sim_layout/1", "tiago_dual")] >= 1, accepted
     assert accepted[("sim_layout/1", "tiago")] >= 1, accepted
+    assert accepted[("sim_layout/1", "pr2")] >= 1, accepted
 
 
 def test_source_world_trajectories_keep_out_of_the_true_scene(

@@ -426,3 +426,6 @@ def test_holonomic_drive_turns_while_it_drives_within_limits() -> None:
     assert np.any((np.linalg.norm(dp, axis=1) > 1e-6) & (np.abs(dyaw) > 1e-6))  # both in one step
     assert path_length_xy(traj) == pytest.approx(float(np.linalg.norm(np.diff(w, axis=0), axis=1).sum()))
     assert cumulative_yaw(traj) == pytest.approx(abs(float(wrap_angle(-2.5 - 3.0))), abs=1e-9)
+    # the last edge (the straight-in leg to furniture) is driven at the goal heading, as planned for
+    last = np.linalg.norm(traj[:, :2] - w[1], axis=1).argmin()
+    assert np.all(np.abs(wrap_angle(traj[last:, 2] + 2.5)) < 1e-9)

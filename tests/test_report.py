@@ -112,7 +112,20 @@ def test_report_stage_agrees_with_the_job(planned_job: dict) -> None:
     assert cost["fg_h"] + cost["bg_h"] + cost["other_render_h"] == pytest.approx(cost["render_h"], rel=1e-3)
     # the data hours are the packaged episodes' duration
     datasets = report["datasets"]
-    assert {d["robot"] for d in datasets} == {"tiago_dual", "tiago"}
+    assert {d["robot"] for d in datasets} == {"tiago_dual", "tiago", "pr2"}
+    # per robot: its yield over every world, its episodes and data-seconds, its planning and render time
+    by_robot = report["by_robot"]
+    assert set(by_robot) == {d["robot"] for d in datasets}
+    for d in datasets:
+        r = by_robot[d["robot"]]
+        assert r["episodes"] == d["episodes"] and r["data_s"] == pytest.approx(d["data_s"], abs=0.01)
+        assert r["accepted"] == sum(
+            g["accepted"]
+            for k, g in report["yield"]["plan"]["by_world_robot"].items()
+            if k.endswith(" " + d["robot"])
+        )
+        assert r["plan_cpu_s"] > 0 and r["render_s"] > 0 and r["render_steps"] > 0
+    assert sum(r["accepted"] for r in by_robot.values()) == report["yield"]["plan"]["accepted"]
     assert cost["data_s"] == pytest.approx(sum(d["data_s"] for d in datasets), abs=0.01)
     assert view["cost"]["data_s"] == pytest.approx(cost["data_s"], abs=0.01)  # the API's live roll-up
     assert cost["h_per_data_h"] == pytest.approx(cost["total_h"] / cost["data_h"], rel=1e-2)

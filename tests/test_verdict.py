@@ -110,7 +110,8 @@ def test_wanda_run_of_an_unreachable_placement_exits_1_with_the_causes(
         "reconstruction": {"frame_stride": 6, "held_out_views": 3, "splat_spacing_m": 0.015},
         "planning": {
             "attempts_per_trajectory": 2,
-            "base_candidates": {"radius_m": {"min": 4.5, "max": 5.0}},
+            # the demo's own object-relative pose is not a candidate: it is feasible in layout 1
+            "base_candidates": {"radius_m": {"min": 4.5, "max": 5.0}, "include_source": False},
         },
     }
     spec_path = tmp_path / "spec.json"

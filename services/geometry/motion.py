@@ -130,8 +130,10 @@ def drive_while_turning(
 ) -> FloatArray:
     """Holonomic base trajectory (N, 3) through xy ``waypoints``: each edge driven straight whatever the
     heading (rest-to-rest trapezoids, as :func:`turn_drive_turn`'s drives), while one rest-to-rest turn from
-    ``start_yaw`` to ``end_yaw`` (None: keep the start heading) runs from the first sample on at the same
-    time; the shorter of the two motions holds its end until the longer one is done.
+    ``start_yaw`` to ``end_yaw`` (None: keep the start heading) runs during every edge but the last; the
+    last edge (the straight-in leg to furniture) is driven at ``end_yaw``. Where the turn takes longer than
+    those edges, the base waits at the last edge's start until it is done; a path of one edge turns while
+    it drives that edge.
 
     Row 0 is the first sample after the start (as :func:`turn_drive_turn`); yaw is unwrapped."""
     dt = 1.0 / fps
@@ -146,17 +148,23 @@ def drive_while_turning(
         s = trapezoid_progress(t, dist, v_max, a_max)
         segments.append(np.column_stack([x + s * (nx - x), y + s * (ny - y)]))
         x, y = nx, ny
-    xy = np.concatenate(segments) if segments else np.empty((0, 2))
     dyaw = 0.0 if end_yaw is None else float(wrap_angle(end_yaw - start_yaw))
     T_turn = trapezoid_duration(dyaw, w_max, alpha_max)
-    n = max(len(xy), int(math.ceil(T_turn / dt)) if T_turn > 0.0 else 0)
-    if n == 0:
+    n_turn = int(math.ceil(T_turn / dt)) if T_turn > 0.0 else 0
+    before = segments[:-1] if len(segments) > 1 else segments
+    after = segments[-1:] if len(segments) > 1 else []
+    xy = np.concatenate(before) if before else np.empty((0, 2))
+    if len(xy) < n_turn:  # wait where the turning part ends for the turn to finish
+        hold = xy[-1] if len(xy) else np.array(waypoints[0], dtype=float)
+        xy = np.vstack([xy, np.tile(hold, (n_turn - len(xy), 1))])
+    if len(xy) == 0 and not after:
         return np.array([[x, y, start_yaw]])
-    if len(xy) < n:
-        xy = np.vstack([xy, np.tile([x, y], (n - len(xy), 1))])
-    t = np.arange(1, n + 1) * dt
+    t = np.arange(1, len(xy) + 1) * dt
     yaw = start_yaw + trapezoid_progress(t, dyaw, w_max, alpha_max) * dyaw
-    return np.column_stack([xy, yaw])
+    rows = [np.column_stack([xy, yaw])]
+    if after:
+        rows.append(np.column_stack([after[0], np.full(len(after[0]), start_yaw + dyaw)]))
+    return np.concatenate(rows)
 
 
 def interpolate_poses(T_a: FloatArray, T_b: FloatArray, s: FloatArray) -> FloatArray:

@@ -146,7 +146,8 @@ def commit_candidate(search: CommitScope, cand: Candidate) -> dict[str, Any]:
         raise PlanError("arm_plan", f"contact {k}: the arm approach starts in collision")
 
     lo, hi = ctx.robot.lower_limits[idx], ctx.robot.upper_limits[idx]
-    via = [ctx.robot.carried_joints(j0)[idx]]  # the acting arms up in the demo's free-space posture
+    # the acting arms up in the demo's free-space posture (its rolls on the turns nearest the start's)
+    via = [ctx.robot.nearest_equivalent(ctx.robot.carried_joints(j0), j0)[idx]]
     goal_row = j0.copy()
     goal_row[idx] = goal_j[idx]  # the approach's last row: the replay's first posture on these joints
     # the cone-cycloid end of the approach (Robot State Expansion), after a joint path to its start

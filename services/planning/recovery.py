@@ -47,7 +47,8 @@ def retreat(
     robot = ctx.robot
     start = roll.n
     idx = robot.joint_indices([j for a in c.arms for j in robot.spec.arms[a].joints])
-    goal = robot.navigation_joints(state.joints)
+    # the tuck's rolls on the turns nearest where the arm is (the same posture, no needless turn)
+    goal = robot.nearest_equivalent(robot.navigation_joints(state.joints), state.joints)
     q_end = ctx.q(state.base, state.joints)
     ee_end = {a: ee_pose(robot, ctx.data, q_end, a)[:3, 3] for a in c.arms}
     near_ignore = frozenset({c.object} - set(state.carried))
@@ -88,7 +89,7 @@ def retreat(
         q = ctx.q(state.base, jj)
         return not query.in_collision(q, ignore=ignored(q))
 
-    carried = robot.carried_joints(j0)
+    carried = robot.nearest_equivalent(robot.carried_joints(j0), j0)
     if not valid(goal[idx]) and valid(carried[idx]):
         # parked close to furniture, the tucked arms (or what they hold) meet it: the carried posture
         # is the demo's own way through free space; the next navigation drives with it

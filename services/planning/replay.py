@@ -74,6 +74,9 @@ def solve_start(
     )
     if not res.success:
         return None
+    # a continuous roll (PR2's wrists) on the turn nearest where the arm is now: the answer of the carried
+    # seed lies near the carried posture, and the approach would spin the wrist a needless turn
+    res.q[BASE_NQ:] = ctx.robot.nearest_equivalent(res.q[BASE_NQ:], state.joints)
     # converge to the replay's tolerance here, where the approach will end: otherwise the first replayed
     # frame corrects the start's residual (up to the 2 mm IK tolerance) in one step, a 5-8 rad/s^2 kink
     fine = solve_ik(

@@ -100,18 +100,21 @@ neutral:
   l_gripper_r_parallel_root_joint: 0.548
 joint_velocity_scale: 1.0
 joint_acceleration_limit: 2.0
-# the base's collision mesh holds its rear column (to 0.66 m): as one hull it fills the space over the base
-# plate where the hands work (16 cm of it over the front); as V-HACD parts it does not
-pybullet_convex_decomposition: [base_link]
-# Pairs that never touch but come within the planner's 1 cm self margin, or whose convex hulls (what the
+# concave links whose one convex hull (what pybullet collides) fills space the hands work in: the base's
+# mesh holds its rear column (to 0.66 m), so its hull spans the space over the base plate (16 cm of it over
+# the front); the torso lift's and the shoulder pans' hulls close over the upper arms' and hands' way
+pybullet_convex_decomposition: [base_link, torso_lift_link, "*_shoulder_pan_link"]
+# Pairs that never touch but come within the planner's self margin, or whose convex hulls (what the
 # checker collides) overlap where the meshes do not: the head's tilt link and the torso lift (a 61 x 41
-# grid of the head's pan and tilt: never touching); the upper arm's elbow clevis around the forearm, and the
-# forearm's wrist clevis around the fingers (3000 random arm postures within the limits: the meshes never
-# closer than 6.8 mm; their hulls overlap at most elbow and wrist bends)
+# grid of the head's pan and tilt: never touching); the base's column and the shoulder pans over it (the
+# torso at its lowest, 2000 postures: never closer than 1.6 cm); the upper arm's elbow clevis around the
+# forearm, and the forearm's wrist clevis around the fingers (3000 random arm postures within the limits:
+# the meshes never closer than 6.8 mm; their hulls overlap at most elbow and wrist bends)
 self_collision_skip_pairs: [[torso_lift_link, head_tilt_link],
+                            [base_link, r_shoulder_pan_link], [base_link, l_shoulder_pan_link],
                             [r_upper_arm_link, r_forearm_link], [l_upper_arm_link, l_forearm_link],
                             [r_forearm_link, r_gripper_l_finger_link], [r_forearm_link, r_gripper_r_finger_link],
                             [l_forearm_link, l_gripper_l_finger_link], [l_forearm_link, l_gripper_r_finger_link]]
-# the PR2's link hulls are fatter than TIAGo's (its clevises and the base's top plate): the checker found
-# hull overlaps of up to 1.2 cm where the planner's meshes kept the default 1 cm apart
+# the PR2's link hulls are fatter than TIAGo's (its clevises, the base's column): the checker found hull
+# overlaps of up to 1.2 cm where the planner's meshes kept the default 1 cm apart
 self_collision_margin_m: 0.025
