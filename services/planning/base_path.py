@@ -272,7 +272,7 @@ def retime_base_path(
 
     Turn in place to face each edge, drive it straight, and finally turn to ``end_yaw`` (None: keep
     the last heading). ``holonomic`` (a base that moves sideways): drive each edge straight at whatever
-    heading while turning from ``start_yaw`` to ``end_yaw`` at the same time
+    heading while turning from ``start_yaw`` to ``end_yaw`` at the same time, the last edge at ``end_yaw``
     (:func:`~services.geometry.motion.drive_while_turning`), no turn in place. Each primitive is
     rest-to-rest with trapezoidal limits (v_max, a_max for translation; w_max, alpha_max for rotation).
     Row 0 is the start pose ``(waypoints[0], start_yaw)``, the last row is exactly the goal position;

@@ -56,9 +56,8 @@ class Robot:
     joint_names: tuple[str, ...]
     locked_values: dict[str, float]
     _joint_q_index: dict[str, int] = field(repr=False)
-    continuous_joints: tuple[
-        str, ...
-    ] = ()  # URDF continuous joints, revolute over +-continuous_joint_range_rad
+    # URDF continuous joints, revolute over +-continuous_joint_range_rad (registry.model_urdf)
+    continuous_joints: tuple[str, ...] = ()
     _frame_ids: dict[str, int] = field(default_factory=dict, repr=False, compare=False)  # looked up once
 
     # ---- construction -------------------------------------------------
@@ -208,9 +207,9 @@ class Robot:
         return q
 
     @functools.cached_property
-    def continuous_idx(self) -> FloatArray:
+    def continuous_idx(self) -> NDArray[np.int64]:
         """Indices in the joint vector of :attr:`continuous_joints` (int array, read-only)."""
-        idx = np.asarray(self.joint_indices(self.continuous_joints), dtype=int)
+        idx = np.asarray(self.joint_indices(self.continuous_joints), dtype=np.int64)
         idx.flags.writeable = False
         return idx
 

@@ -102,8 +102,8 @@ def _model_urdf(path: Path, range_rad: float) -> tuple[str, tuple[str, ...]]:
         continuous.append(joint.get("name", ""))
         joint.set("type", "revolute")
         limit = joint.find("limit")
-        if limit is None:
-            limit = ET.SubElement(joint, "limit", {"effort": "0", "velocity": "0"})
+        if limit is None:  # a continuous joint need not give one; a revolute one must (no speed limit here)
+            limit = ET.SubElement(joint, "limit", {"effort": "0", "velocity": "1e6"})
         limit.set("lower", repr(-range_rad))
         limit.set("upper", repr(range_rad))
     return ET.tostring(root, encoding="unicode"), tuple(continuous)
