@@ -62,6 +62,14 @@ def wrap_angle(a: FloatArray | float) -> FloatArray | float:
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+def _trapezoid_samples(distance: float, v_max: float, a_max: float, dt: float) -> FloatArray:
+    """Progress in [0, 1] of the rest-to-rest trapezoid over ``distance`` at the samples ``dt, 2 dt, ...``
+    up to its end (the last sample at or past it); empty when there is nothing to move."""
+    T = trapezoid_duration(distance, v_max, a_max)
+    t = np.arange(1, int(math.ceil(T / dt)) + 1) * dt
+    return trapezoid_progress(t, distance, v_max, a_max)
+
+
 def turn_drive_turn(
     waypoints: list[tuple[float, float]],
     start_yaw: float,
@@ -87,12 +95,10 @@ def turn_drive_turn(
     def emit_turn(target: float) -> None:
         nonlocal yaw
         dyaw = float(wrap_angle(target - yaw))
-        T = trapezoid_duration(dyaw, w_max, alpha_max)
-        if T == 0.0:
+        s = _trapezoid_samples(dyaw, w_max, alpha_max, dt)
+        if len(s) == 0:
             return
-        t = np.arange(1, int(math.ceil(T / dt)) + 1) * dt
-        s = trapezoid_progress(t, dyaw, w_max, alpha_max)
-        seg = np.column_stack([np.full_like(t, x), np.full_like(t, y), yaw + s * dyaw])
+        seg = np.column_stack([np.full_like(s, x), np.full_like(s, y), yaw + s * dyaw])
         out.append(seg)
         out.append(pause + seg[-1])
         yaw = float(seg[-1, 2])
@@ -102,10 +108,8 @@ def turn_drive_turn(
         if dist < 1e-6:
             continue
         emit_turn(math.atan2(ny - y, nx - x))
-        T = trapezoid_duration(dist, v_max, a_max)
-        t = np.arange(1, int(math.ceil(T / dt)) + 1) * dt
-        s = trapezoid_progress(t, dist, v_max, a_max)
-        seg = np.column_stack([x + s * (nx - x), y + s * (ny - y), np.full_like(t, yaw)])
+        s = _trapezoid_samples(dist, v_max, a_max, dt)
+        seg = np.column_stack([x + s * (nx - x), y + s * (ny - y), np.full_like(s, yaw)])
         out.append(seg)
         out.append(pause + seg[-1])
         x, y = nx, ny
@@ -143,14 +147,11 @@ def drive_while_turning(
         dist = math.hypot(nx - x, ny - y)
         if dist < 1e-6:
             continue
-        T = trapezoid_duration(dist, v_max, a_max)
-        t = np.arange(1, int(math.ceil(T / dt)) + 1) * dt
-        s = trapezoid_progress(t, dist, v_max, a_max)
+        s = _trapezoid_samples(dist, v_max, a_max, dt)
         segments.append(np.column_stack([x + s * (nx - x), y + s * (ny - y)]))
         x, y = nx, ny
     dyaw = 0.0 if end_yaw is None else float(wrap_angle(end_yaw - start_yaw))
-    T_turn = trapezoid_duration(dyaw, w_max, alpha_max)
-    n_turn = int(math.ceil(T_turn / dt)) if T_turn > 0.0 else 0
+    n_turn = len(_trapezoid_samples(dyaw, w_max, alpha_max, dt))
     before = segments[:-1] if len(segments) > 1 else segments
     after = segments[-1:] if len(segments) > 1 else []
     xy = np.concatenate(before) if before else np.empty((0, 2))
