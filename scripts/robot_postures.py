@@ -39,9 +39,8 @@ def _fmt(values: np.ndarray) -> str:
 
 
 def main() -> None:
-    import pinocchio as pin
-
     from services.planning.checker import TrajectoryChecker
+    from services.planning.collision_world import self_margins
     from services.planning.world import swept_radius
     from services.robots.collision import SelfCollisionChecker
     from services.robots.ik import IKConfig, solve_ik_multiseed
@@ -60,17 +59,10 @@ def main() -> None:
     origin = (0.0, 0.0, 0.0)
     selfcol = SelfCollisionChecker(robot)
     # the planner keeps every pair self_collision_margin_m apart except those that close in its reference
-    # postures (services.planning.collision_world): a posture searched here must keep that margin on every
-    # pair not already that close in the neutral posture, or it would switch a pair's margin off
-    gd = selfcol.geom_data
-    for k in range(len(gd.collisionRequests)):
-        gd.collisionRequests[k].security_margin = robot.spec.self_collision_margin_m
-    pin.computeCollisions(
-        robot.model, data, selfcol.geom_model, gd, robot.q(origin, robot.neutral_joints()), False
-    )
-    for k, res in enumerate(gd.collisionResults):
-        if res.isCollision():
-            gd.collisionRequests[k].security_margin = 0.0
+    # postures: a posture searched here must keep that margin on every pair not already that close in the
+    # neutral posture, or it would switch a pair's margin off
+    for k, margin in enumerate(self_margins(robot, selfcol, [robot.neutral_joints()])):
+        selfcol.geom_data.collisionRequests[k].security_margin = margin
     # the trajectory checker's own self test (pybullet, the links' convex hulls: larger than the meshes)
     floor = np.array([[-5.0, -5.0, 0.0], [5.0, -5.0, 0.0], [5.0, 5.0, 0.0], [-5.0, 5.0, 0.0]])
     check = TrajectoryChecker(robot, floor, np.array([[0, 1, 2], [0, 2, 3]]), {})

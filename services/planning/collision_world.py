@@ -209,7 +209,7 @@ class CollisionWorld:
         self._hulls = checker.geom_model.copy()  # the same geometry objects, meshes as convex hulls
         for g in self._hulls.geometryObjects:
             g.geometry = convex_hull_geometry(g.geometry)
-        self._self_margin = _self_margins(robot, checker)
+        self._self_margin = self_margins(robot, checker)
         self._self: dict[frozenset[str] | None, _SelfPairs] = {}
         self._self_kin = robot.new_data()
         self._varies: dict[frozenset[str] | None, NDArray[np.bool_]] = {}
@@ -463,11 +463,14 @@ class _SelfPairs:
     hull_manager: pin.BroadPhaseManager_DynamicAABBTreeCollisionManager
 
 
-def _self_margins(robot: Robot, checker: SelfCollisionChecker) -> list[float]:
-    """Per self-collision pair (the checker (and a real controller) sees convex hulls of the links, which
-    are larger than their meshes): the registry's ``self_collision_margin_m`` (how much larger, per robot;
-    1 cm by default), or 0 for pairs already that close in the neutral, the carried or the
-    navigation posture (links two joints apart along an arm, always near each other)."""
+def self_margins(
+    robot: Robot, checker: SelfCollisionChecker, references: list[FloatArray] | None = None
+) -> list[float]:
+    """Per self-collision pair of ``checker`` (the checker (and a real controller) sees convex hulls of the
+    links, which are larger than their meshes): the registry's ``self_collision_margin_m`` (how much larger,
+    per robot; 1 cm by default), or 0 for pairs already that close in one of the ``references`` joint
+    vectors: by default the neutral, the carried and the navigation posture (links two joints apart along
+    an arm, always near each other)."""
     margin = robot.spec.self_collision_margin_m
     gm = checker.geom_model.copy()
     gd = pin.GeometryData(gm)
@@ -475,7 +478,9 @@ def _self_margins(robot: Robot, checker: SelfCollisionChecker) -> list[float]:
         gd.collisionRequests[k].security_margin = margin
     data = robot.new_data()
     close: set[int] = set()
-    for joints in (robot.neutral_joints(), robot.carried_joints(), robot.navigation_joints()):
+    if references is None:
+        references = [robot.neutral_joints(), robot.carried_joints(), robot.navigation_joints()]
+    for joints in references:
         pin.computeCollisions(robot.model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints), False)
         close |= {k for k, r in enumerate(gd.collisionResults) if r.isCollision()}
     return [0.0 if k in close else margin for k in range(len(gm.collisionPairs))]
