@@ -1,9 +1,11 @@
 """Scheduler scaling: one job of N shards of fixed, labelled sleeping work through real Redis + PostgreSQL
-with 1, 2, 4 and 8 Celery worker processes. Measures the scheduler, not the engine.
+with 1, 2, 4 and 8 (or ``--workers``) Celery worker processes. Measures the scheduler, not the engine.
 
-Reports scaling efficiency T1 / (k * Tk) at the largest k (target >= 0.9 at 8 workers) and dispatch
-overhead per shard, (T1 - N * work) / N from the one-worker run (target <= 20 ms). Storage is a local
-folder (shared by the workers) so S3 latency does not blur the scheduler's numbers.
+Reports scaling efficiency T1 / (k * Tk) at the largest k (target >= 0.9 at 8 and at 32 workers) and
+dispatch overhead per shard, (T1 - N * work) / N from the one-worker run (target <= 5 ms); the one-worker
+run is always made, since both figures need it. Each fleet runs a zero-work job before the timed one
+(long-lived workers are warm), and a job's wall time is its own ``finished_at - created_at``. Storage is
+a local folder (shared by the workers) so S3 latency does not blur the scheduler's numbers.
 Last line: one JSON object.
 """
 
@@ -13,7 +15,6 @@ import argparse
 import json
 import sys
 import tempfile
-import time
 import uuid
 from pathlib import Path
 
@@ -24,7 +25,7 @@ import redis  # noqa: E402
 from sqlalchemy import func, select  # noqa: E402
 
 from shared.jobs import create_job  # noqa: E402
-from shared.models import Job, Shard, Tenant  # noqa: E402
+from shared.models import Job, Shard, Stage, Tenant  # noqa: E402
 from tests.conftest import alembic_upgrade, create_pg_database, drop_pg_database  # noqa: E402
 from tests.distributed import Cluster, wait_for  # noqa: E402
 
@@ -40,27 +41,36 @@ def run_once(cluster: Cluster, k: int, shards: int, work_ms: float, pool: str) -
         s.add(tenant)
         s.flush()
         tenant_id = tenant.id
-    t0 = time.perf_counter()
-    job_id = create_job(
-        ctx.factory,
-        ctx.dispatcher,
-        tenant_id=tenant_id,
-        demo_id=None,
-        pipeline="synthetic",
-        spec={"shards": shards, "work_ms": work_ms},
-    ).job_id
 
-    def done() -> bool:
-        with ctx.factory() as s:
-            return s.scalar(select(Job.status).where(Job.id == job_id)) in ("succeeded", "failed")
+    def run_job(spec: dict[str, float]) -> str:
+        job_id = create_job(
+            ctx.factory, ctx.dispatcher, tenant_id=tenant_id, demo_id=None, pipeline="synthetic", spec=spec
+        ).job_id
 
-    wait_for(done, timeout_s=shards * work_ms / 1000 * 3 + 120, what=f"job with {k} workers", poll_s=0.02)
-    wall = time.perf_counter() - t0
+        def done() -> bool:
+            with ctx.factory() as s:
+                return s.scalar(select(Job.status).where(Job.id == job_id)) in ("succeeded", "failed")
+
+        wait_for(done, timeout_s=shards * work_ms / 1000 * 3 + 120, what=f"job with {k} workers", poll_s=0.1)
+        return job_id
+
+    # Workers are long-lived: a fresh pool process pays once for its first statements, connections and
+    # imports (about 1 s of 2 cores for 8 of them). One zero-work job first, so the timed job sees a
+    # warm fleet, as a job on a running deployment does.
+    run_job({"shards": 4 * k, "work_ms": 0.0})
+    job_id = run_job({"shards": shards, "work_ms": work_ms})
     with ctx.factory() as s:
         job = s.get(Job, job_id)
         assert job is not None and job.status == "succeeded", job.error if job else "missing job"
+        assert job.finished_at is not None
+        # the job's own timestamps (created by this client, finished by a worker): the poll's period does
+        # not blur them, and the client's polling does not have to be fast
+        wall = (job.finished_at - job.created_at).total_seconds()
         busy = s.scalar(select(func.sum(Shard.wall_s)).where(Shard.job_id == job_id)) or 0.0
         hosts = s.scalar(select(func.count(func.distinct(Shard.worker_host))).where(Shard.job_id == job_id))
+        work_started = s.scalar(
+            select(Stage.started_at).where(Stage.job_id == job_id, Stage.name == "synthetic_work")
+        )
         rows = s.execute(
             select(Shard.worker_host, Shard.started_at, Shard.finished_at, Shard.wall_s)
             .where(Shard.job_id == job_id, Shard.stage_name == "synthetic_work")
@@ -88,6 +98,10 @@ def run_once(cluster: Cluster, k: int, shards: int, work_ms: float, pool: str) -
         "between_shards_ms": round(1000 * sum(gaps) / max(1, len(gaps)), 2),
         "finish_bookkeeping_ms": round(1000 * sum(books) / max(1, len(books)), 2),
         "fanout_s": round(fanout, 3),
+        # of the fan-out: creation -> the work stage planned (the advance message's trip and the claim)
+        "fanout_advance_s": round((work_started - job.created_at).total_seconds(), 3)
+        if work_started
+        else None,
         "fanin_s": round(fanin, 3),
     }
 
@@ -103,7 +117,7 @@ def main() -> None:
     ap.add_argument("--pg", default="postgresql+psycopg://postgres@127.0.0.1:5432")
     ap.add_argument("--redis", default="redis://127.0.0.1:6379/13")
     args = ap.parse_args()
-    ks = [int(k) for k in args.workers.split(",")]
+    ks = sorted({1, *(int(k) for k in args.workers.split(","))})
     db = f"wanda_bench_scaling_{uuid.uuid4().hex[:6]}"
     url = create_pg_database(db)
     alembic_upgrade(url)
@@ -140,7 +154,7 @@ def main() -> None:
         "efficiency_by_workers": {
             str(r["workers"]): round(t1 / (r["workers"] * r["wall_s"]), 4) for r in runs
         },
-        "targets": {"efficiency_at_8": 0.9, "overhead_ms_per_shard": 20},
+        "targets": {"efficiency_at_8": 0.9, "efficiency_at_32": 0.9, "overhead_ms_per_shard": 5},
     }
     print(json.dumps(result))
 

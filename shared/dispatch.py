@@ -141,15 +141,19 @@ def _readvance_stuck_jobs(
     factory: sessionmaker[Session], dispatcher: Dispatcher, running_cutoff: datetime, queued_cutoff: datetime
 ) -> int:
     """Jobs that are not over but have no stage running are between stages: normally for milliseconds.
-    If one stays so (its advance failed for good), ask again — advancing is idempotent."""
+    So is a running stage with no open shard (its last finisher settles it right after its commit). If
+    either stays so (the advance failed for good, the finisher died in between), ask again — advancing is
+    idempotent, and settles such a stage."""
     running = aliased(Stage)
     no_stage_running = ~exists().where(running.job_id == Job.id, running.status == "running")
+    open_shard = exists().where(Shard.stage_id == running.id, Shard.status.in_(("queued", "running")))
+    unsettled = exists().where(running.job_id == Job.id, running.status == "running", ~open_shard)
     with factory() as s:
         rows = s.execute(
             select(Job.id, Stage.queue)
             .join(Stage, (Stage.job_id == Job.id) & (Stage.position == 0))
             .where(
-                no_stage_running,
+                or_(no_stage_running, unsettled),
                 or_(
                     (Job.status == "running") & (Job.updated_at < running_cutoff),
                     (Job.status == "queued") & (Job.created_at < queued_cutoff),

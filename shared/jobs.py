@@ -41,7 +41,7 @@ def set_status(obj: Job | Stage | Shard, new: str) -> None:
 
 
 def lock_job(session: Session, job_id: str, tenant_id: str | None = None) -> Job:
-    q = select(Job).where(Job.id == job_id).with_for_update()
+    q = select(Job).where(Job.id == job_id).with_for_update(key_share=True)
     job = session.scalars(q).one_or_none()
     if job is None or (tenant_id is not None and job.tenant_id != tenant_id):
         raise JobNotFound(job_id)
@@ -134,7 +134,14 @@ def cancel_job(factory: sessionmaker[Session], job_id: str, tenant_id: str | Non
             .where(Shard.job_id == job_id, Shard.status == "queued")
             .values(status="cancelled", finished_at=utcnow())
         )
-        running = s.scalar(select(func.count()).where(Shard.job_id == job_id, Shard.status == "running"))
+        # locking the running shards' rows: a finisher that has flipped one but not committed is waited
+        # for, and then not counted. It read cancel_requested before we committed, so only we can see
+        # that it was the last (workers.runtime's finish takes no job lock)
+        running = len(
+            s.scalars(
+                select(Shard.id).where(Shard.job_id == job_id, Shard.status == "running").with_for_update()
+            ).all()
+        )
         emit(s, job_id, "cancel_requested")
         if not running:
             finish_cancelled(s, job)

@@ -18,7 +18,7 @@ from sqlalchemy import select, update
 from shared.context import AppContext
 from shared.dispatch import sweep
 from shared.jobs import create_job, list_shards
-from shared.models import Artifact, Shard, ShardExecution, Tenant, utcnow
+from shared.models import Artifact, Shard, ShardExecution, Stage, Tenant, utcnow
 from tests.conftest import embedded_settings
 from tests.test_jobs import Recorder
 from workers.embedded import embedded_context
@@ -147,15 +147,17 @@ def test_sweeper_requeues_a_silent_shard_once_and_its_worker_stops(ctx: AppConte
         s.execute(update(Shard).where(Shard.id == shard_id).values(heartbeat_at=old))
     healed = Recorder()
     swept_at = time.monotonic()
-    assert sweep(ctx.factory, healed, outbox_age_s=30, stale_queued_s=60, stale_running_s=60)[
-        "shards_resent"
-    ] == 1
+    assert (
+        sweep(ctx.factory, healed, outbox_age_s=30, stale_queued_s=60, stale_running_s=60)["shards_resent"]
+        == 1
+    )
     assert healed.sent == [("shard", shard_id, "cpu")]
     assert _shard(ctx, shard_id).status == "queued"
     again = Recorder()
-    assert sweep(ctx.factory, again, outbox_age_s=30, stale_queued_s=60, stale_running_s=60)[
-        "shards_resent"
-    ] == 0
+    assert (
+        sweep(ctx.factory, again, outbox_age_s=30, stale_queued_s=60, stale_running_s=60)["shards_resent"]
+        == 0
+    )
     worker.join(10)
     assert out == [Outcome("skipped")]
     assert time.monotonic() - swept_at < 1.5  # stopped at its next beat, not after 2.5 s of work
@@ -172,3 +174,34 @@ def test_lost_lease_stops_writes_and_checks() -> None:
     with pytest.raises(ShardLeaseLost):
         ctx.put_bytes("out.json", b"{}")
     assert ctx.artifacts == []
+
+
+def test_a_stage_whose_last_finisher_died_before_settling_is_settled_by_the_sweeper(
+    ctx: AppContext, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A finish commits its shard without the job lock and settles the stage in a second transaction.
+    A worker that dies between the two leaves a running stage with no open shard; the sweeper re-advances
+    the job and the advance settles the stage and plans the next one (must fail: nothing re-advances it,
+    and the job waits forever)."""
+    job_id, shard_id = _one_shard_job(ctx, work_ms=0)
+    rt = _runtime(ctx)
+    monkeypatch.setattr(rt, "_settle_stage", lambda job_id, stage_id: (None, False))  # died right after
+    assert rt.execute_shard(shard_id) == Outcome("succeeded")
+    with ctx.factory() as s:
+        stages = {st.name: st.status for st in s.scalars(select(Stage).where(Stage.job_id == job_id))}
+    assert stages == {"synthetic_work": "running", "synthetic_gather": "pending"}
+    healed = Recorder()
+    swept = sweep(ctx.factory, healed, outbox_age_s=0, stale_queued_s=60, stale_running_s=60)
+    assert swept["jobs_readvanced"] == 1 and healed.sent == [("advance", job_id, "cpu")]
+    _runtime(ctx).advance_job(job_id)
+    with ctx.factory() as s:
+        stages = {st.name: st.status for st in s.scalars(select(Stage).where(Stage.job_id == job_id))}
+        gather = s.scalars(
+            select(Shard).where(Shard.job_id == job_id, Shard.stage_name == "synthetic_gather")
+        )
+        assert [g.status for g in gather] == ["queued"]
+    assert stages == {"synthetic_work": "succeeded", "synthetic_gather": "running"}
+    assert ctx.storage.list(f"staging/{job_id}/synthetic_work/") == []
+    # a healthy job in the same state for milliseconds is re-advanced at most once more, harmlessly
+    again = sweep(ctx.factory, Recorder(), outbox_age_s=0, stale_queued_s=60, stale_running_s=60)
+    assert again["jobs_readvanced"] == 0

@@ -34,7 +34,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from shared import states
 from shared.db import transaction
 from shared.dispatch import Dispatcher, flush_outbox
-from shared.jobs import _recount, emit, finish_cancelled, set_status
+from shared.jobs import _recount, emit, finish_cancelled, lock_job, set_status
 from shared.models import Artifact, Demo, Event, Job, Outbox, Shard, ShardExecution, Stage, new_id, utcnow
 from shared.settings import Settings
 from shared.storage import Storage, StorageUnavailable
@@ -54,73 +54,75 @@ log = logging.getLogger("wanda.runtime")
 TRANSIENT = (TransientError, StorageUnavailable, ConnectionError, TimeoutError, OperationalError)
 
 
-# The per-shard statements, built once: constructing SQLAlchemy statements costs more than running them.
+# The per-shard statements, built once, on the tables (Core), not the mapped classes: constructing a
+# statement costs more than running it, and an ORM-enabled UPDATE also evaluates its WHERE clause against
+# the session's objects, which was most of a zero-work shard's CPU.
+_SHARDS = cast(Table, Shard.__table__)
+_JOBS = cast(Table, Job.__table__)
+_STAGES = cast(Table, Stage.__table__)
+_EXECUTIONS = cast(Table, ShardExecution.__table__)
+_ARTIFACTS = cast(Table, Artifact.__table__)
+_EVENTS = cast(Table, Event.__table__)
+_sh, _jb, _st, _ex = _SHARDS.c, _JOBS.c, _STAGES.c, _EXECUTIONS.c
 _JOB_OVER = (
     exists()
-    .where(Job.id == Shard.job_id)
-    .where(or_(Job.cancel_requested.is_(True), Job.status.in_(states.TERMINAL)))
+    .where(_jb.id == _sh.job_id)
+    .where(or_(_jb.cancel_requested.is_(True), _jb.status.in_(states.TERMINAL)))
 )
 # queued, or running under a lease that expired (its worker died and no sweeper re-queued it yet)
 _CLAIMABLE = or_(
-    Shard.status == "queued",
-    (Shard.status == "running")
-    & or_(Shard.heartbeat_at.is_(None), Shard.heartbeat_at < bindparam("lease_expired_before")),
+    _sh.status == "queued",
+    (_sh.status == "running")
+    & or_(_sh.heartbeat_at.is_(None), _sh.heartbeat_at < bindparam("lease_expired_before")),
 )
 CLAIM = (
-    update(Shard)
-    .where(Shard.id == bindparam("shard_id"), _CLAIMABLE, ~_JOB_OVER)
+    update(_SHARDS)
+    .where(_sh.id == bindparam("shard_id"), _CLAIMABLE, ~_JOB_OVER)
     .values(
         status="running",
-        attempts=Shard.attempts + 1,
-        executions=Shard.executions + 1,
+        attempts=_sh.attempts + 1,
+        executions=_sh.executions + 1,
         started_at=bindparam("now"),
         heartbeat_at=bindparam("now"),
         worker_host=bindparam("host"),
     )
-    .returning(
-        Shard.job_id, Shard.stage_name, Shard.position, Shard.params, Shard.attempts, Shard.executions
-    )
+    .returning(_sh.job_id, _sh.stage_name, _sh.position, _sh.params, _sh.attempts, _sh.executions)
 )
-# table-level (Core) statements: the ORM's bulk-DML path costs more than the round trip here
-_EXECUTIONS = cast(Table, ShardExecution.__table__)
 ADD_EXECUTION = insert(_EXECUTIONS)
 # earlier executions still open when a later token claims: their worker died without a word
 CLOSE_LOST = (
     update(_EXECUTIONS)
     .where(
-        _EXECUTIONS.c.shard_id == bindparam("sid"),
-        _EXECUTIONS.c.token < bindparam("tok"),
-        _EXECUTIONS.c.finished_at.is_(None),
+        _ex.shard_id == bindparam("sid"),
+        _ex.token < bindparam("tok"),
+        _ex.finished_at.is_(None),
     )
     .values(outcome="lost", finished_at=bindparam("now"))
 )
 END_EXECUTION = (
     update(_EXECUTIONS)
-    .where(_EXECUTIONS.c.shard_id == bindparam("sid"), _EXECUTIONS.c.token == bindparam("tok"))
+    .where(_ex.shard_id == bindparam("sid"), _ex.token == bindparam("tok"))
     .values(outcome=bindparam("outcome"), error=bindparam("error"), finished_at=bindparam("now"))
 )
-HEARTBEAT = (
-    update(Shard)
-    .where(
-        Shard.id == bindparam("shard_id"),
-        Shard.status == "running",
-        Shard.executions == bindparam("token"),
-    )
-    .values(heartbeat_at=bindparam("now"))
+_RUNNING_UNDER_TOKEN = (
+    (_sh.id == bindparam("shard_id")) & (_sh.status == "running") & (_sh.executions == bindparam("token"))
+)
+HEARTBEAT = update(_SHARDS).where(_RUNNING_UNDER_TOKEN).values(heartbeat_at=bindparam("now"))
+JOB_CANCEL_REQUESTED = select(_jb.cancel_requested).where(_jb.id == bindparam("job_id"))
+REQUEUE = (
+    update(_SHARDS)
+    .where(_RUNNING_UNDER_TOKEN)
+    .values(status="queued", error=bindparam("error"), queued_at=bindparam("now"))
 )
 CANCEL_IF_QUEUED = (
-    update(Shard)
-    .where(Shard.id == bindparam("shard_id"), Shard.status == "queued")
+    update(_SHARDS)
+    .where(_sh.id == bindparam("shard_id"), _sh.status == "queued")
     .values(status="cancelled", finished_at=bindparam("now"))
 )
-LOCK_JOB = select(Job.status, Job.cancel_requested).where(Job.id == bindparam("job_id")).with_for_update()
+JOB_INFO = select(_jb.spec, _jb.demo_id).where(_jb.id == bindparam("job_id"))
 END_SHARD = (
-    update(Shard)
-    .where(
-        Shard.id == bindparam("shard_id"),
-        Shard.status == "running",
-        Shard.executions == bindparam("token"),
-    )
+    update(_SHARDS)
+    .where(_RUNNING_UNDER_TOKEN)
     .values(
         status=bindparam("status"),
         worker_host=bindparam("host"),
@@ -131,22 +133,37 @@ END_SHARD = (
         device=bindparam("device"),
         finished_at=bindparam("now"),
     )
-    .returning(Shard.stage_id)
+    .returning(_sh.stage_id)
 )
 COUNT_STAGE = (
-    update(Stage)
-    .where(Stage.id == bindparam("stage_id"))
+    update(_STAGES)
+    .where(_st.id == bindparam("stage_id"))
     .values(
-        shards_done=Stage.shards_done + bindparam("done", type_=Integer),
-        shards_failed=Stage.shards_failed + bindparam("failed", type_=Integer),
-        wall_s=Stage.wall_s + bindparam("add_wall_s", type_=Float),
-        cpu_s=Stage.cpu_s + bindparam("add_cpu_s", type_=Float),
-        gpu_s=Stage.gpu_s + bindparam("add_gpu_s", type_=Float),
-        data_s=Stage.data_s + bindparam("add_data_s", type_=Float),
+        shards_done=_st.shards_done + bindparam("done", type_=Integer),
+        shards_failed=_st.shards_failed + bindparam("failed", type_=Integer),
+        wall_s=_st.wall_s + bindparam("add_wall_s", type_=Float),
+        cpu_s=_st.cpu_s + bindparam("add_cpu_s", type_=Float),
+        gpu_s=_st.gpu_s + bindparam("add_gpu_s", type_=Float),
+        data_s=_st.data_s + bindparam("add_data_s", type_=Float),
     )
-    .returning(Stage.name, Stage.status, Stage.shards_total, Stage.shards_done, Stage.shards_failed)
+    .returning(
+        _st.name,
+        _st.status,
+        _st.shards_total,
+        _st.shards_done,
+        _st.shards_failed,
+        select(_jb.cancel_requested).where(_jb.id == _st.job_id).scalar_subquery().label("cancel_requested"),
+    )
 )
-ADD_EVENT = insert(Event)
+DROP_ARTIFACTS = delete(_ARTIFACTS).where(_ARTIFACTS.c.key.in_(bindparam("keys", expanding=True)))
+ADD_ARTIFACT = insert(_ARTIFACTS)
+ADD_EVENT = insert(_EVENTS)
+
+
+@dataclass(frozen=True)
+class _Counted:
+    all_ended: bool  # the stage's counters say every shard ended (this one was the last)
+    cancel_requested: bool
 
 
 @dataclass(frozen=True)
@@ -188,9 +205,7 @@ class _ShardCpuClock:
 
     def start(self) -> _CpuStart:
         with self._lock:
-            token = _CpuStart(
-                time.thread_time(), time.process_time(), self._starts, solo=self._running == 0
-            )
+            token = _CpuStart(time.thread_time(), time.process_time(), self._starts, solo=self._running == 0)
             self._running += 1
             self._starts += 1
         token.process_s += _children_cpu_s()
@@ -239,7 +254,7 @@ class Runtime:
     def advance_job(self, job_id: str) -> None:
         """Plan the job's next pending stage and dispatch its shards; finish the job when none is left."""
         with transaction(self.factory) as s:
-            job = s.scalars(select(Job).where(Job.id == job_id).with_for_update()).one_or_none()
+            job = s.scalars(select(Job).where(Job.id == job_id).with_for_update(key_share=True)).one_or_none()
             if job is None or job.status in states.TERMINAL:
                 return
             if job.cancel_requested:
@@ -249,9 +264,12 @@ class Runtime:
                     finish_cancelled(s, job)
                 return
             t0 = time.perf_counter()
-            ids = self._plan_next(s, job)
+            settled: list[str] = []
+            ids = self._plan_next(s, job, settled)
             planned = time.perf_counter()
         committed = time.perf_counter()
+        for name in settled:  # what its executions staged goes, as the finisher would have dropped it
+            self._drop_staging_of(staging_prefix(job_id, name))
         flush_outbox(self.factory, self.dispatcher, ids)
         if ids:
             log.info(
@@ -263,14 +281,26 @@ class Runtime:
                 (time.perf_counter() - committed) * 1e3,
             )
 
-    def _plan_next(self, s: Session, job: Job) -> list[int]:
+    def _plan_next(self, s: Session, job: Job, settled: list[str]) -> list[int]:
         """Plan the first pending stage (its shard rows and their outbox rows, in bulk); returns the outbox
-        ids to send after commit. Finishes the job when no stage is left."""
+        ids to send after commit. Finishes the job when no stage is left. Stages it found ended but not
+        settled, and settled, are added to ``settled``."""
         for stage in job.stages:
             if stage.status == "succeeded":
                 continue
+            if stage.status == "running":
+                # a duplicate advance, or the sweeper's for a stage whose last finisher died between its
+                # shard's commit and the stage's settling (``_finish``): settle it here then
+                counts = _recount(s, stage)
+                if counts.get("queued", 0) + counts.get("running", 0) or not self._settle(
+                    s, job, stage, counts
+                ):
+                    return []
+                log.warning("job %s: stage %s had ended unsettled; settled it", job.id, stage.name)
+                settled.append(stage.name)
+                continue
             if stage.status != "pending":
-                return []  # running (duplicate advance) or failed/cancelled: nothing to plan
+                return []  # failed/cancelled: nothing to plan
             if job.status == "queued":
                 set_status(job, "running")
                 job.started_at = utcnow()
@@ -511,7 +541,7 @@ class Runtime:
         """A job's spec and demo never change after creation: cache them per process."""
         hit = self._job_cache.get(job_id)
         if hit is None:
-            job = s.execute(select(Job.spec, Job.demo_id).where(Job.id == job_id)).one()
+            job = s.execute(JOB_INFO, {"job_id": job_id}).one()
             hit = (job.spec, self._demo_ref(s, job.demo_id))
             if len(self._job_cache) > 256:
                 self._job_cache.clear()
@@ -540,7 +570,7 @@ class Runtime:
                             ctx.token,
                         )
                         return
-                    if conn.scalar(select(Job.cancel_requested).where(Job.id == ctx.job_id)):
+                    if conn.scalar(JOB_CANCEL_REQUESTED, {"job_id": ctx.job_id}):
                         ctx.cancelled.set()
             except Exception:  # a missed beat is harmless; the next one tries again
                 log.debug("heartbeat failed", exc_info=True)
@@ -549,9 +579,13 @@ class Runtime:
         now = utcnow()
         with transaction(self.factory) as s:
             requeued = s.execute(
-                update(Shard)
-                .where(Shard.id == shard_id, Shard.status == "running", Shard.executions == ctx.token)
-                .values(status="queued", error=f"retrying after transient error: {message}", queued_at=now)
+                REQUEUE,
+                {
+                    "shard_id": shard_id,
+                    "token": ctx.token,
+                    "error": f"retrying after transient error: {message}",
+                    "now": now,
+                },
             ).rowcount  # type: ignore[attr-defined]
             s.execute(
                 END_EXECUTION,
@@ -569,11 +603,13 @@ class Runtime:
         execution of the stage staged, killed ones' included."""
         if ctx.token is None:
             return
-        prefix = (
+        self._drop_staging_of(
             staging_prefix(ctx.job_id, ctx.stage)
             if whole_stage
             else staging_prefix(ctx.job_id, ctx.stage, ctx.position, ctx.token)
         )
+
+    def _drop_staging_of(self, prefix: str) -> None:
         try:
             self.storage.delete_prefix(prefix)
         except Exception:
@@ -598,16 +634,18 @@ class Runtime:
     ) -> Outcome:
         """Record the shard's end and, if it was the last open shard of its stage, settle the stage.
 
-        Core statements on the hot path: lock the job row (lock order job -> stage -> shard), flip the shard
-        from running under this execution's token (a newer token, or a duplicate that finished first, wins;
-        we then write nothing), promote the staged outputs, bump the stage counters."""
+        Two transactions. The first, on every shard, takes no job lock: flip the shard from running under
+        this execution's token (a newer token, or a duplicate that finished first, wins; we then write
+        nothing), promote the staged outputs, and bump the stage's counters last, so the stage row, the
+        one row all of a stage's finishers write, is locked only for that statement and the commit. The
+        second runs only for the shard that ended the stage, or when the job is cancelling: under the job
+        lock (order job -> stage -> shard) it recounts and settles (:meth:`_settle_stage`). A worker that
+        dies between the two leaves a running stage with no open shard, which the sweeper re-advances
+        (``shared.dispatch``) and :meth:`advance_job` settles."""
         states.check("shard", "running", status)
         wall, cpu = time.perf_counter() - wall0, _CPU_CLOCK.stop(cpu0)
         now = utcnow()
-        advance = False
-        box_id = None
         with transaction(self.factory) as s:
-            job = s.execute(LOCK_JOB, {"job_id": ctx.job_id}).one()
             row = s.execute(
                 END_SHARD,
                 {
@@ -633,40 +671,12 @@ class Runtime:
                     "now": now,
                 },
             )
-            if row is None:
-                fenced = True  # a newer execution holds the shard, or a duplicate finished first
-            else:
-                fenced = False
+            if row is not None:
                 if status == "succeeded":
                     self._promote(ctx)
-                    if ctx.artifacts:
-                        s.execute(delete(Artifact).where(Artifact.key.in_([a.key for a in ctx.artifacts])))
-                        s.execute(
-                            insert(Artifact),
-                            [
-                                {
-                                    "id": new_id(),
-                                    "job_id": ctx.job_id,
-                                    "stage_name": ctx.stage,
-                                    "shard_position": ctx.position,
-                                    "name": a.name,
-                                    "key": a.key,
-                                    "size_bytes": a.size_bytes,
-                                    "content_type": a.content_type,
-                                    "created_at": now,
-                                }
-                                for a in ctx.artifacts
-                            ],
-                        )
-                advance, closed = self._count(
-                    s, ctx, row.stage_id, status, job, result, error, wall, cpu, now
-                )
-                if advance:
-                    box = Outbox(kind="advance", ref_id=ctx.job_id, queue="cpu")
-                    s.add(box)
-                    s.flush()
-                    box_id = box.id
-        if fenced:
+                    self._record_artifacts(s, ctx, now)
+                counted = self._count(s, ctx, row.stage_id, status, result, error, wall, cpu, now)
+        if row is None:  # a newer execution holds the shard, or a duplicate finished first
             log.warning(
                 "shard %s/%s#%d: execution %s was superseded; its outputs are discarded",
                 ctx.job_id,
@@ -676,6 +686,9 @@ class Runtime:
             )
             self._drop_staging(ctx)
             return Outcome("skipped")
+        box_id, closed = None, False
+        if counted.all_ended or counted.cancel_requested or status == "cancelled":
+            box_id, closed = self._settle_stage(ctx.job_id, row.stage_id)
         if closed:  # the stage is settled: what any of its executions staged (killed ones' too) goes
             self._drop_staging(ctx, whole_stage=True)
         elif status != "succeeded":
@@ -686,21 +699,46 @@ class Runtime:
                 s.execute(update(Outbox).where(Outbox.id == box_id).values(sent_at=utcnow()))
         return Outcome(status, error=error)
 
+    @staticmethod
+    def _record_artifacts(s: Session, ctx: ShardContext, now: datetime) -> None:
+        """The accepted execution's artifact rows (replacing an earlier accepted run's)."""
+        if not ctx.artifacts:
+            return
+        s.execute(DROP_ARTIFACTS, {"keys": [a.key for a in ctx.artifacts]})
+        s.execute(
+            ADD_ARTIFACT,
+            [
+                {
+                    "id": new_id(),
+                    "job_id": ctx.job_id,
+                    "stage_name": ctx.stage,
+                    "shard_position": ctx.position,
+                    "name": a.name,
+                    "key": a.key,
+                    "size_bytes": a.size_bytes,
+                    "content_type": a.content_type,
+                    "created_at": now,
+                }
+                for a in ctx.artifacts
+            ],
+        )
+
     def _count(
         self,
         s: Session,
         ctx: ShardContext,
         stage_id: str,
         status: str,
-        job: Any,
         result: dict[str, Any] | None,
         error: str | None,
         wall: float,
         cpu: float,
         now: datetime,
-    ) -> tuple[bool, bool]:
-        """Bump the stage's counters and cost, record the shard event, and settle the stage when this was
-        its last open shard. Returns (the next stage may start, the stage has no open shard left)."""
+    ) -> _Counted:
+        """Record the shard event and bump the stage's counters and cost (the last statements before the
+        commit: they lock the stage row). Whether the job is cancelling is read here, after this shard's
+        row was locked: a cancel either committed before (we see it and settle) or counts this shard's
+        row, which it locks, only once we committed (``shared.jobs.cancel_job``), so one side finishes it."""
         st = s.execute(
             COUNT_STAGE,
             {
@@ -731,18 +769,31 @@ class Runtime:
                 },
             },
         )
-        all_ended = st.shards_done + st.shards_failed >= st.shards_total
-        if not (job.cancel_requested or status == "cancelled" or all_ended):
-            return False, False
-        job_obj, stage_obj = s.get(Job, ctx.job_id), s.get(Stage, stage_id)
-        assert job_obj is not None and stage_obj is not None
-        counts = _recount(s, stage_obj)
-        open_ = counts.get("queued", 0) + counts.get("running", 0)
-        if not open_ and stage_obj.status == "running":
-            return self._settle(s, job_obj, stage_obj, counts), True
-        if not open_ and job_obj.cancel_requested and job_obj.status not in states.TERMINAL:
-            finish_cancelled(s, job_obj)
-        return False, not open_
+        return _Counted(
+            all_ended=st.shards_done + st.shards_failed >= st.shards_total,
+            cancel_requested=bool(st.cancel_requested),
+        )
+
+    def _settle_stage(self, job_id: str, stage_id: str) -> tuple[int | None, bool]:
+        """Under the job lock: settle the stage if none of its shards is open, or finish a cancelled job
+        whose last shard stopped. Idempotent (a second caller finds the stage settled). Returns (the
+        advance outbox id when the next stage may start, the stage has no open shard left)."""
+        with transaction(self.factory) as s:
+            job = lock_job(s, job_id)
+            stage = s.get(Stage, stage_id)
+            assert stage is not None
+            counts = _recount(s, stage)
+            open_ = counts.get("queued", 0) + counts.get("running", 0)
+            if open_:
+                return None, False
+            if stage.status == "running" and self._settle(s, job, stage, counts):
+                box = Outbox(kind="advance", ref_id=job_id, queue="cpu")
+                s.add(box)
+                s.flush()
+                return box.id, True
+            if job.cancel_requested and job.status not in states.TERMINAL:
+                finish_cancelled(s, job)
+            return None, True
 
     def _settle(self, s: Session, job: Job, stage: Stage, counts: dict[str, int]) -> bool:
         """All shards of ``stage`` are terminal: close the stage; True when the next stage may start."""
