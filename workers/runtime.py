@@ -689,14 +689,15 @@ class Runtime:
         box_id, closed = None, False
         if counted.all_ended or counted.cancel_requested or status == "cancelled":
             box_id, closed = self._settle_stage(ctx.job_id, row.stage_id)
-        if closed:  # the stage is settled: what any of its executions staged (killed ones' too) goes
-            self._drop_staging(ctx, whole_stage=True)
-        elif status != "succeeded":
-            self._drop_staging(ctx)
-        if box_id is not None:
+        if box_id is not None:  # the next stage first: the clean-up below is off the job's critical path
             self.advance_job(ctx.job_id)
             with transaction(self.factory) as s:
                 s.execute(update(Outbox).where(Outbox.id == box_id).values(sent_at=utcnow()))
+        if closed:  # the stage is settled: what any of its executions staged (killed ones' too) goes;
+            # on a local store that is a walk over every shard's emptied folders (0.3 s for 400 shards)
+            self._drop_staging(ctx, whole_stage=True)
+        elif status != "succeeded":
+            self._drop_staging(ctx)
         return Outcome(status, error=error)
 
     @staticmethod
