@@ -6,6 +6,8 @@ from functools import cached_property
 
 from celery import Celery
 
+from shared.broker import TRANSPORT
+
 TASK_NAMES = {"shard": "wanda.run_shard", "advance": "wanda.advance"}
 
 
@@ -16,7 +18,11 @@ class CeleryDispatcher:
 
     @cached_property
     def app(self) -> Celery:
-        return self._app or Celery("wanda", broker=self.broker_url, set_as_current=False)
+        if self._app is not None:
+            return self._app
+        app = Celery("wanda", broker=self.broker_url, set_as_current=False)
+        app.conf.broker_transport = TRANSPORT
+        return app
 
     def send(self, kind: str, ref_id: str, queue: str) -> None:
         self.app.send_task(TASK_NAMES[kind], args=[ref_id], queue=queue)

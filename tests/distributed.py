@@ -97,7 +97,9 @@ class Cluster:
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         deadline = time.monotonic() + timeout_s
         for w in self.workers:
-            while "ready." not in w.log_tail(100_000):
+            # Celery's "ready." and the worker's sweeper (a spawned interpreter, still importing for a
+            # while after Celery is ready: seconds of CPU per worker that would land on the first job)
+            while not all(line in w.log_tail(100_000) for line in ("ready.", "sweeper ready")):
                 if w.process.poll() is not None:
                     raise RuntimeError(f"worker {w.name} exited:\n{w.log_tail()}")
                 if time.monotonic() > deadline:

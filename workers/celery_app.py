@@ -16,6 +16,7 @@ from celery.signals import worker_process_init
 from kombu import Queue
 from sqlalchemy import text
 
+from shared.broker import TRANSPORT as BROKER_TRANSPORT
 from shared.celery_dispatch import CeleryDispatcher
 from shared.context import AppContext, build_context
 from shared.settings import get_settings
@@ -32,6 +33,7 @@ app.conf.update(
     task_ignore_result=True,
     task_default_queue="cpu",
     task_queues=(Queue("cpu"), Queue("gpu")),
+    broker_transport=BROKER_TRANSPORT,
     broker_transport_options={"visibility_timeout": _settings.visibility_timeout_s},
     broker_connection_retry_on_startup=True,
     worker_hijack_root_logger=False,

@@ -10,7 +10,8 @@ so two executions never run one shard at once. The claim bumps ``executions``, w
 fencing token: heartbeats, the re-queue after a transient error and the result commit all match on it,
 and an execution whose token is no longer current stops at its next heartbeat and writes nothing. Its
 outputs went to a staging prefix (``workers.stages.base``) that only the accepting transaction promotes,
-under the job's row lock, so nothing under a settled stage changes afterwards. Every claim is a
+with the shard's row locked under its token; a stage settles only once none of its shards is open, so
+after that commit, and nothing under a settled stage changes afterwards. Every claim is a
 ``ShardExecution`` row (worker, token, outcome): the shard's visible history.
 """
 
@@ -617,7 +618,7 @@ class Runtime:
 
     def _promote(self, ctx: ShardContext) -> None:
         """Move the accepted execution's staged outputs to their final keys (inside the accepting
-        transaction: the shard's row is updated and the job's row locked, so no other token can commit)."""
+        transaction: the shard's row is updated under this token, so no other token can commit)."""
         for staged in ctx.staged:
             if staged.staged_key != staged.artifact.key:
                 self.storage.move(staged.staged_key, staged.artifact.key)
@@ -637,11 +638,11 @@ class Runtime:
         Two transactions. The first, on every shard, takes no job lock: flip the shard from running under
         this execution's token (a newer token, or a duplicate that finished first, wins; we then write
         nothing), promote the staged outputs, and bump the stage's counters last, so the stage row, the
-        one row all of a stage's finishers write, is locked only for that statement and the commit. The
-        second runs only for the shard that ended the stage, or when the job is cancelling: under the job
-        lock (order job -> stage -> shard) it recounts and settles (:meth:`_settle_stage`). A worker that
-        dies between the two leaves a running stage with no open shard, which the sweeper re-advances
-        (``shared.dispatch``) and :meth:`advance_job` settles."""
+        one row all of a stage's finishers write, is locked only for that statement, the shard's event
+        and the commit. The second runs only for the shard that ended the stage, or when the job is
+        cancelling: under the job lock (order job -> stage -> shard) it recounts and settles
+        (:meth:`_settle_stage`). A worker that dies between the two leaves a running stage with no open
+        shard, which the sweeper re-advances (``shared.dispatch``) and :meth:`advance_job` settles."""
         states.check("shard", "running", status)
         wall, cpu = time.perf_counter() - wall0, _CPU_CLOCK.stop(cpu0)
         now = utcnow()

@@ -25,6 +25,7 @@ def run_sweeper(interval_s: float, parent_pid: int) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = get_settings()
     ctx = build_context(settings, dispatcher=CeleryDispatcher(settings.broker_url or ""))
+    log.info("sweeper ready, sweeping every %.0f s", interval_s)
     while os.getppid() == parent_pid:
         time.sleep(interval_s)
         try:
