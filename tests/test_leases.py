@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select, update
 
-from shared.context import AppContext
+from shared.context import AppContext, build_context
 from shared.dispatch import sweep
 from shared.jobs import create_job, list_shards
 from shared.models import Artifact, Shard, ShardExecution, Stage, Tenant, utcnow
@@ -205,3 +205,34 @@ def test_a_stage_whose_last_finisher_died_before_settling_is_settled_by_the_swee
     # a healthy job in the same state for milliseconds is re-advanced at most once more, harmlessly
     again = sweep(ctx.factory, Recorder(), outbox_age_s=0, stale_queued_s=60, stale_running_s=60)
     assert again["jobs_readvanced"] == 0
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def any_db(request: pytest.FixtureRequest, tmp_path: Path) -> AppContext:
+    """The embedded context on SQLite, or one on PostgreSQL (row locks, ``FOR NO KEY UPDATE``)."""
+    if request.param == "sqlite":
+        context, _ = embedded_context(embedded_settings(tmp_path / "home"))
+        return context
+    settings = embedded_settings(tmp_path / "home", database_url=request.getfixturevalue("pg_url"))
+    return build_context(settings, dispatcher=Recorder())
+
+
+def test_a_claim_records_its_execution_and_closes_the_one_it_replaced(any_db: AppContext) -> None:
+    """A claim under a live lease is refused; after the lease expired the next claim gets token 2, closes
+    execution 1 as lost and records its own, on both databases (must fail: a claim that did not close
+    the dead execution leaves it open, one that did not record itself leaves no row for token 2)."""
+    job_id, shard_id = _one_shard_job(any_db, work_ms=0)
+    rt = _runtime(any_db)
+    first = rt._claim(shard_id)
+    assert not isinstance(first, Outcome) and first[0].token == 1
+    assert first[0].spec == {"shards": 1, "work_ms": 0}
+    assert rt._claim(shard_id) == Outcome("skipped")  # its lease is alive
+    with any_db.factory() as s, s.begin():
+        s.execute(
+            update(Shard).where(Shard.id == shard_id).values(heartbeat_at=utcnow() - timedelta(hours=1))
+        )
+    second = rt._claim(shard_id)
+    assert not isinstance(second, Outcome) and second[0].token == 2
+    assert _history(any_db, shard_id) == [(1, "lost"), (2, None)]
+    shard = _shard(any_db, shard_id)
+    assert (shard.status, shard.executions, shard.attempts) == ("running", 2, 2)
