@@ -7,16 +7,24 @@ of the worker's CPU per zero-work shard, and most of a fan-out's cost per messag
 connection of its own (every command borrows one from the channel's pool), so one client per channel
 and pool issues the same commands. The asynchronous client (the consumer's BRPOP) is kombu's own.
 
-Selected with ``broker_transport`` (:data:`TRANSPORT`) on a ``redis://`` broker URL.
+Selected with ``broker_transport`` (:func:`transport_for`) on a ``redis://`` or ``rediss://`` broker URL;
+any other broker keeps kombu's transport for its scheme.
 """
 
 from __future__ import annotations
 
 from typing import Any
+from urllib.parse import urlparse
 
 from kombu.transport import redis as kombu_redis
 
 TRANSPORT = "shared.broker:Transport"
+
+
+def transport_for(broker_url: str | None) -> str | None:
+    """Celery's ``broker_transport`` for this broker URL: ours for Redis, None (the URL's own) otherwise."""
+    scheme = urlparse(broker_url or "").scheme
+    return TRANSPORT if scheme in ("redis", "rediss") else None
 
 
 class Channel(kombu_redis.Channel):

@@ -6,7 +6,7 @@ from functools import cached_property
 
 from celery import Celery
 
-from shared.broker import TRANSPORT
+from shared.broker import transport_for
 
 TASK_NAMES = {"shard": "wanda.run_shard", "advance": "wanda.advance"}
 
@@ -21,7 +21,7 @@ class CeleryDispatcher:
         if self._app is not None:
             return self._app
         app = Celery("wanda", broker=self.broker_url, set_as_current=False)
-        app.conf.broker_transport = TRANSPORT
+        app.conf.broker_transport = transport_for(self.broker_url)
         return app
 
     def send(self, kind: str, ref_id: str, queue: str) -> None:

@@ -11,7 +11,7 @@ import redis
 from celery import Celery
 from kombu import Queue
 
-from shared.broker import TRANSPORT, Channel
+from shared.broker import TRANSPORT, Channel, transport_for
 from shared.celery_dispatch import CeleryDispatcher
 
 
@@ -65,3 +65,10 @@ def test_the_dispatcher_and_the_worker_app_use_it(redis_url: str) -> None:
     for celery_app in (CeleryDispatcher(redis_url).app, app):
         with celery_app.connection_for_write(redis_url) as conn:
             assert isinstance(conn.default_channel, Channel)
+
+
+def test_only_a_redis_broker_gets_it() -> None:
+    assert transport_for("redis://127.0.0.1:6379/0") == TRANSPORT
+    assert transport_for("rediss://cache.example:6380/0") == TRANSPORT
+    assert transport_for("amqp://guest@rabbit//") is None  # kombu's own transport for the scheme
+    assert transport_for(None) is None

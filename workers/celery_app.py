@@ -16,7 +16,7 @@ from celery.signals import worker_process_init
 from kombu import Queue
 from sqlalchemy import text
 
-from shared.broker import TRANSPORT as BROKER_TRANSPORT
+from shared.broker import transport_for
 from shared.celery_dispatch import CeleryDispatcher
 from shared.context import AppContext, build_context
 from shared.settings import get_settings
@@ -24,8 +24,9 @@ from workers.runtime import Runtime
 
 log = logging.getLogger("wanda.worker")
 _settings = get_settings()
+_broker_url = _settings.broker_url or "redis://127.0.0.1:6379/0"
 
-app = Celery("wanda", broker=_settings.broker_url or "redis://127.0.0.1:6379/0", set_as_current=True)
+app = Celery("wanda", broker=_broker_url, set_as_current=True)
 app.conf.update(
     task_acks_late=True,
     task_reject_on_worker_lost=True,
@@ -33,7 +34,7 @@ app.conf.update(
     task_ignore_result=True,
     task_default_queue="cpu",
     task_queues=(Queue("cpu"), Queue("gpu")),
-    broker_transport=BROKER_TRANSPORT,
+    broker_transport=transport_for(_broker_url),
     broker_transport_options={"visibility_timeout": _settings.visibility_timeout_s},
     broker_connection_retry_on_startup=True,
     worker_hijack_root_logger=False,
