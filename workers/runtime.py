@@ -284,21 +284,20 @@ class Runtime:
 
     def _plan_next(self, s: Session, job: Job, settled: list[str]) -> list[int]:
         """Plan the first pending stage (its shard rows and their outbox rows, in bulk); returns the outbox
-        ids to send after commit. Finishes the job when no stage is left. Stages it found ended but not
-        settled, and settled, are added to ``settled``."""
+        ids to send after commit. Finishes the job when no stage is left. Stages it found ended but
+        unsettled (it settles them) are added to ``settled``."""
         for stage in job.stages:
             if stage.status == "succeeded":
                 continue
             if stage.status == "running":
                 # a duplicate advance, or the sweeper's for a stage whose last finisher died between its
                 # shard's commit and the stage's settling (``_finish``): settle it here then
-                counts = _recount(s, stage)
-                if counts.get("queued", 0) + counts.get("running", 0) or not self._settle(
-                    s, job, stage, counts
-                ):
+                advance, closed = self._settle_ended(s, job, stage)
+                if closed:
+                    log.warning("job %s: stage %s had ended unsettled; settled it", job.id, stage.name)
+                    settled.append(stage.name)
+                if not advance:
                     return []
-                log.warning("job %s: stage %s had ended unsettled; settled it", job.id, stage.name)
-                settled.append(stage.name)
                 continue
             if stage.status != "pending":
                 return []  # failed/cancelled: nothing to plan
@@ -784,18 +783,25 @@ class Runtime:
             job = lock_job(s, job_id)
             stage = s.get(Stage, stage_id)
             assert stage is not None
-            counts = _recount(s, stage)
-            open_ = counts.get("queued", 0) + counts.get("running", 0)
-            if open_:
-                return None, False
-            if stage.status == "running" and self._settle(s, job, stage, counts):
-                box = Outbox(kind="advance", ref_id=job_id, queue="cpu")
-                s.add(box)
-                s.flush()
-                return box.id, True
-            if job.cancel_requested and job.status not in states.TERMINAL:
-                finish_cancelled(s, job)
-            return None, True
+            advance, closed = self._settle_ended(s, job, stage)
+            if not advance:
+                return None, closed
+            box = Outbox(kind="advance", ref_id=job_id, queue="cpu")
+            s.add(box)
+            s.flush()
+            return box.id, True
+
+    def _settle_ended(self, s: Session, job: Job, stage: Stage) -> tuple[bool, bool]:
+        """With the job locked: settle ``stage`` if none of its shards is open, or finish a cancelled job
+        whose last shard stopped. Returns (the next stage may start, the stage has no open shard left)."""
+        counts = _recount(s, stage)
+        if counts.get("queued", 0) + counts.get("running", 0):
+            return False, False
+        if stage.status == "running" and self._settle(s, job, stage, counts):
+            return True, True
+        if job.cancel_requested and job.status not in states.TERMINAL:
+            finish_cancelled(s, job)
+        return False, True
 
     def _settle(self, s: Session, job: Job, stage: Stage, counts: dict[str, int]) -> bool:
         """All shards of ``stage`` are terminal: close the stage; True when the next stage may start."""
