@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 
 from services.demo.lerobot_dataset import open_episode
 from services.demo.media import probe_video
+from services.packaging.episodes import environment_state
 from services.planning.trajectory import Trajectory, resample
 from services.robots.model import load_robot
 from services.spec import TaskSpec
@@ -51,6 +52,7 @@ def test_each_robot_gets_a_v3_and_a_v21_dataset_of_its_trajectories(planned_job:
             "observation.images.right_wrist",
             "observation.state",
             "action",
+            "observation.environment_state",
         } <= set(info["features"])
         table = pq.read_table(root / "meta/wanda_episodes.parquet").to_pylist()
         assert sorted((m["world"], m["trajectory"]) for m in table) == sorted(rendered[robot])
@@ -73,6 +75,12 @@ def test_each_robot_gets_a_v3_and_a_v21_dataset_of_its_trajectories(planned_job:
                 assert np.abs(np.diff(state[:, idx], axis=0)).max() < np.pi, m["trajectory"]
             np.testing.assert_allclose(
                 state[:, len(traj.joint_names) : len(traj.joint_names) + 2], traj.base[:, :2], atol=1e-5
+            )
+            # the task objects in the base frame, as the closed-loop evaluation observes them
+            np.testing.assert_allclose(
+                ep.feature_values("observation.environment_state"),
+                environment_state(traj.base, traj.objects),
+                atol=1e-5,
             )
             assert ep.tasks and ep.tasks[0]
             for key, video in ep.videos.items():

@@ -9,6 +9,10 @@ State and action of a trajectory (per frame ``i``, at ``t = i / fps``):
   base_vy, base_wz)`` from ``base[i]`` to ``base[i + 1]`` (m/s, rad/s; zero on the last frame) + next gripper
   closure ``gripper_<arm>``: :meth:`Trajectory.action_joints`, :meth:`~Trajectory.action_base`,
   :meth:`~Trajectory.action_gripper`.
+* ``observation.environment_state`` = per task object (sorted by name) its pose in the robot's base frame
+  ``T_base_obj = inv(T_world_base) @ T_world_obj`` as ``(<obj>_x, <obj>_y, <obj>_z, <obj>_cos_yaw,
+  <obj>_sin_yaw)`` (m; yaw of the object's x axis about the base's z): :func:`environment_state`, which the
+  closed-loop evaluation (:mod:`services.evaluation`) computes the same way from the simulator.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from services.planning.trajectory import Trajectory
 
 BASE_POSE_NAMES = ("base_x", "base_y", "base_yaw")
 BASE_TWIST_NAMES = ("base_vx", "base_vy", "base_wz")
+OBJECT_POSE_FIELDS = ("x", "y", "z", "cos_yaw", "sin_yaw")
+FloatArray = NDArray[np.float64]
 TIMESTAMP_TOLERANCE_S = 1e-4  # LeRobot's default tolerance_s for frame timestamps
 
 
@@ -51,6 +57,8 @@ class Episode:
     metadata: dict[str, Any] = field(default_factory=dict)
     state_names: list[str] | None = None
     action_names: list[str] | None = None
+    environment_state: NDArray[np.float32] | None = None  # (N, E)
+    environment_names: list[str] | None = None
 
     @property
     def n_frames(self) -> int:
@@ -74,6 +82,14 @@ class Episode:
             )
         if not (np.all(np.isfinite(self.state)) and np.all(np.isfinite(self.action))):
             problems.append("state or action has non-finite values")
+        env = self.environment_state
+        if env is not None:
+            if env.ndim != 2 or len(env) != n:
+                problems.append(f"environment state {env.shape} must be ({n}, E)")
+            elif self.environment_names is not None and len(self.environment_names) != env.shape[1]:
+                problems.append(f"{len(self.environment_names)} environment names for {env.shape[1]} columns")
+            elif not np.all(np.isfinite(env)):
+                problems.append("environment state has non-finite values")
         if (
             self.state_names is not None
             and self.state.ndim == 2
@@ -100,6 +116,27 @@ def state_names(traj: Trajectory) -> list[str]:
 def action_names(traj: Trajectory) -> list[str]:
     """Names of :func:`episode_from_trajectory`'s action dimensions."""
     return [*traj.joint_names, *BASE_TWIST_NAMES, *(f"gripper_{a}" for a in sorted(traj.grippers))]
+
+
+def environment_names(objects: list[str]) -> list[str]:
+    """Names of :func:`environment_state`'s dimensions for ``objects`` (sorted by name there)."""
+    return [f"{o}_{f}" for o in sorted(objects) for f in OBJECT_POSE_FIELDS]
+
+
+def environment_state(base: NDArray[np.float64], objects: Mapping[str, NDArray[np.float64]]) -> FloatArray:
+    """(N, 5 * objects) poses of ``objects`` (name -> (N, 4, 4) ``T_world_obj``) in the base frame of the
+    planar ``base`` poses (N, 3), laid out as the module docstring says. Pure."""
+    b = np.atleast_2d(np.asarray(base, dtype=np.float64))
+    c, s = np.cos(b[:, 2]), np.sin(b[:, 2])
+    cols = []
+    for name in sorted(objects):
+        T = np.asarray(objects[name], dtype=np.float64).reshape(-1, 4, 4)
+        dx, dy = T[:, 0, 3] - b[:, 0], T[:, 1, 3] - b[:, 1]
+        # the object's x axis turned into the base frame: its yaw relative to the base's heading
+        ax, ay = T[:, 0, 0], T[:, 1, 0]
+        yaw = np.arctan2(ay, ax) - b[:, 2]
+        cols += [c * dx + s * dy, -s * dx + c * dy, T[:, 2, 3], np.cos(yaw), np.sin(yaw)]
+    return np.stack(cols, axis=1) if cols else np.zeros((len(b), 0))
 
 
 def _json_default(o: object) -> object:
@@ -157,6 +194,7 @@ def episode_from_trajectory(
     }
     if traj.feasibility:
         own["feasibility"] = json_metadata(traj.feasibility)
+    env = environment_state(traj.base, traj.objects).astype(np.float32) if traj.objects else None
     return Episode(
         state=state,
         action=action,
@@ -167,4 +205,6 @@ def episode_from_trajectory(
         metadata={**own, **json_metadata(dict(metadata or {}))},
         state_names=state_names(traj),
         action_names=action_names(traj),
+        environment_state=env,
+        environment_names=environment_names(list(traj.objects)) if traj.objects else None,
     )

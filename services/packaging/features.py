@@ -11,6 +11,9 @@ Keys (LeRobot's naming):
   returns an 8-bit RGB rendition instead, so a policy that needs metric depth must not use LeRobot's frames.
 * ``observation.state`` / ``action``: float32 vectors with per-dimension ``names``
   (see :mod:`services.packaging.episodes` for what each dimension is and its frame).
+* ``observation.environment_state`` (optional): the task objects' poses in the robot's base frame, a float32
+  vector with per-dimension ``names`` (LeRobot's key for privileged environment state, as in its
+  ``pusht_keypoints``): what a state-based policy observes instead of images.
 * ``timestamp`` (float32 s from the episode start), ``frame_index``, ``episode_index``, ``index``
   (frame index in the whole dataset), ``task_index``: int64, as LeRobot's ``DEFAULT_FEATURES``.
 """
@@ -26,6 +29,7 @@ import pyarrow as pa
 IMAGE_PREFIX = "observation.images."
 DEPTH_PREFIX = "observation.depth."
 STATE_KEY = "observation.state"
+ENV_STATE_KEY = "observation.environment_state"
 ACTION_KEY = "action"
 INDEX_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
@@ -177,6 +181,11 @@ class DatasetFeatures:
     def action_names(self) -> list[str]:
         return list(self[ACTION_KEY].names or ())
 
+    @property
+    def environment_names(self) -> list[str] | None:
+        """The environment state's names; None when the dataset declares none."""
+        return list(self[ENV_STATE_KEY].names or ()) if ENV_STATE_KEY in self else None
+
     def arrow_schema(self) -> pa.Schema:
         return pa.schema([pa.field(f.key, f.arrow_type(), nullable=False) for f in self.data_features])
 
@@ -234,18 +243,20 @@ def dataset_features(
     cameras: Mapping[str, tuple[int, int]],
     codec: CameraCodec = "h264",
     depth_cameras: Mapping[str, tuple[int, int]] | None = None,
+    environment_names: Sequence[str] | None = None,
 ) -> DatasetFeatures:
     """The declaration of a dataset: one RGB video per camera, optional depth videos, state and action
-    vectors, then LeRobot's bookkeeping features.
+    vectors, the optional environment state, then LeRobot's bookkeeping features.
 
     ``cameras`` / ``depth_cameras`` map camera name -> ``(width, height)`` in pixels (the render sizes);
-    ``codec`` is the RGB videos' codec (``RenderSpec.codec``).
+    ``codec`` is the RGB videos' codec (``RenderSpec.codec``). A dataset without cameras (state only, for
+    state-based policies) needs ``environment_names``: a policy then observes the objects through it.
     """
     rate = integer_fps(fps)
     if codec not in ("h264", "av1"):
         raise PackagingError(f"unknown camera codec {codec!r}; use 'h264' or 'av1'")
-    if not cameras:
-        raise PackagingError("a dataset needs at least one camera video")
+    if not cameras and not environment_names:
+        raise PackagingError("a dataset needs at least one camera video, or an environment state")
     feats = [_video_feature(camera_key(c), VIDEO_FORMATS[codec], rate, s, False) for c, s in cameras.items()]
     feats += [
         _video_feature(depth_key(c), DEPTH_FORMAT, rate, s, True) for c, s in (depth_cameras or {}).items()
@@ -254,6 +265,9 @@ def dataset_features(
     action = _names(ACTION_KEY, action_names)
     feats.append(Feature(STATE_KEY, "float32", (len(state),), state))
     feats.append(Feature(ACTION_KEY, "float32", (len(action),), action))
+    if environment_names:
+        env = _names(ENV_STATE_KEY, environment_names)
+        feats.append(Feature(ENV_STATE_KEY, "float32", (len(env),), env))
     feats.append(Feature("timestamp", "float32", (1,), None))
     feats += [Feature(k, "int64", (1,), None) for k in INDEX_KEYS[1:]]
     return DatasetFeatures(rate, tuple(feats))

@@ -11,6 +11,7 @@ original ACT repository reads another layout, one ``episode_<i>.hdf5`` per episo
         rewards                (N,) float32 zeros (demonstrations carry no reward)
         dones                  (N,) int64, 1 on the last frame
         obs/state              (N, S) float32: the episode's state vector (data.attrs["state_names"])
+        obs/environment_state  (N, E) float32: the task objects in the base frame, when the dataset has it
         obs/<camera>_image     (N, H, W, 3) uint8 RGB, decoded from the camera video
         obs/<camera>_depth     (N, H, W, 1) uint16 millimetres (0 = no reading), attr unit "mm"; depth only
     mask/train                 names of every demo (bytes), robomimic's filter key for training
@@ -40,7 +41,14 @@ from numpy.typing import NDArray
 
 from services.demo.media import MediaError, iter_video
 from services.packaging.episodes import Episode, json_metadata
-from services.packaging.features import DEPTH_PREFIX, IMAGE_PREFIX, STATE_KEY, DatasetFeatures, PackagingError
+from services.packaging.features import (
+    DEPTH_PREFIX,
+    ENV_STATE_KEY,
+    IMAGE_PREFIX,
+    STATE_KEY,
+    DatasetFeatures,
+    PackagingError,
+)
 from services.packaging.videos import VideoFile
 from services.packaging.writer import StagedWriter, check_episode
 from services.rendering.video import iter_depth_video
@@ -55,6 +63,8 @@ def obs_key(feature_key: str) -> str:
     """The ``obs/`` name of a feature: ``state``, ``<camera>_image``, ``<camera>_depth``."""
     if feature_key == STATE_KEY:
         return "state"
+    if feature_key == ENV_STATE_KEY:
+        return "environment_state"
     if feature_key.startswith(IMAGE_PREFIX):
         return feature_key[len(IMAGE_PREFIX) :] + "_image"
     if feature_key.startswith(DEPTH_PREFIX):
@@ -94,6 +104,8 @@ class Hdf5Writer(StagedWriter):
         self.compression_level = compression_level
         # distinct by construction: "state", "<camera>_image", "<camera>_depth"
         self.obs_keys = {STATE_KEY: obs_key(STATE_KEY), **{k: obs_key(k) for k in features.video_keys}}
+        if ENV_STATE_KEY in features:
+            self.obs_keys[ENV_STATE_KEY] = obs_key(ENV_STATE_KEY)
         self._file = h5py.File(self.staging / HDF5_FILE, "w")
         self._data = self._file.create_group("data")
         self.tasks: list[str] = []
@@ -146,6 +158,10 @@ class Hdf5Writer(StagedWriter):
         demo.create_dataset("dones", data=dones)
         obs = demo.create_group("obs")
         obs.create_dataset(self.obs_keys[STATE_KEY], data=np.asarray(episode.state, dtype=np.float32))
+        if ENV_STATE_KEY in self.obs_keys and episode.environment_state is not None:
+            obs.create_dataset(
+                self.obs_keys[ENV_STATE_KEY], data=np.asarray(episode.environment_state, dtype=np.float32)
+            )
         for key, video in videos.items():
             depth = key in self.features.depth_keys
             shape = (n, video.height, video.width, 1 if depth else 3)
@@ -184,10 +200,16 @@ class Hdf5Writer(StagedWriter):
                 "fps": self.fps,
                 "obs_shapes": {
                     self.obs_keys[STATE_KEY]: [len(self.features.state_names)],
+                    **{
+                        self.obs_keys[k]: list(self.features[k].shape)
+                        for k in (ENV_STATE_KEY,)
+                        if k in self.obs_keys
+                    },
                     **{self.obs_keys[k]: list(self.features[k].shape) for k in self.features.video_keys},
                 },
                 "state_names": self.features.state_names,
                 "action_names": self.features.action_names,
+                "environment_names": self.features.environment_names,
             },
         }
 

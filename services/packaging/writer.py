@@ -31,7 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from services.packaging.episodes import Episode, json_metadata
-from services.packaging.features import ACTION_KEY, STATE_KEY, DatasetFeatures, PackagingError
+from services.packaging.features import ACTION_KEY, ENV_STATE_KEY, STATE_KEY, DatasetFeatures, PackagingError
 from services.packaging.stats import PixelHistogram, Stats, stats_to_json, vector_stats
 from services.packaging.videos import VideoFile, check_video, probe, video_histogram
 
@@ -134,6 +134,19 @@ def check_episode(features: DatasetFeatures, episode: Episode) -> dict[str, Vide
             raise PackagingError(f"{key}: {values.shape[1]} columns, the dataset declares {len(names)}")
         if given is not None and list(given) != names:
             raise PackagingError(f"{key}: episode names {list(given)} differ from the dataset's {names}")
+    env_names = features.environment_names
+    if env_names is not None:
+        env = episode.environment_state
+        if env is None or env.shape[1] != len(env_names):
+            got = "none" if env is None else f"{env.shape[1]} columns"
+            raise PackagingError(
+                f"{ENV_STATE_KEY}: the episode has {got}, the dataset declares {len(env_names)}"
+            )
+        if episode.environment_names is not None and list(episode.environment_names) != env_names:
+            raise PackagingError(
+                f"{ENV_STATE_KEY}: episode names {episode.environment_names} differ from the dataset's "
+                f"{env_names}"
+            )
     given_videos = {**episode.videos, **episode.depth_videos}
     if set(episode.videos) & set(episode.depth_videos):
         raise PackagingError("a key is both a camera and a depth video")
@@ -318,6 +331,9 @@ class DatasetWriter(StagedWriter, ABC):
                 columns[key] = _vector_array(episode.state)
             elif key == ACTION_KEY:
                 columns[key] = _vector_array(episode.action)
+            elif key == ENV_STATE_KEY:
+                assert episode.environment_state is not None  # check_episode made sure
+                columns[key] = _vector_array(episode.environment_state)
             elif key == "timestamp":
                 columns[key] = pa.array(episode.timestamps.astype(np.float32), type=pa.float32())
             elif key == "frame_index":

@@ -88,6 +88,7 @@ class PackageStage:
                 sizes,
                 rs.codec,
                 dict(sizes) if rs.depth else None,
+                episodes[0].environment_names,  # the task objects of the source task: one set per job
             )
             formats: dict[str, Any] = {}
             for fmt in spec.outputs.formats:

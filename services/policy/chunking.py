@@ -1,0 +1,258 @@
+"""A state-based action-chunking policy: a small MLP over a short observation history that predicts the next
+``chunk`` actions, trained by behaviour cloning and executed with temporal ensembling (ACT's scheme).
+
+This is a compact torch stand-in for LeRobot's ACT (``lerobot`` pins an older torch than ours): the same
+idea (predict a chunk of future actions, average the overlapping chunks at execution) without the
+transformer and the CVAE. It exists to judge datasets, not to be a strong policy.
+
+Observation: the joint positions and gripper closures of ``observation.state`` (the base pose is left out by
+default: it is in each world's own frame, so it does not carry across worlds) and the whole
+``observation.environment_state`` (the task objects in the base frame), over the last ``history`` steps
+(the first frame repeated before an episode's start). Target: ``action`` at steps ``t .. t + chunk - 1``
+(the last action repeated past an episode's end). Both are normalised by the training set's mean and
+standard deviation; the loss is L1, as ACT's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+
+from services.packaging.episodes import BASE_POSE_NAMES
+from services.policy.data import PolicyDataError, PolicyDataset
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Model, training and execution settings (one set for every dataset compared)."""
+
+    history: int = 2
+    chunk: int = 10
+    hidden: int = 512
+    layers: int = 3
+    steps: int = 6000
+    batch: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    use_base_pose: bool = False
+    ensemble_decay: float = 0.1  # temporal ensembling weight exp(-decay * age in steps) of overlapping chunks
+    threads: int = 1
+
+
+def observation_columns(state_names: list[str], use_base_pose: bool) -> list[int]:
+    """Indices of the state dimensions the policy observes."""
+    return [i for i, n in enumerate(state_names) if use_base_pose or n not in BASE_POSE_NAMES]
+
+
+class ChunkMLP(nn.Module):
+    def __init__(self, n_in: int, n_out: int, hidden: int, layers: int):
+        super().__init__()
+        mods: list[nn.Module] = []
+        width = n_in
+        for _ in range(layers):
+            mods += [nn.Linear(width, hidden), nn.GELU()]
+            width = hidden
+        mods.append(nn.Linear(width, n_out))
+        self.net = nn.Sequential(*mods)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+@dataclass
+class Normaliser:
+    mean: FloatArray
+    std: FloatArray
+
+    @staticmethod
+    def fit(x: FloatArray) -> Normaliser:
+        return Normaliser(x.mean(axis=0), np.maximum(x.std(axis=0), 1e-3))
+
+    def to_json(self) -> dict[str, list[float]]:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @staticmethod
+    def from_json(d: dict[str, list[float]]) -> Normaliser:
+        return Normaliser(np.asarray(d["mean"]), np.asarray(d["std"]))
+
+
+@dataclass
+class TrainedPolicy:
+    """A trained network with the names and normalisers it was trained with."""
+
+    cfg: PolicyConfig
+    net: ChunkMLP
+    state_names: list[str]
+    action_names: list[str]
+    environment_names: list[str]
+    obs_norm: Normaliser
+    act_norm: Normaliser
+    losses: list[float] = field(default_factory=list)  # mean training loss per logged block
+    train_cpu_s: float = 0.0
+
+    def save(self, path: Path) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        torch.save(self.net.state_dict(), path / "model.pt")
+        meta = {
+            "cfg": asdict(self.cfg),
+            "state_names": self.state_names,
+            "action_names": self.action_names,
+            "environment_names": self.environment_names,
+            "obs_norm": self.obs_norm.to_json(),
+            "act_norm": self.act_norm.to_json(),
+            "losses": self.losses,
+            "train_cpu_s": self.train_cpu_s,
+        }
+        (path / "policy.json").write_text(json.dumps(meta, indent=1))
+
+    @staticmethod
+    def load(path: Path) -> TrainedPolicy:
+        meta = json.loads((Path(path) / "policy.json").read_text())
+        cfg = PolicyConfig(**meta["cfg"])
+        obs_norm, act_norm = Normaliser.from_json(meta["obs_norm"]), Normaliser.from_json(meta["act_norm"])
+        net = ChunkMLP(len(obs_norm.mean), len(act_norm.mean) * cfg.chunk, cfg.hidden, cfg.layers)
+        net.load_state_dict(torch.load(Path(path) / "model.pt", weights_only=True))
+        return TrainedPolicy(
+            cfg,
+            net,
+            meta["state_names"],
+            meta["action_names"],
+            meta["environment_names"],
+            obs_norm,
+            act_norm,
+            meta["losses"],
+            meta["train_cpu_s"],
+        )
+
+
+def _frame_features(state: FloatArray, env: FloatArray, cols: list[int]) -> FloatArray:
+    return np.concatenate([state[:, cols], env], axis=1)
+
+
+def training_arrays(data: PolicyDataset, cfg: PolicyConfig) -> tuple[FloatArray, FloatArray]:
+    """``(X, Y)``: per frame of every episode the observation history (flattened) and the action chunk
+    (flattened), as the module docstring says."""
+    cols = observation_columns(data.state_names, cfg.use_base_pose)
+    xs, ys = [], []
+    for ep in data.episodes:
+        n = len(ep.state)
+        f = _frame_features(ep.state, ep.environment_state, cols)
+        t = np.arange(n)
+        hist = np.stack([f[np.clip(t - h, 0, n - 1)] for h in range(cfg.history - 1, -1, -1)], axis=1)
+        chunk = np.stack([ep.action[np.clip(t + k, 0, n - 1)] for k in range(cfg.chunk)], axis=1)
+        xs.append(hist.reshape(n, -1))
+        ys.append(chunk.reshape(n, -1))
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def train_policy(
+    data: PolicyDataset, cfg: PolicyConfig | None = None, log: Callable[[str], None] | None = None
+) -> TrainedPolicy:
+    """Behaviour cloning of ``data`` (module docstring), deterministic per ``cfg.seed`` on the CPU."""
+    cfg = cfg or PolicyConfig()
+    if not data.episodes:
+        raise PolicyDataError("no episodes to train on")
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    X, Y = training_arrays(data, cfg)
+    # the observation normaliser is per frame feature (repeated over the history), the action's per dimension
+    n_feat = X.shape[1] // cfg.history
+    frame_norm = Normaliser.fit(X[:, -n_feat:])
+    obs_norm = Normaliser(np.tile(frame_norm.mean, cfg.history), np.tile(frame_norm.std, cfg.history))
+    chunks = Y.reshape(len(Y), cfg.chunk, -1)
+    act_norm = Normaliser.fit(chunks[:, 0])
+    Xn = torch.as_tensor((X - obs_norm.mean) / obs_norm.std, dtype=torch.float32)
+    Yn = torch.as_tensor(((chunks - act_norm.mean) / act_norm.std).reshape(len(Y), -1), dtype=torch.float32)
+    net = ChunkMLP(X.shape[1], Y.shape[1], cfg.hidden, cfg.layers)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps))
+    )
+    losses: list[float] = []
+    block: list[float] = []
+    t0 = time.process_time()
+    for step in range(cfg.steps):
+        idx = torch.as_tensor(rng.integers(0, len(Xn), cfg.batch))
+        loss = torch.nn.functional.l1_loss(net(Xn[idx]), Yn[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        block.append(loss.item())
+        if len(block) == 200 or step == cfg.steps - 1:
+            losses.append(float(np.mean(block)))
+            block = []
+            if log is not None:
+                log(f"step {step + 1}/{cfg.steps}: loss {losses[-1]:.4f}")
+    return TrainedPolicy(
+        cfg,
+        net.eval(),
+        data.state_names,
+        data.action_names,
+        data.environment_names,
+        obs_norm,
+        act_norm,
+        losses,
+        time.process_time() - t0,
+    )
+
+
+class ChunkingPolicy:
+    """A :class:`TrainedPolicy` stepped closed loop (the harness's ``Policy``): it predicts a chunk every
+    step and executes the exponentially weighted average of every chunk's prediction for the step."""
+
+    def __init__(self, trained: TrainedPolicy):
+        self.trained = trained
+        self.cols = observation_columns(trained.state_names, trained.cfg.use_base_pose)
+        self.reset()
+
+    def check_names(self, state: list[str], action: list[str], environment: list[str]) -> None:
+        """Refuse an environment whose vectors are laid out unlike the training data's."""
+        t = self.trained
+        for what, mine, theirs in (
+            ("state", t.state_names, state),
+            ("action", t.action_names, action),
+            ("environment state", t.environment_names, environment),
+        ):
+            if list(mine) != list(theirs):
+                raise PolicyDataError(
+                    f"the policy was trained on {what} {mine}, the environment gives {theirs}"
+                )
+
+    def reset(self) -> None:
+        self.history: list[FloatArray] = []
+        self.pending: list[tuple[int, FloatArray]] = []  # (step predicted at, (chunk, A) actions)
+        self.step = 0
+
+    def act(self, obs: Any) -> FloatArray:
+        t = self.trained
+        f = _frame_features(obs.state[None], obs.environment_state[None], self.cols)[0]
+        if not self.history:
+            self.history = [f] * t.cfg.history
+        self.history = [*self.history[1:], f]
+        x = (np.concatenate(self.history) - t.obs_norm.mean) / t.obs_norm.std
+        with torch.no_grad():
+            y = t.net(torch.as_tensor(x[None], dtype=torch.float32)).numpy()[0].astype(np.float64)
+        chunk = y.reshape(t.cfg.chunk, -1) * t.act_norm.std + t.act_norm.mean
+        self.pending = [(s, c) for s, c in self.pending if self.step - s < t.cfg.chunk] + [(self.step, chunk)]
+        ages = np.array([self.step - s for s, _ in self.pending], dtype=np.float64)
+        preds = np.stack([c[self.step - s] for s, c in self.pending])
+        # ACT weights the oldest prediction most (w_i = exp(-m i), i = 0 the oldest)
+        w = np.exp(-t.cfg.ensemble_decay * (ages.max() - ages))
+        self.step += 1
+        return (w[:, None] * preds).sum(axis=0) / w.sum()

@@ -1,0 +1,188 @@
+"""The closed-loop harness (services.evaluation) against scripted runs with known outcomes.
+
+The recorder's own drop_trash script, replayed as actions, must succeed; the same replay with the drop moved
+30 cm short of the bin must fail (the can lands outside), as must a gripper closed away from the can, a base
+driven into the table, and an episode that runs out of time. Runs are deterministic per seed, drift included.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.demo.sim.layout import BIN, CAN, house_layout
+from services.demo.sim.tasks import TASK_SCRIPTS
+from services.evaluation.env import (
+    DRIFT,
+    ClosedLoopEnv,
+    DropGoal,
+    EnvConfig,
+    EvaluationError,
+    Observation,
+)
+from services.evaluation.harness import EvalConfiguration, evaluate, run_episode
+from services.geometry.transforms import base_velocities
+from services.robots.model import load_robot
+
+FPS = 10.0
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot("tiago_dual")
+
+
+@pytest.fixture(scope="module")
+def layout():
+    return house_layout(0, 0)
+
+
+@pytest.fixture(scope="module")
+def script(robot, layout):
+    return TASK_SCRIPTS["drop_trash"](layout, robot, FPS, np.random.default_rng([101, 0]))
+
+
+@pytest.fixture(scope="module")
+def env(robot, layout):
+    # the script's objects are in the simulator's own frames: canonical = simulator
+    with ClosedLoopEnv(
+        robot, layout, {CAN: np.eye(4), BIN: np.eye(4)}, DropGoal(CAN, ("right",), BIN), EnvConfig(fps=FPS)
+    ) as e:
+        yield e
+
+
+class Replay:
+    """The script's actions open loop (the dataset's action layout), then holding the last."""
+
+    def __init__(self, robot, base, joints, grippers):
+        self.joints, self.grippers = joints, grippers
+        self.twist = base_velocities(base, FPS)
+        self.arms = sorted(robot.spec.arms)
+        self.k = 0
+
+    def reset(self) -> None:
+        self.k = 0
+
+    def act(self, obs: Observation) -> np.ndarray:
+        n = len(self.joints)
+        j = min(self.k + 1, n - 1)
+        twist = self.twist[self.k] if self.k < n - 1 else np.zeros(3)
+        self.k += 1
+        return np.concatenate([self.joints[j], twist, [self.grippers[a][j] for a in self.arms]])
+
+
+def _shifted_base(script, shift_m: float, before_segment: int) -> np.ndarray:
+    """The script's base moved ``shift_m`` along its heading over the 1.5 s before segment ``before_segment``
+    starts (a drivable change for a differential base)."""
+    base = script.base.copy()
+    k0 = script.segments[before_segment].start
+    yaw = base[k0, 2]
+    ramp = np.clip((np.arange(len(base)) - (k0 - int(1.5 * FPS))) / (1.5 * FPS), 0.0, 1.0)
+    base[:, 0] += np.cos(yaw) * shift_m * ramp
+    base[:, 1] += np.sin(yaw) * shift_m * ramp
+    return base
+
+
+def _start(script) -> EvalConfiguration:
+    return EvalConfiguration(0, {}, script.base[0], seed=0)
+
+
+def test_the_recorded_demo_replayed_succeeds(robot, script, env):
+    st = run_episode(
+        env,
+        Replay(robot, script.base, script.joints, script.grippers),
+        _start(script),
+        None,
+        script.joints[0],
+    )
+    assert st.success, st
+    assert st.stages == {"reached": True, "grasped": True, "carried": True, "dropped_in": True}
+    assert st.progress == 1.0
+    assert env.inside_container(CAN)
+
+
+def test_a_drop_30cm_short_of_the_bin_fails(robot, script, env):
+    drop = len(script.segments) - 1  # the last contact: hand over the bin, open
+    base = _shifted_base(script, -0.30, drop)
+    st = run_episode(
+        env, Replay(robot, base, script.joints, script.grippers), _start(script), None, script.joints[0]
+    )
+    assert not st.success
+    assert st.failure == "dropped_outside"
+    assert st.stages["grasped"] and not st.stages["dropped_in"]
+    assert 0.5 <= st.progress < 1.0
+    assert not env.inside_container(CAN)
+
+
+def test_a_gripper_closed_away_from_the_can_grasps_nothing(robot, script, env):
+    # the whole approach 20 cm short: the hand closes 20 cm before the can
+    grasp = next(i for i, s in enumerate(script.segments) if s.kind == "contact")
+    base = _shifted_base(script, -0.20, grasp)
+    st = run_episode(
+        env, Replay(robot, base, script.joints, script.grippers), _start(script), None, script.joints[0]
+    )
+    assert not st.success
+    assert not st.stages["grasped"]
+    assert st.failure in ("timeout", "collision")
+
+
+def test_driving_into_the_table_is_a_collision(robot, script, env):
+    grasp = next(i for i, s in enumerate(script.segments) if s.kind == "contact")
+    base = _shifted_base(script, 0.45, grasp)  # 45 cm on: the base runs into the dining table
+    st = run_episode(
+        env, Replay(robot, base, script.joints, script.grippers), _start(script), None, script.joints[0]
+    )
+    assert st.failure == "collision", st
+    assert "inside the scene" in st.detail
+
+
+def test_an_idle_policy_times_out(robot, script, layout):
+    class Idle:
+        def reset(self) -> None: ...
+
+        def act(self, obs: Observation) -> np.ndarray:
+            return np.concatenate([obs.state[: robot.n_joints], np.zeros(3), obs.state[-2:]])
+
+    cfg = EnvConfig(fps=FPS, max_duration_s=3.0)
+    with ClosedLoopEnv(
+        robot, layout, {CAN: np.eye(4), BIN: np.eye(4)}, DropGoal(CAN, ("right",), BIN), cfg
+    ) as e:
+        st = run_episode(e, Idle(), _start(script), None, script.joints[0])
+        assert st.failure == "timeout" and st.progress == 0.0
+        assert e.steps == 30
+
+
+def test_runs_are_deterministic_per_seed_with_drift(robot, script, env):
+    def trace(seed: int) -> np.ndarray:
+        conf = EvalConfiguration(0, {}, script.base[0], seed)
+        run_episode(
+            env, Replay(robot, script.base, script.joints, script.grippers), conf, DRIFT, script.joints[0]
+        )
+        return np.array([np.concatenate([t["base"], t["joints"]]) for t in env.trace])
+
+    a, b, c = trace(3), trace(3), trace(4)
+    assert a.shape == b.shape and np.array_equal(a, b)
+    n = min(len(a), len(c))
+    assert not np.allclose(a[:n], c[:n])  # must differ: another seed is another drift
+    # the drift moved the base off the commanded path, and the odometry did not see it
+    assert np.linalg.norm(env.base[:2] - env.odom[:2]) > 0.01
+
+
+def test_evaluate_summarises_and_writes_failure_videos(robot, script, env, tmp_path):
+    base = _shifted_base(script, -0.30, len(script.segments) - 1)
+    confs = [_start(script)]
+    summary = evaluate(
+        env, Replay(robot, base, script.joints, script.grippers), confs, None, tmp_path, 1, script.joints[0]
+    )
+    assert summary["episodes"] == 1 and summary["success_rate"] == 0.0
+    assert summary["failures"] == {"dropped_outside": 1}
+    video = summary["per_episode"][0]["video"]
+    assert video is not None and (tmp_path / video.split("/")[-1]).stat().st_size > 1000
+
+
+def test_bad_actions_and_tasks_are_refused(robot, script, env, layout):
+    env.reset({}, script.base[0])
+    with pytest.raises(EvaluationError, match="finite"):
+        env.step(np.full(len(env.action_names), np.nan))
+    with pytest.raises(EvaluationError, match="bin"):
+        ClosedLoopEnv(robot, layout, {CAN: np.eye(4), "box": np.eye(4)}, DropGoal(CAN, ("right",), "box"))

@@ -1,0 +1,157 @@
+"""The state-based policy path: environment state in the datasets, read back through our LeRobot reader,
+training windows, a short training run, and test configurations for the closed loop."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from services.demo.sim.layout import BIN, CAN, house_layout
+from services.demo.sim.script_task import script_source_task
+from services.demo.sim.tasks import TASK_SCRIPTS
+from services.evaluation.env import DropGoal, EvaluationError
+from services.evaluation.harness import eval_configurations
+from services.geometry.transforms import yaw_pose
+from services.packaging.dataset import write_state_dataset
+from services.packaging.episodes import environment_names, environment_state
+from services.planning.trajectory import Trajectory
+from services.policy.chunking import ChunkingPolicy, PolicyConfig, train_policy, training_arrays
+from services.policy.data import EpisodeArrays, PolicyDataError, PolicyDataset, load_episodes
+from services.robots.model import load_robot
+
+FPS = 10.0
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot("tiago_dual")
+
+
+@pytest.fixture(scope="module")
+def layout():
+    return house_layout(0, 0)
+
+
+@pytest.fixture(scope="module")
+def script(robot, layout):
+    return TASK_SCRIPTS["drop_trash"](layout, robot, FPS, np.random.default_rng([101, 0]))
+
+
+@pytest.fixture(scope="module")
+def demo_trajectory(robot, script):
+    objects = {CAN: script.object_poses[CAN], BIN: script.object_poses[BIN]}
+    return Trajectory(
+        robot.id,
+        "sim_layout/0",
+        FPS,
+        0,
+        list(robot.joint_names),
+        script.base,
+        script.joints,
+        dict(script.grippers),
+        objects,
+        {k: np.zeros(script.n_frames, dtype=bool) for k in objects},
+        {},
+        [],
+    )
+
+
+def test_environment_state_is_the_objects_in_the_base_frame():
+    base = np.array([[2.0, 3.0, math.pi / 2]])
+    # an object 1 m ahead of the base and 0.5 m to its left, 0.8 m up, turned 30 deg from the base's heading
+    T = yaw_pose(2.0 - 0.5, 3.0 + 1.0, 0.8, math.pi / 2 + math.radians(30))
+    env = environment_state(base, {"can": T[None]})
+    assert environment_names(["can"]) == ["can_x", "can_y", "can_z", "can_cos_yaw", "can_sin_yaw"]
+    np.testing.assert_allclose(env[0], [1.0, 0.5, 0.8, math.cos(math.radians(30)), 0.5], atol=1e-12)
+    # must fail: the world-frame offset is not the base-frame one
+    assert not np.allclose(env[0, :2], [-0.5, 1.0])
+    # objects are laid out sorted by name
+    two = environment_state(base, {"z_obj": T[None], "a_obj": np.eye(4)[None]})
+    np.testing.assert_allclose(two[0, 5:], env[0])
+
+
+def test_a_state_dataset_reads_back_through_our_lerobot_reader(robot, demo_trajectory, tmp_path):
+    root = write_state_dataset(tmp_path / "ds", [demo_trajectory, demo_trajectory], FPS, "drop it", robot.id)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert "observation.environment_state" in info["features"]
+    assert not [k for k in info["features"] if k.startswith("observation.images.")]
+    data = load_episodes(root)
+    assert len(data.episodes) == 2 and data.fps == FPS
+    assert data.environment_names == environment_names([BIN, CAN])
+    ep = data.episodes[1]
+    expected = environment_state(demo_trajectory.base, demo_trajectory.objects)
+    np.testing.assert_allclose(ep.environment_state, expected, atol=1e-5)  # float32 in the parquet
+    np.testing.assert_allclose(ep.state[:, : robot.n_joints], demo_trajectory.joints, atol=1e-5)
+    # must fail: a dataset without the environment state cannot train a state-based policy
+    (root / "meta" / "info.json").write_text(
+        json.dumps(
+            {**info, "features": {k: v for k, v in info["features"].items() if "environment" not in k}}
+        )
+    )
+    with pytest.raises(PolicyDataError, match="environment_state"):
+        load_episodes(root)
+
+
+def test_training_windows_pad_at_the_episode_ends():
+    n = 4
+    ep = EpisodeArrays(
+        state=np.arange(n, dtype=float)[:, None] * [1.0, 10.0],
+        action=np.arange(n, dtype=float)[:, None],
+        environment_state=np.full((n, 1), 7.0),
+    )
+    data = PolicyDataset(FPS, ["j", "base_x"], ["a"], ["e"], [ep])
+    X, Y = training_arrays(data, PolicyConfig(history=2, chunk=3))
+    # the base pose is left out; features per frame are (j, e); history oldest first, the first repeated
+    np.testing.assert_array_equal(X[0], [0, 7, 0, 7])
+    np.testing.assert_array_equal(X[2], [1, 7, 2, 7])
+    # chunks of the next 3 actions, the last repeated past the end
+    np.testing.assert_array_equal(Y[0], [0, 1, 2])
+    np.testing.assert_array_equal(Y[3], [3, 3, 3])
+
+
+def test_a_short_training_run_lowers_the_loss(robot, demo_trajectory, tmp_path):
+    data = load_episodes(write_state_dataset(tmp_path / "ds", [demo_trajectory], FPS, "drop it", robot.id))
+    trained = train_policy(data, PolicyConfig(steps=400, hidden=128, layers=2, batch=128))
+    assert trained.losses[-1] < 0.5 * trained.losses[0], trained.losses
+    trained.save(tmp_path / "policy")
+    again = type(trained).load(tmp_path / "policy")
+    policy = ChunkingPolicy(again)
+    ep = data.episodes[0]
+
+    class Obs:
+        state, environment_state, t = ep.state[50], ep.environment_state[50], 5.0
+
+    a = policy.act(Obs)
+    assert a.shape == (len(data.action_names),) and np.all(np.isfinite(a))
+    # must fail: an environment laid out differently is refused
+    with pytest.raises(PolicyDataError, match="environment state"):
+        policy.check_names(data.state_names, data.action_names, data.environment_names[::-1])
+
+
+def test_eval_configurations_place_the_task_with_configure(robot, layout, script):
+    source = script_source_task(script, layout, robot, "drop_trash")
+    goal = DropGoal.of(source)
+    assert goal == DropGoal(CAN, ("right",), BIN)
+    confs = eval_configurations(source, robot, 0, 3, seed=5)
+    assert len(confs) == 3
+    tables = [t for t in layout.tables.values()]
+    for c in confs:
+        p = c.placement[CAN][:3, 3]
+        on = [t for t in tables if t.contains(p[:2]) and abs(p[2] - (t.z + 0.06)) < 0.03]
+        assert on, f"the can at {p} stands on no table"
+        assert abs(c.placement[BIN][2, 3] - layout.bin.rim_z / 2) < 0.03  # the bin stands on the floor
+        assert np.linalg.norm(c.start_base[:2] - p[:2]) > 0.5
+    again = eval_configurations(source, robot, 0, 3, seed=5)
+    assert all(np.allclose(a.start_base, b.start_base) for a, b in zip(confs, again, strict=True))
+    other = eval_configurations(source, robot, 0, 3, seed=6)
+    assert not np.allclose(confs[0].start_base, other[0].start_base)
+
+
+def test_a_task_without_a_drop_is_refused(robot):
+    layout = house_layout(0, 0)
+    script = TASK_SCRIPTS["bimanual_box"](layout, robot, FPS, np.random.default_rng([101, 0]))
+    with pytest.raises(EvaluationError, match="pick-and-drop"):
+        DropGoal.of(script_source_task(script, layout, robot, "bimanual_box"))
