@@ -3,8 +3,8 @@ closed loop in the simulated house.
 
 Usage: ``python bench/policy.py --demo DIR [--configs 50] [--trajectories 50] [--steps 6000]
 [--out DIR/policy] [--layouts 0 1] [--drift both|none|drift]`` with ``DIR/bundle`` a recorded drop_trash
-demo and ``DIR/bundle.groundtruth`` its sidecar (its reconstruction is made into ``DIR/recon`` when missing, as in
-``bench/plan.py``).
+demo and ``DIR/bundle.groundtruth`` its sidecar (its reconstruction is made into ``DIR/recon`` when missing,
+as in ``bench/plan.py``).
 
 1. **Data.** WANDA's trajectories with CSE off and on, in the source world and in exported layout 1: read from
    ``DIR/cse_l<layout>/`` (``bench/cse.py --out``), planned there by ``bench/cse.py``'s own code when missing
@@ -146,6 +146,7 @@ def main() -> None:
     policies = {}
     train_doc = {}
     for name, data in datasets.items():
+
         def progress(msg: str, set_name: str = name) -> None:
             if "000/" in msg:  # every 1000 steps
                 log(f"train {set_name}: {msg}")
