@@ -92,7 +92,7 @@ def main() -> None:
     from services.demo.sim.layout import house_layout
     from services.demo.sim.record import load_ground_truth
     from services.evaluation.env import DRIFT, ClosedLoopEnv, DropGoal, EnvConfig
-    from services.evaluation.harness import evaluate, eval_configurations, write_summary
+    from services.evaluation.harness import eval_configurations, evaluate, write_summary
     from services.packaging.dataset import write_state_dataset
     from services.planning.source_task import SourceTask
     from services.planning.trajectory import Trajectory
