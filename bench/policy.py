@@ -84,6 +84,12 @@ def main() -> None:
     ap.add_argument("--sets", nargs="+", choices=SETS, default=list(SETS))
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--base-pose",
+        action="store_true",
+        help="the policy observes the base pose too, in each world's map frame (the source world's is the "
+        "demo's odometry frame: layout 0 is evaluated in it)",
+    )
     args = ap.parse_args()
 
     from bench.plan import _reconstruct
@@ -142,7 +148,11 @@ def main() -> None:
         log(f"dataset {name}: {data_doc[name]}")
 
     # 3: training, one config for every set
-    pcfg = PolicyConfig(steps=args.steps, seed=args.seed)
+    # a rotationally symmetric object's yaw is arbitrary (the planner and the harness may turn it differently)
+    sym_yaw = tuple(
+        f"{n}_{f}" for n, o in source.objects.items() if o.symmetric for f in ("cos_yaw", "sin_yaw")
+    )
+    pcfg = PolicyConfig(steps=args.steps, seed=args.seed, use_base_pose=args.base_pose, ignore=sym_yaw)
     policies = {}
     train_doc = {}
     for name, data in datasets.items():
@@ -172,7 +182,17 @@ def main() -> None:
     for layout in args.layouts:
         confs = eval_configurations(source, robot, layout, args.configs, args.seed + 1000)
         log(f"layout {layout}: {len(confs)} test configurations")
-        with ClosedLoopEnv(robot, house_layout(layout, 0), T_canon_sim, goal, EnvConfig(fps=args.fps)) as env:
+        # the source world (planned in the demo's odometry frame) stands for layout 0
+        T_map_world = np.linalg.inv(arrays["T_world_odom"]) if layout == 0 else np.eye(4)
+        env = ClosedLoopEnv(
+            robot,
+            house_layout(layout, 0),
+            T_canon_sim,
+            goal,
+            EnvConfig(fps=args.fps),
+            T_map_world=T_map_world,
+        )
+        with env:
             for name, policy in policies.items():
                 policy.check_names(env.state_names, env.action_names, env.environment_names)
                 for dname, drift in drifts.items():
@@ -191,7 +211,10 @@ def main() -> None:
     doc_out = {
         "configs_per_layout": args.configs,
         "fps": args.fps,
-        "policy": {"steps": pcfg.steps, "history": pcfg.history, "chunk": pcfg.chunk, "hidden": pcfg.hidden},
+        "policy": {
+            k: getattr(pcfg, k)
+            for k in ("steps", "history", "chunk", "hidden", "layers", "use_base_pose", "relative_joints")
+        },
         "results": results,
         "data": data_doc,
         "training": train_doc,

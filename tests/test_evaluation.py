@@ -133,7 +133,7 @@ def test_driving_into_the_table_is_a_collision(robot, script, env):
         env, Replay(robot, base, script.joints, script.grippers), _start(script), None, script.joints[0]
     )
     assert st.failure == "collision", st
-    assert "inside the scene" in st.detail
+    assert "in dining_table" in st.detail and "inside the scene" in st.detail
 
 
 def test_an_idle_policy_times_out(robot, script, layout):
@@ -186,3 +186,25 @@ def test_bad_actions_and_tasks_are_refused(robot, script, env, layout):
         env.step(np.full(len(env.action_names), np.nan))
     with pytest.raises(EvaluationError, match="bin"):
         ClosedLoopEnv(robot, layout, {CAN: np.eye(4), "box": np.eye(4)}, DropGoal(CAN, ("right",), "box"))
+
+
+def test_odometry_is_reported_in_the_map_frame(robot, script, layout):
+    from services.geometry.transforms import base_matrix, base_of_matrix, yaw_pose
+
+    T_map_world = yaw_pose(0.5, -1.0, 0.0, 0.3)
+    goal = DropGoal(CAN, ("right",), BIN)
+    with ClosedLoopEnv(robot, layout, {CAN: np.eye(4), BIN: np.eye(4)}, goal, T_map_world=T_map_world) as e:
+        obs = e.reset({}, script.base[0])
+        nj = robot.n_joints
+        expected = base_of_matrix(T_map_world @ base_matrix(script.base[0]))
+        np.testing.assert_allclose(obs.state[nj : nj + 3], expected, atol=1e-9)
+        assert not np.allclose(obs.state[nj : nj + 2], script.base[0][:2])  # must fail: the world frame
+        # objects are seen from the base, whatever the map frame
+        with ClosedLoopEnv(robot, layout, {CAN: np.eye(4), BIN: np.eye(4)}, goal) as plain:
+            np.testing.assert_allclose(plain.reset({}, script.base[0]).environment_state, obs.environment_state)
+        # the default start looks at the can: the head camera's axis points at it
+        from services.robots.kinematics import camera_pose
+
+        T_cam = camera_pose(robot, robot.new_data(), robot.q(script.base[0], e.joints), robot.spec.head_camera)
+        to_can = layout.objects[CAN].T_world_obj[:3, 3] - T_cam[:3, 3]
+        assert float(T_cam[:3, 2] @ to_can / np.linalg.norm(to_can)) > 0.99

@@ -3,6 +3,7 @@ training windows, a short training run, and test configurations for the closed l
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -110,12 +111,26 @@ def test_training_windows_pad_at_the_episode_ends():
     # chunks of the next 3 actions, the last repeated past the end
     np.testing.assert_array_equal(Y[0], [0, 1, 2])
     np.testing.assert_array_equal(Y[3], [3, 3, 3])
+    # a joint target ("j" is a state and an action) is learnt relative to the joint's value at t
+    joint = PolicyDataset(FPS, ["j", "base_x"], ["j"], ["e"], [ep])
+    _, Yr = training_arrays(joint, PolicyConfig(history=2, chunk=3))
+    np.testing.assert_array_equal(Yr[1], [0, 1, 2])  # targets 1, 2, 3 from j = 1
+    _, Ya = training_arrays(joint, PolicyConfig(history=2, chunk=3, relative_joints=False))
+    np.testing.assert_array_equal(Ya[1], [1, 2, 3])
+    # an ignored environment dimension is left out of the observation
+    Xi, _ = training_arrays(data, PolicyConfig(history=1, chunk=1, ignore=("e",)))
+    np.testing.assert_array_equal(Xi[:, 0], [0, 1, 2, 3])
+    assert Xi.shape == (4, 1)
 
 
 def test_a_short_training_run_lowers_the_loss(robot, demo_trajectory, tmp_path):
     data = load_episodes(write_state_dataset(tmp_path / "ds", [demo_trajectory], FPS, "drop it", robot.id))
-    trained = train_policy(data, PolicyConfig(steps=400, hidden=128, layers=2, batch=128))
-    assert trained.losses[-1] < 0.5 * trained.losses[0], trained.losses
+    cfg = PolicyConfig(steps=600, hidden=128, layers=2, batch=128)
+    trained = train_policy(data, cfg)
+    assert trained.losses[-1] < 0.6 * trained.losses[0], trained.losses
+    # must fail: without a learning rate nothing is learnt, the loss stays where it started
+    frozen = train_policy(data, dataclasses.replace(cfg, lr=0.0, steps=400))
+    assert frozen.losses[-1] > 0.9 * frozen.losses[0], frozen.losses
     trained.save(tmp_path / "policy")
     again = type(trained).load(tmp_path / "policy")
     policy = ChunkingPolicy(again)

@@ -16,7 +16,9 @@ sweep through it counts as knocking it over).
 Drift (:class:`DriftConfig`) is what a real base and arm add to commanded motion: a per-episode scale error
 on the base's executed speeds, white noise on them (wheel slip), and smooth (Ornstein-Uhlenbeck) noise on
 the executed joint targets. The observed base pose is the odometry's (the commanded twist integrated), so
-it drifts from the truth; object poses are observed relative to the true base (perception).
+it drifts from the truth, and it is reported in the map frame ``T_map_world`` (the frame the training data's
+base poses are in: a source world's is the demo's odometry frame); object poses are observed relative to the
+true base (perception).
 
 Frames: the layout's world frame (z up, metres); base poses planar ``(x, y, yaw)``. Task objects are
 observed in the source task's canonical frames (the frames WANDA's trajectories carry them in):
@@ -47,6 +49,7 @@ from services.demo.sim.kinematic_check import SceneCollisionChecker
 from services.demo.sim.layout import WorldLayout, pose_matrix
 from services.demo.sim.world import SpawnedWorld, spawn_world
 from services.geometry.motion import wrap_angle
+from services.geometry.transforms import base_matrix, base_of_matrix
 from services.packaging.episodes import (
     BASE_POSE_NAMES,
     BASE_TWIST_NAMES,
@@ -54,6 +57,7 @@ from services.packaging.episodes import (
     environment_state,
 )
 from services.planning.source_task import SourceTask
+from services.robots.ik import look_at
 from services.robots.kinematics import ee_pose
 from services.robots.model import Robot
 
@@ -182,8 +186,10 @@ class ClosedLoopEnv:
         goal: DropGoal,
         cfg: EnvConfig | None = None,
         asset_dir: Path | None = None,
+        T_map_world: FloatArray | None = None,
     ):
         self.robot = robot
+        self.T_map_world = np.eye(4) if T_map_world is None else np.asarray(T_map_world, dtype=np.float64)
         self.layout = layout
         self.goal = goal
         self.cfg = cfg or EnvConfig()
@@ -219,6 +225,11 @@ class ClosedLoopEnv:
         # the bin is a static body with world-posed parts: its simulator frame is the recorder's
         self._bin_rest = pose_matrix((bin_.center[0], bin_.center[1], bin_.rim_z / 2), bin_.yaw)
         self._statics = [b for n, b in self.check.world.static.items() if n != "floor"]
+        self._body_names = self.check.world.names_by_id()
+        c, body = self.check.client, self.check.body
+        self._link_names = {-1: p.getBodyInfo(body, physicsClientId=c)[0].decode()}
+        for j in range(p.getNumJoints(body, physicsClientId=c)):
+            self._link_names[j] = p.getJointInfo(body, j, physicsClientId=c)[12].decode()
         self._substeps = max(1, int(round(PHYSICS_HZ / self.cfg.fps)))
         self._reset_called = False
 
@@ -232,8 +243,9 @@ class ClosedLoopEnv:
         drift: DriftConfig | None = None,
     ) -> Observation:
         """Start an episode: task objects at ``placement`` (name -> ``T_world_canon``; objects not named stay
-        at their layout poses), the base at ``start_base``, the joints at ``start_joints`` (the navigation
-        posture generated trajectories start in by default), grippers open. ``seed`` fixes the drift."""
+        at their layout poses), the base at ``start_base``, the joints at ``start_joints`` (by default the
+        navigation posture with the head camera on the object to pick, as generated trajectories start),
+        grippers open. ``seed`` fixes the drift."""
         self.drift = drift or DriftConfig()
         self.rng = np.random.default_rng([7301, seed])
         self.speed_scale = 1.0 + self.drift.base_speed_scale_sigma * float(self.rng.standard_normal())
@@ -259,12 +271,19 @@ class ClosedLoopEnv:
             else:
                 T = self.layout.objects[name].T_world_obj
             self._set_object(name, T)
+        if start_joints is None:
+            q = self.robot.q(self.base, self.joints)
+            q = look_at(
+                self.robot, self.data, q, self.robot.spec.head_camera, self.T_world_sim[self.goal.obj][:3, 3]
+            )
+            self.joints = self.robot.split(q)[1]
         self._record()
         self._reset_called = True
         return self.observe()
 
     def observe(self) -> Observation:
-        base = np.array([*self.odom[:2], float(wrap_angle(self.odom[2]))])
+        odom = base_of_matrix(self.T_map_world @ base_matrix(self.odom))
+        base = np.array([*odom[:2], float(wrap_angle(odom[2]))])
         state = np.concatenate([self.joints, base, [self.grip[a] for a in self.arms]])
         canon = {n: (self.T_world_sim[n] @ np.linalg.inv(self.T_canon_sim[n]))[None] for n in self.objects}
         env = environment_state(self.base[None], canon)[0]
@@ -393,14 +412,16 @@ class ClosedLoopEnv:
         p.resetBasePositionAndOrientation(body, pos, quat, physicsClientId=self.check.client)
 
     # ---- judging ---------------------------------------------------------------------------------------
-    def _penetration(self, bodies: list[int]) -> float:
-        depth = 0.0
+    def _penetration(self, bodies: list[int]) -> tuple[float, str]:
+        """The deepest robot link inside ``bodies`` (m, 0 when none) and "link in body"."""
+        depth, where = 0.0, ""
         for sid in bodies:
             for cp in p.getClosestPoints(
                 self.check.body, sid, distance=0.0, physicsClientId=self.check.client
             ):
-                depth = max(depth, -float(cp[8]))
-        return depth
+                if -float(cp[8]) > depth:
+                    depth, where = -float(cp[8]), f"{self._link_names[cp[3]]} in {self._body_names[sid]}"
+        return depth, where
 
     def _judge(self) -> None:
         st, cfg, goal = self.status, self.cfg, self.goal
@@ -408,18 +429,18 @@ class ClosedLoopEnv:
         for arm in self.arms:
             values.update(self.robot.gripper_joint_values(arm, self.grip[arm]))
         self.check.set_state(self.base, values)
-        depth = self._penetration(self._statics)
+        depth, where = self._penetration(self._statics)
         if depth > cfg.collision_tolerance_m:
-            return self._end(False, "collision", f"a robot link {100 * depth:.1f} cm inside the scene")
+            return self._end(False, "collision", f"{where}: {100 * depth:.1f} cm inside the scene")
         p_obj = self.T_world_sim[goal.obj][:3, 3]  # the simulator's frame: the object's geometric centre
         near = min(float(np.linalg.norm(self._ee(a)[:3, 3] - p_obj)) for a in goal.arms)
         st.stages["reached"] = st.stages["reached"] or near <= cfg.reach_distance_m
         # a hand about to grasp touches the object by design: only a link meeting it away from the hands'
         # grasp zone knocks it
         if goal.obj not in self.attached and goal.obj not in self.free and near > cfg.hand_zone_m:
-            knock = self._penetration([self.check.world.objects[goal.obj]])
+            knock, where = self._penetration([self.check.world.objects[goal.obj]])
             if knock > cfg.knock_tolerance_m:
-                return self._end(False, "knocked", f"a robot link {100 * knock:.1f} cm inside the {goal.obj}")
+                return self._end(False, "knocked", f"{where}: {100 * knock:.1f} cm inside, no hand near it")
         if goal.obj in self.attached:
             st.stages["reached"] = st.stages["grasped"] = True
             to_bin = np.linalg.norm(

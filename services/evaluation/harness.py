@@ -190,15 +190,19 @@ def summarise(
     }
 
 
-def write_episode_video(env: ClosedLoopEnv, path: Path, width: int = 320, height: int = 240) -> Path:
-    """The episode just run, as an H.264 video from behind the robot (every frame at the env's rate)."""
+def write_episode_video(
+    env: ClosedLoopEnv, path: Path, width: int = 320, height: int = 240, max_frames: int = 200
+) -> Path:
+    """The episode just run, as an H.264 video from behind the robot: at most ``max_frames`` frames, evenly
+    spaced (rendering is the cost: tens of ms a frame), played at the rate that keeps the episode's length."""
     from services.rendering.video import CameraVideoWriter, draw_label
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    frames = env.render_trace(width, height)
-    with CameraVideoWriter(path, width, height, env.cfg.fps) as w:
+    every = max(1, -(-len(env.trace) // max_frames))
+    frames = env.render_trace(width, height, every)
+    with CameraVideoWriter(path, width, height, env.cfg.fps / every) as w:
         for k, frame in enumerate(frames):
-            w.add(draw_label(frame, f"t {k / env.cfg.fps:5.1f} s  {env.status.failure or 'success'}"))
+            w.add(draw_label(frame, f"t {k * every / env.cfg.fps:5.1f} s  {env.status.failure or 'success'}"))
     return path
 
 

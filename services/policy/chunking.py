@@ -9,8 +9,10 @@ Observation: the joint positions and gripper closures of ``observation.state`` (
 default: it is in each world's own frame, so it does not carry across worlds) and the whole
 ``observation.environment_state`` (the task objects in the base frame), over the last ``history`` steps
 (the first frame repeated before an episode's start). Target: ``action`` at steps ``t .. t + chunk - 1``
-(the last action repeated past an episode's end). Both are normalised by the training set's mean and
-standard deviation; the loss is L1, as ACT's.
+(the last action repeated past an episode's end), its joint targets relative to the joints at ``t``
+(``relative_joints``: a target a few centimetres away normalises to a fine step, where an absolute target
+would spend the network's precision on the posture itself). Both are normalised by the training set's
+mean and standard deviation; the loss is L1, as ACT's.
 """
 
 from __future__ import annotations
@@ -48,13 +50,25 @@ class PolicyConfig:
     weight_decay: float = 1e-4
     seed: int = 0
     use_base_pose: bool = False
+    ignore: tuple[str, ...] = ()  # environment-state names left out (the yaw of a rotationally symmetric can)
+    relative_joints: bool = True  # joint targets predicted as offsets from the current joints
     ensemble_decay: float = 0.1  # temporal ensembling weight exp(-decay * age in steps) of overlapping chunks
+    temporal_ensemble: bool = True  # False: each step executes the first action of its own chunk
     threads: int = 1
 
 
 def observation_columns(state_names: list[str], use_base_pose: bool) -> list[int]:
     """Indices of the state dimensions the policy observes."""
     return [i for i, n in enumerate(state_names) if use_base_pose or n not in BASE_POSE_NAMES]
+
+
+def joint_columns(state_names: list[str], action_names: list[str]) -> tuple[list[int], list[int]]:
+    """``(action columns, state columns)`` of the joints that are both a state and an action dimension (the
+    joint targets; base twist and grippers are not joint positions)."""
+    state = {n: i for i, n in enumerate(state_names)}
+    pairs = [(i, state[n]) for i, n in enumerate(action_names) if n in state and n not in BASE_POSE_NAMES]
+    pairs = [(a, s) for a, s in pairs if not action_names[a].startswith("gripper_")]
+    return [a for a, _ in pairs], [s for _, s in pairs]
 
 
 class ChunkMLP(nn.Module):
@@ -122,7 +136,7 @@ class TrainedPolicy:
     @staticmethod
     def load(path: Path) -> TrainedPolicy:
         meta = json.loads((Path(path) / "policy.json").read_text())
-        cfg = PolicyConfig(**meta["cfg"])
+        cfg = PolicyConfig(**{**meta["cfg"], "ignore": tuple(meta["cfg"].get("ignore", ()))})
         obs_norm, act_norm = Normaliser.from_json(meta["obs_norm"]), Normaliser.from_json(meta["act_norm"])
         net = ChunkMLP(len(obs_norm.mean), len(act_norm.mean) * cfg.chunk, cfg.hidden, cfg.layers)
         net.load_state_dict(torch.load(Path(path) / "model.pt", weights_only=True))
@@ -139,21 +153,30 @@ class TrainedPolicy:
         )
 
 
-def _frame_features(state: FloatArray, env: FloatArray, cols: list[int]) -> FloatArray:
-    return np.concatenate([state[:, cols], env], axis=1)
+def _frame_features(state: FloatArray, env: FloatArray, cols: list[int], env_cols: list[int]) -> FloatArray:
+    return np.concatenate([state[:, cols], env[:, env_cols]], axis=1)
+
+
+def environment_columns(environment_names: list[str], ignore: tuple[str, ...]) -> list[int]:
+    """Indices of the environment-state dimensions the policy observes."""
+    return [i for i, n in enumerate(environment_names) if n not in ignore]
 
 
 def training_arrays(data: PolicyDataset, cfg: PolicyConfig) -> tuple[FloatArray, FloatArray]:
     """``(X, Y)``: per frame of every episode the observation history (flattened) and the action chunk
     (flattened), as the module docstring says."""
     cols = observation_columns(data.state_names, cfg.use_base_pose)
+    env_cols = environment_columns(data.environment_names, cfg.ignore)
+    a_cols, s_cols = joint_columns(data.state_names, data.action_names)
     xs, ys = [], []
     for ep in data.episodes:
         n = len(ep.state)
-        f = _frame_features(ep.state, ep.environment_state, cols)
+        f = _frame_features(ep.state, ep.environment_state, cols, env_cols)
         t = np.arange(n)
         hist = np.stack([f[np.clip(t - h, 0, n - 1)] for h in range(cfg.history - 1, -1, -1)], axis=1)
         chunk = np.stack([ep.action[np.clip(t + k, 0, n - 1)] for k in range(cfg.chunk)], axis=1)
+        if cfg.relative_joints:
+            chunk[:, :, a_cols] -= ep.state[:, None, s_cols]
         xs.append(hist.reshape(n, -1))
         ys.append(chunk.reshape(n, -1))
     return np.concatenate(xs), np.concatenate(ys)
@@ -219,6 +242,8 @@ class ChunkingPolicy:
     def __init__(self, trained: TrainedPolicy):
         self.trained = trained
         self.cols = observation_columns(trained.state_names, trained.cfg.use_base_pose)
+        self.env_cols = environment_columns(trained.environment_names, trained.cfg.ignore)
+        self.a_cols, self.s_cols = joint_columns(trained.state_names, trained.action_names)
         self.reset()
 
     def check_names(self, state: list[str], action: list[str], environment: list[str]) -> None:
@@ -241,7 +266,7 @@ class ChunkingPolicy:
 
     def act(self, obs: Any) -> FloatArray:
         t = self.trained
-        f = _frame_features(obs.state[None], obs.environment_state[None], self.cols)[0]
+        f = _frame_features(obs.state[None], obs.environment_state[None], self.cols, self.env_cols)[0]
         if not self.history:
             self.history = [f] * t.cfg.history
         self.history = [*self.history[1:], f]
@@ -249,6 +274,11 @@ class ChunkingPolicy:
         with torch.no_grad():
             y = t.net(torch.as_tensor(x[None], dtype=torch.float32)).numpy()[0].astype(np.float64)
         chunk = y.reshape(t.cfg.chunk, -1) * t.act_norm.std + t.act_norm.mean
+        if t.cfg.relative_joints:  # offsets from the joints the chunk was predicted at
+            chunk[:, self.a_cols] += obs.state[self.s_cols]
+        if not t.cfg.temporal_ensemble:
+            self.step += 1
+            return chunk[0]
         self.pending = [(s, c) for s, c in self.pending if self.step - s < t.cfg.chunk] + [(self.step, chunk)]
         ages = np.array([self.step - s for s, _ in self.pending], dtype=np.float64)
         preds = np.stack([c[self.step - s] for s, c in self.pending])
