@@ -201,10 +201,14 @@ def test_odometry_is_reported_in_the_map_frame(robot, script, layout):
         assert not np.allclose(obs.state[nj : nj + 2], script.base[0][:2])  # must fail: the world frame
         # objects are seen from the base, whatever the map frame
         with ClosedLoopEnv(robot, layout, {CAN: np.eye(4), BIN: np.eye(4)}, goal) as plain:
-            np.testing.assert_allclose(plain.reset({}, script.base[0]).environment_state, obs.environment_state)
+            np.testing.assert_allclose(
+                plain.reset({}, script.base[0]).environment_state, obs.environment_state
+            )
         # the default start looks at the can: the head camera's axis points at it
         from services.robots.kinematics import camera_pose
 
-        T_cam = camera_pose(robot, robot.new_data(), robot.q(script.base[0], e.joints), robot.spec.head_camera)
+        T_cam = camera_pose(
+            robot, robot.new_data(), robot.q(script.base[0], e.joints), robot.spec.head_camera
+        )
         to_can = layout.objects[CAN].T_world_obj[:3, 3] - T_cam[:3, 3]
         assert float(T_cam[:3, 2] @ to_can / np.linalg.norm(to_can)) > 0.99

@@ -94,6 +94,7 @@ def test_a_rendered_step_equals_an_independent_render(planned_job: dict) -> None
         _renders(planned_job), key=lambda r: (r["world"] != "sim_layout/1", r["robot"], r["trajectory"])
     )[0]
     spec = TaskSpec.model_validate(planned_job["view"]["spec"])
+
     def plan_of(trajectory: Path) -> tuple[str, str]:
         report = json.loads((trajectory.parent / "plan_report.json").read_text())
         return report["robot"], report["world"]

@@ -331,9 +331,7 @@ def cycloid_approach(
     rejected: Counter[str] = Counter()
     for _ in range(cfg.attempts):
         T_start = {
-            a: sample_cone_cycloid_start(
-                rng, T_target[a], *cfg.start_distance_m, cfg.half_angle_rad, axis[a]
-            )
+            a: sample_cone_cycloid_start(rng, T_target[a], *cfg.start_distance_m, cfg.half_angle_rad, axis[a])
             for a in arms
         }
         length = max(_curve_length(T_start[a], T_target[a], axis[a], cfg) for a in arms)
@@ -342,10 +340,7 @@ def cycloid_approach(
             n = max(2, math.ceil(duration * fps) + 1)
             u = min_jerk(np.arange(n) / (n - 1))
             u[0], u[-1] = 0.0, 1.0
-            poses = {
-                a: cone_cycloid_at(T_start[a], T_target[a], u, axis[a], cfg.density_power)
-                for a in arms
-            }
+            poses = {a: cone_cycloid_at(T_start[a], T_target[a], u, axis[a], cfg.density_power) for a in arms}
             result = _track_backward(robot, data, cfg, q_goal, poses, ik, frame_free)
             if isinstance(result, str):
                 rejected[result] += 1

@@ -120,8 +120,10 @@ def se2_params(C: ArrayLike) -> tuple[float, float, float]:
     Raises :class:`PoseRefineError` when ``C`` moves ``z`` or tilts (it is not an SE(2) correction).
     """
     M = np.asarray(C, dtype=np.float64)
-    if M.shape != (4, 4) or not np.allclose(M[2], [0, 0, 1, 0], atol=1e-9) or not np.allclose(
-        M[:2, 2], 0, atol=1e-9
+    if (
+        M.shape != (4, 4)
+        or not np.allclose(M[2], [0, 0, 1, 0], atol=1e-9)
+        or not np.allclose(M[:2, 2], 0, atol=1e-9)
     ):
         raise PoseRefineError("a planar correction must keep z: rows/columns of z must be those of identity")
     return float(M[0, 3]), float(M[1, 3]), float(np.arctan2(M[1, 0], M[0, 0]))
