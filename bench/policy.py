@@ -20,9 +20,10 @@ as in ``bench/plan.py``).
    (:data:`services.evaluation.env.DRIFT`); up to 2 failure videos per run under ``OUT/videos``.
 
 Last line: one JSON object: ``results[<set>][layout_<L>][none|drift]`` = ``{success_rate, mean_progress,
-stages, failures}``, ``data`` (episodes, frames and data-generation CPU seconds per set), ``training``
-(CPU seconds and first / last loss per set), ``eval_cpu_s``. ``OUT/summary.json`` holds the per-episode
-records too.
+stages, failures}``, ``replay[<set>][layout_<L>]`` (the set's own trajectories executed open loop in the
+house: ``{trajectories, success_rate, failures}``), ``data`` (episodes, frames and data-generation CPU seconds
+per set), ``training`` (CPU seconds and first / last loss per set), ``eval_cpu_s``. ``OUT/summary.json``
+holds the per-episode records too.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import argparse
 import json
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +87,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
+        "--replays", type=int, default=20, help="WANDA trajectories per set and world replayed open loop"
+    )
+    ap.add_argument(
         "--base-pose",
         action="store_true",
         help="the policy observes the base pose too, in each world's map frame (the source world's is the "
@@ -98,10 +103,10 @@ def main() -> None:
     from services.demo.sim.layout import house_layout
     from services.demo.sim.record import load_ground_truth
     from services.evaluation.env import DRIFT, ClosedLoopEnv, DropGoal, EnvConfig
-    from services.evaluation.harness import eval_configurations, evaluate, write_summary
+    from services.evaluation.harness import eval_configurations, evaluate, replay_trajectory, write_summary
     from services.packaging.dataset import write_state_dataset
     from services.planning.source_task import SourceTask
-    from services.planning.trajectory import Trajectory
+    from services.planning.trajectory import Trajectory, TrajectorySegment
     from services.policy.chunking import ChunkingPolicy, PolicyConfig, train_policy
     from services.policy.data import load_episodes
     from services.robots.model import load_robot
@@ -123,7 +128,12 @@ def main() -> None:
     with open_bundle(demo / "bundle") as b:
         grippers = {a: np.asarray(g, dtype=np.float64) for a, g in b.states.grippers.items()}
         n_demo = b.n_frames
-    trajs["demo"] = [demo_path_trajectory(robot, source, gt_dir, grippers, list(range(n_demo)))]
+    demo_traj = demo_path_trajectory(robot, source, gt_dir, grippers, list(range(n_demo)))
+    demo_traj.segments = [  # the demo's own segments (they cover every frame, as a trajectory's must)
+        TrajectorySegment(s.kind, s.start, s.end, s.label, list(s.arms), s.object)  # type: ignore[arg-type]
+        for s in source.segments
+    ]
+    trajs["demo"] = [demo_traj]
     for layout in (0, 1):
         doc = planned(demo, layout, args)
         for side, name in (("off", "wanda_cse_off"), ("on", "wanda_cse_on")):
@@ -173,6 +183,21 @@ def main() -> None:
     # 4: closed-loop evaluation
     T_canon_sim = canonical_to_sim(source, arrays)
     goal = DropGoal.of(source)
+    # the generated trajectories themselves, executed open loop in the true house (the source world's are
+    # mapped from the demo's odometry frame into layout 0): what a policy could at best imitate
+    replay_doc: dict[str, Any] = {}
+    for layout, world in ((0, "source"), (1, "sim_layout/1")):
+        T_world_frame = arrays["T_world_odom"] if layout == 0 else np.eye(4)
+        with ClosedLoopEnv(robot, house_layout(layout, 0), T_canon_sim, goal, EnvConfig(fps=args.fps)) as env:
+            for name in ("wanda_cse_off", "wanda_cse_on"):
+                runs = [t for t in trajs[name] if t.world == world][: args.replays]
+                sts = [replay_trajectory(env, t, source, T_world_frame) for t in runs]
+                replay_doc.setdefault(name, {})[f"layout_{layout}"] = {
+                    "trajectories": len(sts),
+                    "success_rate": round(sum(s.success for s in sts) / max(1, len(sts)), 4),
+                    "failures": dict(Counter(s.failure for s in sts if s.failure)),
+                }
+                log(f"replay {name} layout {layout}: {replay_doc[name][f'layout_{layout}']}")
     drifts = {"none": None, "drift": DRIFT}
     if args.drift != "both":
         drifts = {args.drift: drifts[args.drift]}
@@ -216,6 +241,7 @@ def main() -> None:
             for k in ("steps", "history", "chunk", "hidden", "layers", "use_base_pose", "relative_joints")
         },
         "results": results,
+        "replay": replay_doc,
         "data": data_doc,
         "training": train_doc,
         "eval_cpu_s": round(time.process_time() - t0, 1),

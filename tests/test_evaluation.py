@@ -20,7 +20,7 @@ from services.evaluation.env import (
     EvaluationError,
     Observation,
 )
-from services.evaluation.harness import EvalConfiguration, evaluate, run_episode
+from services.evaluation.harness import ActionReplay, EvalConfiguration, evaluate, run_episode
 from services.geometry.transforms import base_velocities
 from services.robots.model import load_robot
 
@@ -51,24 +51,14 @@ def env(robot, layout):
         yield e
 
 
-class Replay:
-    """The script's actions open loop (the dataset's action layout), then holding the last."""
-
-    def __init__(self, robot, base, joints, grippers):
-        self.joints, self.grippers = joints, grippers
-        self.twist = base_velocities(base, FPS)
-        self.arms = sorted(robot.spec.arms)
-        self.k = 0
-
-    def reset(self) -> None:
-        self.k = 0
-
-    def act(self, obs: Observation) -> np.ndarray:
-        n = len(self.joints)
-        j = min(self.k + 1, n - 1)
-        twist = self.twist[self.k] if self.k < n - 1 else np.zeros(3)
-        self.k += 1
-        return np.concatenate([self.joints[j], twist, [self.grippers[a][j] for a in self.arms]])
+def script_replay(robot, base, joints, grippers) -> ActionReplay:
+    """The script's actions open loop, laid out as a dataset's (next joints, base twist, next closures)."""
+    nxt = np.minimum(np.arange(len(joints)) + 1, len(joints) - 1)
+    arms = sorted(robot.spec.arms)
+    actions = np.concatenate(
+        [joints[nxt], base_velocities(base, FPS), np.stack([grippers[a][nxt] for a in arms], axis=1)], axis=1
+    )
+    return ActionReplay(actions, robot.n_joints)
 
 
 def _shifted_base(script, shift_m: float, before_segment: int) -> np.ndarray:
@@ -90,7 +80,7 @@ def _start(script) -> EvalConfiguration:
 def test_the_recorded_demo_replayed_succeeds(robot, script, env):
     st = run_episode(
         env,
-        Replay(robot, script.base, script.joints, script.grippers),
+        script_replay(robot, script.base, script.joints, script.grippers),
         _start(script),
         None,
         script.joints[0],
@@ -105,7 +95,11 @@ def test_a_drop_30cm_short_of_the_bin_fails(robot, script, env):
     drop = len(script.segments) - 1  # the last contact: hand over the bin, open
     base = _shifted_base(script, -0.30, drop)
     st = run_episode(
-        env, Replay(robot, base, script.joints, script.grippers), _start(script), None, script.joints[0]
+        env,
+        script_replay(robot, base, script.joints, script.grippers),
+        _start(script),
+        None,
+        script.joints[0],
     )
     assert not st.success
     assert st.failure == "dropped_outside"
@@ -119,7 +113,11 @@ def test_a_gripper_closed_away_from_the_can_grasps_nothing(robot, script, env):
     grasp = next(i for i, s in enumerate(script.segments) if s.kind == "contact")
     base = _shifted_base(script, -0.20, grasp)
     st = run_episode(
-        env, Replay(robot, base, script.joints, script.grippers), _start(script), None, script.joints[0]
+        env,
+        script_replay(robot, base, script.joints, script.grippers),
+        _start(script),
+        None,
+        script.joints[0],
     )
     assert not st.success
     assert not st.stages["grasped"]
@@ -130,7 +128,11 @@ def test_driving_into_the_table_is_a_collision(robot, script, env):
     grasp = next(i for i, s in enumerate(script.segments) if s.kind == "contact")
     base = _shifted_base(script, 0.45, grasp)  # 45 cm on: the base runs into the dining table
     st = run_episode(
-        env, Replay(robot, base, script.joints, script.grippers), _start(script), None, script.joints[0]
+        env,
+        script_replay(robot, base, script.joints, script.grippers),
+        _start(script),
+        None,
+        script.joints[0],
     )
     assert st.failure == "collision", st
     assert "in dining_table" in st.detail and "inside the scene" in st.detail
@@ -156,7 +158,11 @@ def test_runs_are_deterministic_per_seed_with_drift(robot, script, env):
     def trace(seed: int) -> np.ndarray:
         conf = EvalConfiguration(0, {}, script.base[0], seed)
         run_episode(
-            env, Replay(robot, script.base, script.joints, script.grippers), conf, DRIFT, script.joints[0]
+            env,
+            script_replay(robot, script.base, script.joints, script.grippers),
+            conf,
+            DRIFT,
+            script.joints[0],
         )
         return np.array([np.concatenate([t["base"], t["joints"]]) for t in env.trace])
 
@@ -172,7 +178,13 @@ def test_evaluate_summarises_and_writes_failure_videos(robot, script, env, tmp_p
     base = _shifted_base(script, -0.30, len(script.segments) - 1)
     confs = [_start(script)]
     summary = evaluate(
-        env, Replay(robot, base, script.joints, script.grippers), confs, None, tmp_path, 1, script.joints[0]
+        env,
+        script_replay(robot, base, script.joints, script.grippers),
+        confs,
+        None,
+        tmp_path,
+        1,
+        script.joints[0],
     )
     assert summary["episodes"] == 1 and summary["success_rate"] == 0.0
     assert summary["failures"] == {"dropped_outside": 1}
@@ -212,3 +224,35 @@ def test_odometry_is_reported_in_the_map_frame(robot, script, layout):
         )
         to_can = layout.objects[CAN].T_world_obj[:3, 3] - T_cam[:3, 3]
         assert float(T_cam[:3, 2] @ to_can / np.linalg.norm(to_can)) > 0.99
+
+
+def test_a_planned_trajectory_replays_from_its_own_placement(robot, layout, script, env):
+    from services.demo.sim.script_task import script_source_task
+    from services.evaluation.harness import replay_trajectory
+    from services.planning.trajectory import Trajectory, TrajectorySegment
+
+    source = script_source_task(script, layout, robot, "drop_trash")
+    objects = {CAN: script.object_poses[CAN], BIN: script.object_poses[BIN]}
+    n = script.n_frames
+    traj = Trajectory(
+        robot.id,
+        "sim_layout/0",
+        FPS,
+        0,
+        list(robot.joint_names),
+        script.base,
+        script.joints,
+        dict(script.grippers),
+        objects,
+        {k: np.zeros(n, dtype=bool) for k in objects},
+        {},
+        [TrajectorySegment("navigation", 0, n, "all")],
+        placement={str(k): objects[c.object][0].tolist() for k, c in enumerate(source.contacts)},
+    )
+    assert replay_trajectory(env, traj, source).success
+    # must fail: the same motion with the can placed 20 cm away closes the hand on air
+    T = np.asarray(traj.placement["0"])
+    T[0, 3] += 0.20
+    traj.placement = {**traj.placement, "0": T.tolist()}
+    st = replay_trajectory(env, traj, source)
+    assert not st.success and not st.stages["grasped"]

@@ -33,7 +33,10 @@ from services.evaluation.env import (
     EpisodeStatus,
     Observation,
 )
+from services.geometry.transforms import base_matrix, base_of_matrix
+from services.packaging.episodes import episode_from_trajectory
 from services.planning.source_task import SourceTask
+from services.planning.trajectory import Trajectory, resample
 from services.robots.model import Robot
 
 log = logging.getLogger(__name__)
@@ -107,6 +110,41 @@ def eval_configurations(
             )
         )
     return out
+
+
+class ActionReplay:
+    """A "policy" that plays recorded actions (N, A) open loop, then holds: the last joint targets and
+    closures, the base at rest."""
+
+    def __init__(self, actions: FloatArray, n_joints: int):
+        self.actions = np.asarray(actions, dtype=np.float64)
+        self.n_joints = n_joints
+        self.k = 0
+
+    def reset(self) -> None:
+        self.k = 0
+
+    def act(self, obs: Observation) -> FloatArray:
+        a = self.actions[min(self.k, len(self.actions) - 1)].copy()
+        if self.k >= len(self.actions) - 1:
+            a[self.n_joints : self.n_joints + 3] = 0.0
+        self.k += 1
+        return a
+
+
+def replay_trajectory(
+    env: ClosedLoopEnv, traj: Trajectory, source: SourceTask, T_world_frame: FloatArray | None = None
+) -> EpisodeStatus:
+    """Execute a planned trajectory's actions open loop in the simulated house, from its own placement and
+    start: does what WANDA generated work in the true world? ``T_world_frame`` maps the trajectory's world
+    frame into the layout's (a source world's is the demo's odometry frame, ``T_world_odom``)."""
+    T = np.eye(4) if T_world_frame is None else np.asarray(T_world_frame, dtype=np.float64)
+    t = resample(traj, env.cfg.fps)
+    ep = episode_from_trajectory(t, {}, source.instruction)
+    placement = {source.contacts[int(k)].object: T @ np.asarray(P) for k, P in t.placement.items()}
+    conf = EvalConfiguration(0, placement, base_of_matrix(T @ base_matrix(t.base[0])), 0)
+    actions = np.asarray(ep.action, dtype=np.float64)
+    return run_episode(env, ActionReplay(actions, env.robot.n_joints), conf, None, t.joints[0])
 
 
 @dataclass
