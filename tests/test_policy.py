@@ -170,3 +170,56 @@ def test_a_task_without_a_drop_is_refused(robot):
     script = TASK_SCRIPTS["bimanual_box"](layout, robot, FPS, np.random.default_rng([101, 0]))
     with pytest.raises(EvaluationError, match="pick-and-drop"):
         DropGoal.of(script_source_task(script, layout, robot, "bimanual_box"))
+
+
+def test_chunk_execution_modes():
+    import torch
+
+    from services.policy.chunking import Normaliser, TrainedPolicy
+
+    class Counting(torch.nn.Module):
+        """Predicts the chunk (call, call + 1, ...): which prediction an action came from is readable."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.calls = 0
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            self.calls += 1
+            return torch.arange(self.calls, self.calls + 4, dtype=torch.float32)[None]
+
+    def policy(execution: str) -> tuple[ChunkingPolicy, Counting]:
+        net = Counting()
+        cfg = PolicyConfig(history=1, chunk=4, relative_joints=False, execution=execution)
+        one = Normaliser(np.zeros(1), np.ones(1))
+        trained = TrainedPolicy(cfg, net, ["j"], ["a"], ["e"], Normaliser(np.zeros(2), np.ones(2)), one)  # type: ignore[arg-type]
+        return ChunkingPolicy(trained), net
+
+    class Obs:
+        state, environment_state, t = np.zeros(1), np.zeros(1), 0.0
+
+    # commit: one prediction per 4 steps, played open loop
+    p, net = policy("commit")
+    assert [float(p.act(Obs)[0]) for _ in range(6)] == [1, 2, 3, 4, 2, 3]
+    assert net.calls == 2
+    # newest: a prediction every step, its first action
+    p, net = policy("newest")
+    assert [float(p.act(Obs)[0]) for _ in range(3)] == [1, 2, 3] and net.calls == 3
+    # ensemble: step 1 averages chunk 1's second action (2) and chunk 2's first (2), the oldest weighted most
+    p, net = policy("ensemble")
+    a = [float(p.act(Obs)[0]) for _ in range(2)]
+    assert a[0] == 1.0 and a[1] == 2.0
+
+    # ... and where the chunks disagree, the oldest counts most: chunk k predicts 10 k for every step
+    class Constant(Counting):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            self.calls += 1
+            return torch.full((1, 4), 10.0 * self.calls)
+
+    p, _ = policy("ensemble")
+    p.trained.net = Constant()  # type: ignore[assignment]
+    for _ in range(3):
+        last = float(p.act(Obs)[0])
+    w = np.exp(-0.1 * np.array([0.0, 1.0, 2.0]))  # chunks 1 (oldest), 2, 3 for step 2
+    assert last == pytest.approx(float(w @ [10.0, 20.0, 30.0] / w.sum()))
+    assert last < 20.0  # must fail for a plain mean or the newest chunk

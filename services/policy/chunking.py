@@ -51,9 +51,14 @@ class PolicyConfig:
     seed: int = 0
     use_base_pose: bool = False
     ignore: tuple[str, ...] = ()  # environment-state names left out (the yaw of a rotationally symmetric can)
+    use_time: bool = False  # observe the time since the episode's start (breaks ties between waits and moves)
     relative_joints: bool = True  # joint targets predicted as offsets from the current joints
     ensemble_decay: float = 0.1  # temporal ensembling weight exp(-decay * age in steps) of overlapping chunks
-    temporal_ensemble: bool = True  # False: each step executes the first action of its own chunk
+    # how chunks are executed: "ensemble" (a chunk every step, the overlapping predictions averaged: ACT's
+    # temporal ensembling), "newest" (a chunk every step, its first action) or "commit" (a chunk every
+    # ``chunk`` steps, played open loop: ACT without ensembling; a policy stopped at a waypoint re-predicts
+    # "wait, then go" from the same state every step under the other two and may never go)
+    execution: str = "ensemble"
     threads: int = 1
 
 
@@ -153,8 +158,16 @@ class TrainedPolicy:
         )
 
 
-def _frame_features(state: FloatArray, env: FloatArray, cols: list[int], env_cols: list[int]) -> FloatArray:
-    return np.concatenate([state[:, cols], env[:, env_cols]], axis=1)
+TIME_SCALE_S = 60.0  # the time feature is t / TIME_SCALE_S
+
+
+def _frame_features(
+    state: FloatArray, env: FloatArray, cols: list[int], env_cols: list[int], t: FloatArray | None = None
+) -> FloatArray:
+    parts = [state[:, cols], env[:, env_cols]]
+    if t is not None:
+        parts.append(np.asarray(t, dtype=np.float64).reshape(-1, 1) / TIME_SCALE_S)
+    return np.concatenate(parts, axis=1)
 
 
 def environment_columns(environment_names: list[str], ignore: tuple[str, ...]) -> list[int]:
@@ -171,8 +184,10 @@ def training_arrays(data: PolicyDataset, cfg: PolicyConfig) -> tuple[FloatArray,
     xs, ys = [], []
     for ep in data.episodes:
         n = len(ep.state)
-        f = _frame_features(ep.state, ep.environment_state, cols, env_cols)
         t = np.arange(n)
+        f = _frame_features(
+            ep.state, ep.environment_state, cols, env_cols, t / data.fps if cfg.use_time else None
+        )
         hist = np.stack([f[np.clip(t - h, 0, n - 1)] for h in range(cfg.history - 1, -1, -1)], axis=1)
         chunk = np.stack([ep.action[np.clip(t + k, 0, n - 1)] for k in range(cfg.chunk)], axis=1)
         if cfg.relative_joints:
@@ -266,17 +281,18 @@ class ChunkingPolicy:
 
     def act(self, obs: Any) -> FloatArray:
         t = self.trained
-        f = _frame_features(obs.state[None], obs.environment_state[None], self.cols, self.env_cols)[0]
+        tm = np.array([obs.t]) if t.cfg.use_time else None
+        f = _frame_features(obs.state[None], obs.environment_state[None], self.cols, self.env_cols, tm)[0]
         if not self.history:
             self.history = [f] * t.cfg.history
         self.history = [*self.history[1:], f]
-        x = (np.concatenate(self.history) - t.obs_norm.mean) / t.obs_norm.std
-        with torch.no_grad():
-            y = t.net(torch.as_tensor(x[None], dtype=torch.float32)).numpy()[0].astype(np.float64)
-        chunk = y.reshape(t.cfg.chunk, -1) * t.act_norm.std + t.act_norm.mean
-        if t.cfg.relative_joints:  # offsets from the joints the chunk was predicted at
-            chunk[:, self.a_cols] += obs.state[self.s_cols]
-        if not t.cfg.temporal_ensemble:
+        if t.cfg.execution == "commit" and self.pending and self.step - self.pending[-1][0] < t.cfg.chunk:
+            s, chunk = self.pending[-1]
+            self.step += 1
+            return chunk[self.step - 1 - s]
+        chunk = self._predict(obs)
+        if t.cfg.execution in ("newest", "commit"):
+            self.pending = [(self.step, chunk)]
             self.step += 1
             return chunk[0]
         self.pending = [(s, c) for s, c in self.pending if self.step - s < t.cfg.chunk] + [(self.step, chunk)]
@@ -286,3 +302,14 @@ class ChunkingPolicy:
         w = np.exp(-t.cfg.ensemble_decay * (ages.max() - ages))
         self.step += 1
         return (w[:, None] * preds).sum(axis=0) / w.sum()
+
+    def _predict(self, obs: Any) -> FloatArray:
+        """The (chunk, A) actions predicted from the current history."""
+        t = self.trained
+        x = (np.concatenate(self.history) - t.obs_norm.mean) / t.obs_norm.std
+        with torch.no_grad():
+            y = t.net(torch.as_tensor(x[None], dtype=torch.float32)).numpy()[0].astype(np.float64)
+        chunk = y.reshape(t.cfg.chunk, -1) * t.act_norm.std + t.act_norm.mean
+        if t.cfg.relative_joints:  # offsets from the joints the chunk was predicted at
+            chunk[:, self.a_cols] += obs.state[self.s_cols]
+        return chunk
