@@ -87,6 +87,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
+        "--reuse-policies", action="store_true", help="load the policies OUT/policies/<set> of an earlier run"
+    )
+    ap.add_argument(
         "--replays", type=int, default=20, help="WANDA trajectories per set and world replayed open loop"
     )
     ap.add_argument(
@@ -107,7 +110,7 @@ def main() -> None:
     from services.packaging.dataset import write_state_dataset
     from services.planning.source_task import SourceTask
     from services.planning.trajectory import Trajectory, TrajectorySegment
-    from services.policy.chunking import ChunkingPolicy, PolicyConfig, train_policy
+    from services.policy.chunking import ChunkingPolicy, PolicyConfig, TrainedPolicy, train_policy
     from services.policy.data import load_episodes
     from services.robots.model import load_robot
 
@@ -171,8 +174,13 @@ def main() -> None:
             if "000/" in msg:  # every 1000 steps
                 log(f"train {set_name}: {msg}")
 
-        trained = train_policy(data, pcfg, log=progress)
-        trained.save(out / "policies" / name)
+        saved = out / "policies" / name
+        if args.reuse_policies and (saved / "policy.json").exists():
+            trained = TrainedPolicy.load(saved)
+            log(f"train {name}: reusing {saved}")
+        else:
+            trained = train_policy(data, pcfg, log=progress)
+            trained.save(saved)
         policies[name] = ChunkingPolicy(trained)
         train_doc[name] = {
             "cpu_s": round(trained.train_cpu_s, 1),

@@ -250,9 +250,8 @@ def test_a_planned_trajectory_replays_from_its_own_placement(robot, layout, scri
         placement={str(k): objects[c.object][0].tolist() for k, c in enumerate(source.contacts)},
     )
     assert replay_trajectory(env, traj, source).success
-    # must fail: the same motion with the can placed 20 cm away closes the hand on air
-    T = np.asarray(traj.placement["0"])
-    T[0, 3] += 0.20
-    traj.placement = {**traj.placement, "0": T.tolist()}
+    # must fail: the same motion with the can 20 cm away closes the hand on air
+    traj.objects[CAN] = traj.objects[CAN].copy()
+    traj.objects[CAN][:, 0, 3] += 0.20
     st = replay_trajectory(env, traj, source)
     assert not st.success and not st.stages["grasped"]

@@ -135,13 +135,16 @@ class ActionReplay:
 def replay_trajectory(
     env: ClosedLoopEnv, traj: Trajectory, source: SourceTask, T_world_frame: FloatArray | None = None
 ) -> EpisodeStatus:
-    """Execute a planned trajectory's actions open loop in the simulated house, from its own placement and
-    start: does what WANDA generated work in the true world? ``T_world_frame`` maps the trajectory's world
-    frame into the layout's (a source world's is the demo's odometry frame, ``T_world_odom``)."""
+    """Execute a planned trajectory's actions open loop in the simulated house, from its own first frame
+    (objects where the trajectory has them then: Corrective State Expansion may have moved an object off the
+    configured placement) and start: does what WANDA generated work in the true world? ``T_world_frame`` maps
+    the trajectory's world frame into the layout's (a source world's is the demo's odometry frame,
+    ``T_world_odom``)."""
     T = np.eye(4) if T_world_frame is None else np.asarray(T_world_frame, dtype=np.float64)
     t = resample(traj, env.cfg.fps)
     ep = episode_from_trajectory(t, {}, source.instruction)
-    placement = {source.contacts[int(k)].object: T @ np.asarray(P) for k, P in t.placement.items()}
+    task_objects = {c.object for c in source.contacts}
+    placement = {name: T @ poses[0] for name, poses in t.objects.items() if name in task_objects}
     conf = EvalConfiguration(0, placement, base_of_matrix(T @ base_matrix(t.base[0])), 0)
     actions = np.asarray(ep.action, dtype=np.float64)
     return run_episode(env, ActionReplay(actions, env.robot.n_joints), conf, None, t.joints[0])
