@@ -212,7 +212,7 @@ def main() -> None:
     results: dict[str, Any] = {name: {} for name in policies}
     per_episode: dict[str, Any] = {}
     t0 = time.process_time()
-    for layout in args.layouts:
+    for layout in args.layouts if args.configs > 0 else []:  # --configs 0: replays only
         confs = eval_configurations(source, robot, layout, args.configs, args.seed + 1000)
         log(f"layout {layout}: {len(confs)} test configurations")
         # the source world (planned in the demo's odometry frame) stands for layout 0

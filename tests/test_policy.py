@@ -192,7 +192,8 @@ def test_chunk_execution_modes():
         net = Counting()
         cfg = PolicyConfig(history=1, chunk=4, relative_joints=False, execution=execution)
         one = Normaliser(np.zeros(1), np.ones(1))
-        trained = TrainedPolicy(cfg, net, ["j"], ["a"], ["e"], Normaliser(np.zeros(2), np.ones(2)), one)  # type: ignore[arg-type]
+        obs = Normaliser(np.zeros(2), np.ones(2))
+        trained = TrainedPolicy(cfg, net, ["j"], ["a"], ["e"], obs, one, "tiago_dual")  # type: ignore[arg-type]
         return ChunkingPolicy(trained), net
 
     class Obs:
@@ -223,3 +224,28 @@ def test_chunk_execution_modes():
     w = np.exp(-0.1 * np.array([0.0, 1.0, 2.0]))  # chunks 1 (oldest), 2, 3 for step 2
     assert last == pytest.approx(float(w @ [10.0, 20.0, 30.0] / w.sum()))
     assert last < 20.0  # must fail for a plain mean or the newest chunk
+
+
+def test_hand_features_are_the_hands_and_the_objects_offsets_in_the_base_frame(robot, demo_trajectory):
+    from services.policy.chunking import Features
+    from services.robots.kinematics import ee_pose
+
+    traj = demo_trajectory
+    k = 210  # the can is held (lifted, before the carry): it sits at the right hand
+    names = [*robot.joint_names, "base_x", "base_y", "base_yaw", "gripper_left", "gripper_right"]
+    env_names = environment_names([BIN, CAN])
+    state = np.concatenate([traj.joints[k], traj.base[k], [0.0, 1.0]])[None]
+    env = environment_state(traj.base[k : k + 1], {n: T[k : k + 1] for n, T in traj.objects.items()})
+    cfg = PolicyConfig(hand_features=True, ignore=("cola_can_cos_yaw", "cola_can_sin_yaw"))
+    f = Features(cfg, names, env_names, robot.id)(state, env, np.array([0.0]))[0]
+    right = ee_pose(robot, robot.new_data(), robot.q((0.0, 0.0, 0.0), traj.joints[k]), "right")[:3, 3]
+    # layout: joints, grippers (base pose left out), 8 environment dims, hands (left, right), offsets
+    n0 = robot.n_joints + 2 + 8
+    np.testing.assert_allclose(f[n0 + 3 : n0 + 6], right, atol=1e-9)
+    can = env[0, [env_names.index(f"{CAN}_{a}") for a in "xyz"]]
+    offsets = f[n0 + 6 :].reshape(2, 2, 3)  # objects (bin, can) x hands (left, right)
+    np.testing.assert_allclose(offsets[1, 1], can - right, atol=1e-9)
+    assert np.linalg.norm(offsets[1, 1]) < 0.08  # held: the can is at the right hand
+    # must fail: the hand in the world frame is not the base-frame one
+    world = ee_pose(robot, robot.new_data(), robot.q(traj.base[k], traj.joints[k]), "right")[:3, 3]
+    assert not np.allclose(f[n0 + 3 : n0 + 6], world, atol=0.05)

@@ -52,6 +52,9 @@ class PolicyConfig:
     use_base_pose: bool = False
     ignore: tuple[str, ...] = ()  # environment-state names left out (the yaw of a rotationally symmetric can)
     use_time: bool = False  # observe the time since the episode's start (breaks ties between waits and moves)
+    # observe each hand's position in the base frame and each object's offset from it (forward kinematics of
+    # the observed joints: the quantity a grasp depends on, which an MLP finds hard to derive from joints)
+    hand_features: bool = False
     relative_joints: bool = True  # joint targets predicted as offsets from the current joints
     ensemble_decay: float = 0.1  # temporal ensembling weight exp(-decay * age in steps) of overlapping chunks
     # how chunks are executed: "ensemble" (a chunk every step, the overlapping predictions averaged: ACT's
@@ -119,6 +122,7 @@ class TrainedPolicy:
     environment_names: list[str]
     obs_norm: Normaliser
     act_norm: Normaliser
+    robot_id: str
     losses: list[float] = field(default_factory=list)  # mean training loss per logged block
     train_cpu_s: float = 0.0
 
@@ -133,6 +137,7 @@ class TrainedPolicy:
             "environment_names": self.environment_names,
             "obs_norm": self.obs_norm.to_json(),
             "act_norm": self.act_norm.to_json(),
+            "robot_id": self.robot_id,
             "losses": self.losses,
             "train_cpu_s": self.train_cpu_s,
         }
@@ -153,6 +158,7 @@ class TrainedPolicy:
             meta["environment_names"],
             obs_norm,
             act_norm,
+            meta["robot_id"],
             meta["losses"],
             meta["train_cpu_s"],
         )
@@ -161,13 +167,52 @@ class TrainedPolicy:
 TIME_SCALE_S = 60.0  # the time feature is t / TIME_SCALE_S
 
 
-def _frame_features(
-    state: FloatArray, env: FloatArray, cols: list[int], env_cols: list[int], t: FloatArray | None = None
-) -> FloatArray:
-    parts = [state[:, cols], env[:, env_cols]]
-    if t is not None:
-        parts.append(np.asarray(t, dtype=np.float64).reshape(-1, 1) / TIME_SCALE_S)
-    return np.concatenate(parts, axis=1)
+class Features:
+    """The per-frame observation features of a policy (module docstring), from the dataset's vectors."""
+
+    def __init__(
+        self, cfg: PolicyConfig, state_names: list[str], environment_names: list[str], robot_id: str
+    ):
+        self.cfg = cfg
+        self.cols = observation_columns(state_names, cfg.use_base_pose)
+        self.env_cols = environment_columns(environment_names, cfg.ignore)
+        if cfg.hand_features:
+            from services.robots.model import load_robot
+
+            self.robot = load_robot(robot_id)
+            self.data = self.robot.new_data()
+            missing = [j for j in self.robot.joint_names if j not in state_names]
+            if missing:
+                raise PolicyDataError(f"hand features need the joints {missing} in the state")
+            self.joint_cols = [state_names.index(j) for j in self.robot.joint_names]
+            self.obj_cols = [
+                [environment_names.index(f"{n[:-2]}_{a}") for a in "xyz"]
+                for n in environment_names
+                if n.endswith("_x")
+            ]
+
+    def __call__(self, state: FloatArray, env: FloatArray, t: FloatArray | None = None) -> FloatArray:
+        parts = [state[:, self.cols], env[:, self.env_cols]]
+        if self.cfg.use_time:
+            assert t is not None
+            parts.append(np.asarray(t, dtype=np.float64).reshape(-1, 1) / TIME_SCALE_S)
+        if self.cfg.hand_features:
+            from services.robots.kinematics import ee_pose
+
+            r = self.robot
+            hands = np.stack(
+                [
+                    [
+                        ee_pose(r, self.data, r.q((0.0, 0.0, 0.0), q[self.joint_cols]), arm)[:3, 3]
+                        for arm in sorted(r.spec.arms)
+                    ]
+                    for q in state
+                ]
+            )  # (N, arms, 3) in the base frame
+            parts.append(hands.reshape(len(state), -1))
+            for cols in self.obj_cols:
+                parts.append((env[:, None, cols] - hands).reshape(len(state), -1))
+        return np.concatenate(parts, axis=1)
 
 
 def environment_columns(environment_names: list[str], ignore: tuple[str, ...]) -> list[int]:
@@ -175,19 +220,18 @@ def environment_columns(environment_names: list[str], ignore: tuple[str, ...]) -
     return [i for i, n in enumerate(environment_names) if n not in ignore]
 
 
-def training_arrays(data: PolicyDataset, cfg: PolicyConfig) -> tuple[FloatArray, FloatArray]:
+def training_arrays(
+    data: PolicyDataset, cfg: PolicyConfig, robot_id: str = "tiago_dual"
+) -> tuple[FloatArray, FloatArray]:
     """``(X, Y)``: per frame of every episode the observation history (flattened) and the action chunk
     (flattened), as the module docstring says."""
-    cols = observation_columns(data.state_names, cfg.use_base_pose)
-    env_cols = environment_columns(data.environment_names, cfg.ignore)
+    features = Features(cfg, data.state_names, data.environment_names, robot_id)
     a_cols, s_cols = joint_columns(data.state_names, data.action_names)
     xs, ys = [], []
     for ep in data.episodes:
         n = len(ep.state)
         t = np.arange(n)
-        f = _frame_features(
-            ep.state, ep.environment_state, cols, env_cols, t / data.fps if cfg.use_time else None
-        )
+        f = features(ep.state, ep.environment_state, t / data.fps)
         hist = np.stack([f[np.clip(t - h, 0, n - 1)] for h in range(cfg.history - 1, -1, -1)], axis=1)
         chunk = np.stack([ep.action[np.clip(t + k, 0, n - 1)] for k in range(cfg.chunk)], axis=1)
         if cfg.relative_joints:
@@ -198,16 +242,20 @@ def training_arrays(data: PolicyDataset, cfg: PolicyConfig) -> tuple[FloatArray,
 
 
 def train_policy(
-    data: PolicyDataset, cfg: PolicyConfig | None = None, log: Callable[[str], None] | None = None
+    data: PolicyDataset,
+    cfg: PolicyConfig | None = None,
+    log: Callable[[str], None] | None = None,
+    robot_id: str = "tiago_dual",
 ) -> TrainedPolicy:
-    """Behaviour cloning of ``data`` (module docstring), deterministic per ``cfg.seed`` on the CPU."""
+    """Behaviour cloning of ``data`` (recorded by ``robot_id``; module docstring), deterministic per
+    ``cfg.seed`` on the CPU."""
     cfg = cfg or PolicyConfig()
     if not data.episodes:
         raise PolicyDataError("no episodes to train on")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
-    X, Y = training_arrays(data, cfg)
+    X, Y = training_arrays(data, cfg, robot_id)
     # the observation normaliser is per frame feature (repeated over the history), the action's per dimension
     n_feat = X.shape[1] // cfg.history
     frame_norm = Normaliser.fit(X[:, -n_feat:])
@@ -245,6 +293,7 @@ def train_policy(
         data.environment_names,
         obs_norm,
         act_norm,
+        robot_id,
         losses,
         time.process_time() - t0,
     )
@@ -256,8 +305,9 @@ class ChunkingPolicy:
 
     def __init__(self, trained: TrainedPolicy):
         self.trained = trained
-        self.cols = observation_columns(trained.state_names, trained.cfg.use_base_pose)
-        self.env_cols = environment_columns(trained.environment_names, trained.cfg.ignore)
+        self.features = Features(
+            trained.cfg, trained.state_names, trained.environment_names, trained.robot_id
+        )
         self.a_cols, self.s_cols = joint_columns(trained.state_names, trained.action_names)
         self.reset()
 
@@ -281,8 +331,7 @@ class ChunkingPolicy:
 
     def act(self, obs: Any) -> FloatArray:
         t = self.trained
-        tm = np.array([obs.t]) if t.cfg.use_time else None
-        f = _frame_features(obs.state[None], obs.environment_state[None], self.cols, self.env_cols, tm)[0]
+        f = self.features(obs.state[None], obs.environment_state[None], np.array([obs.t]))[0]
         if not self.history:
             self.history = [f] * t.cfg.history
         self.history = [*self.history[1:], f]
