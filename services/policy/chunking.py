@@ -21,7 +21,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -146,7 +146,10 @@ class TrainedPolicy:
     @staticmethod
     def load(path: Path) -> TrainedPolicy:
         meta = json.loads((Path(path) / "policy.json").read_text())
-        cfg = PolicyConfig(**{**meta["cfg"], "ignore": tuple(meta["cfg"].get("ignore", ()))})
+        # a setting an older version saved and later dropped is left out
+        known = {f.name for f in fields(PolicyConfig)}
+        saved = {k: v for k, v in meta["cfg"].items() if k in known}
+        cfg = PolicyConfig(**{**saved, "ignore": tuple(saved.get("ignore", ()))})
         obs_norm, act_norm = Normaliser.from_json(meta["obs_norm"]), Normaliser.from_json(meta["act_norm"])
         net = ChunkMLP(len(obs_norm.mean), len(act_norm.mean) * cfg.chunk, cfg.hidden, cfg.layers)
         net.load_state_dict(torch.load(Path(path) / "model.pt", weights_only=True))
