@@ -263,6 +263,7 @@ class ClosedLoopEnv:
         self.status = EpisodeStatus()
         self.trace: list[dict[str, Any]] = []
         self.T_world_sim: dict[str, FloatArray] = {}
+        self.world.reset_objects()  # the house's other objects too: physics ran while the last can fell
         for name in self.objects:
             if name in placement:
                 T = np.asarray(placement[name], dtype=np.float64) @ self.T_canon_sim[name]
