@@ -23,6 +23,7 @@ from services.evaluation.env import (
 from services.evaluation.harness import ActionReplay, EvalConfiguration, evaluate, run_episode
 from services.geometry.transforms import base_velocities
 from services.robots.model import load_robot
+from tests.drop_trash_sim import script_trajectory
 
 FPS = 10.0
 
@@ -73,18 +74,23 @@ def _shifted_base(script, shift_m: float, before_segment: int) -> np.ndarray:
     return base
 
 
+def _replay(env, robot, script, base):
+    """The script's joints and grippers with ``base``'s drive, from the script's start."""
+    return run_episode(
+        env,
+        script_replay(robot, base, script.joints, script.grippers),
+        _start(script),
+        None,
+        script.joints[0],
+    )
+
+
 def _start(script) -> EvalConfiguration:
     return EvalConfiguration(0, {}, script.base[0], seed=0)
 
 
 def test_the_recorded_demo_replayed_succeeds(robot, script, env):
-    st = run_episode(
-        env,
-        script_replay(robot, script.base, script.joints, script.grippers),
-        _start(script),
-        None,
-        script.joints[0],
-    )
+    st = _replay(env, robot, script, script.base)
     assert st.success, st
     assert st.stages == {"reached": True, "grasped": True, "carried": True, "dropped_in": True}
     assert st.progress == 1.0
@@ -94,13 +100,7 @@ def test_the_recorded_demo_replayed_succeeds(robot, script, env):
 def test_a_drop_30cm_short_of_the_bin_fails(robot, script, env):
     drop = len(script.segments) - 1  # the last contact: hand over the bin, open
     base = _shifted_base(script, -0.30, drop)
-    st = run_episode(
-        env,
-        script_replay(robot, base, script.joints, script.grippers),
-        _start(script),
-        None,
-        script.joints[0],
-    )
+    st = _replay(env, robot, script, base)
     assert not st.success
     assert st.failure == "dropped_outside"
     assert st.stages["grasped"] and not st.stages["dropped_in"]
@@ -112,13 +112,7 @@ def test_a_gripper_closed_away_from_the_can_grasps_nothing(robot, script, env):
     # the whole approach 20 cm short: the hand closes 20 cm before the can
     grasp = next(i for i, s in enumerate(script.segments) if s.kind == "contact")
     base = _shifted_base(script, -0.20, grasp)
-    st = run_episode(
-        env,
-        script_replay(robot, base, script.joints, script.grippers),
-        _start(script),
-        None,
-        script.joints[0],
-    )
+    st = _replay(env, robot, script, base)
     assert not st.success
     assert not st.stages["grasped"]
     assert st.failure in ("timeout", "collision")
@@ -127,13 +121,7 @@ def test_a_gripper_closed_away_from_the_can_grasps_nothing(robot, script, env):
 def test_driving_into_the_table_is_a_collision(robot, script, env):
     grasp = next(i for i, s in enumerate(script.segments) if s.kind == "contact")
     base = _shifted_base(script, 0.45, grasp)  # 45 cm on: the base runs into the dining table
-    st = run_episode(
-        env,
-        script_replay(robot, base, script.joints, script.grippers),
-        _start(script),
-        None,
-        script.joints[0],
-    )
+    st = _replay(env, robot, script, base)
     assert st.failure == "collision", st
     assert "in dining_table" in st.detail and "inside the scene" in st.detail
 
@@ -229,26 +217,10 @@ def test_odometry_is_reported_in_the_map_frame(robot, script, layout):
 def test_a_planned_trajectory_replays_from_its_own_placement(robot, layout, script, env):
     from services.demo.sim.script_task import script_source_task
     from services.evaluation.harness import replay_trajectory
-    from services.planning.trajectory import Trajectory, TrajectorySegment
 
     source = script_source_task(script, layout, robot, "drop_trash")
-    objects = {CAN: script.object_poses[CAN], BIN: script.object_poses[BIN]}
-    n = script.n_frames
-    traj = Trajectory(
-        robot.id,
-        "sim_layout/0",
-        FPS,
-        0,
-        list(robot.joint_names),
-        script.base,
-        script.joints,
-        dict(script.grippers),
-        objects,
-        {k: np.zeros(n, dtype=bool) for k in objects},
-        {},
-        [TrajectorySegment("navigation", 0, n, "all")],
-        placement={str(k): objects[c.object][0].tolist() for k, c in enumerate(source.contacts)},
-    )
+    traj = script_trajectory(robot, script, segments=True)
+    traj.placement = {str(k): traj.objects[c.object][0].tolist() for k, c in enumerate(source.contacts)}
     assert replay_trajectory(env, traj, source).success
     # must fail: the same motion with the can 20 cm away closes the hand on air
     traj.objects[CAN] = traj.objects[CAN].copy()

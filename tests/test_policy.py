@@ -18,10 +18,10 @@ from services.evaluation.harness import eval_configurations
 from services.geometry.transforms import yaw_pose
 from services.packaging.dataset import write_state_dataset
 from services.packaging.episodes import environment_names, environment_state
-from services.planning.trajectory import Trajectory
 from services.policy.chunking import ChunkingPolicy, PolicyConfig, train_policy, training_arrays
 from services.policy.data import EpisodeArrays, PolicyDataError, PolicyDataset, load_episodes
 from services.robots.model import load_robot
+from tests.drop_trash_sim import script_trajectory
 
 FPS = 10.0
 
@@ -43,21 +43,7 @@ def script(robot, layout):
 
 @pytest.fixture(scope="module")
 def demo_trajectory(robot, script):
-    objects = {CAN: script.object_poses[CAN], BIN: script.object_poses[BIN]}
-    return Trajectory(
-        robot.id,
-        "sim_layout/0",
-        FPS,
-        0,
-        list(robot.joint_names),
-        script.base,
-        script.joints,
-        dict(script.grippers),
-        objects,
-        {k: np.zeros(script.n_frames, dtype=bool) for k in objects},
-        {},
-        [],
-    )
+    return script_trajectory(robot, script)
 
 
 def test_environment_state_is_the_objects_in_the_base_frame():
