@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.planning.base_path import plan_base_path, retime_base_path
-from services.planning.body_path import BodyChecker, BodyDiscs, BodyPathConfig, plan_body_path
+from services.planning.body_path import BodyChecker, BodyDiscs, BodyPathConfig, disc_clearance, plan_body_path
 from services.planning.occupancy import OccupancyGrid2D, PlanningInputError, _clearance
 
 RES = 0.05
@@ -152,3 +152,48 @@ def test_turning_joints_discs_hold_the_head_at_any_pan_and_tilt() -> None:
             at = body_discs(robot, data, j, 0.27, margin_m=0.0)
             for c, r in zip(at.centres, at.radii, strict=True):
                 assert (np.linalg.norm(plain.centres - c, axis=1) + r <= plain.radii + 1e-9).any()
+
+
+def _motion_free_numpy(chk: BodyChecker, xy: np.ndarray, yaw: np.ndarray, radii: np.ndarray) -> bool:
+    """The motion test written out over arrays: end zones need the footprint, other poses every disc."""
+    near = np.zeros(len(xy), dtype=bool)
+    if len(chk.ends) and chk.near_ends > 0:
+        near = np.linalg.norm(xy[:, None] - chk.ends[None], axis=2).min(axis=1) <= chk.near_ends
+    if not np.all(chk.grid.clearance_at(xy[near]) >= chk.footprint):
+        return False
+    far = ~near
+    return bool(np.all(disc_clearance(chk.grid, chk.c, xy[far], yaw[far]) >= radii[None]))
+
+
+def test_the_compiled_motion_test_agrees_with_the_disc_clearances() -> None:
+    """Drives, turns and poses on a cluttered grid (with end zones, and leaving the grid) against the same
+    test over numpy arrays; a blocked cell on one drive's line is caught."""
+    rng = np.random.default_rng(3)
+    blocked = rng.random((60, 120)) < 0.0015
+    grid = _grid(blocked)
+    ends = (np.array([1.0, 1.0]), np.array([5.0, 2.0]))
+    chk = BodyChecker(grid, BODY, math.radians(6.0), ends, near_ends_m=0.4)
+    outcomes = []
+    for _ in range(1500):
+        a = rng.uniform([-0.3, -0.3], [6.3, 3.3])
+        b = a + rng.normal(0.0, 0.5, 2)
+        y0, y1 = rng.uniform(-4.0, 4.0, 2)
+        n = max(2, math.ceil(float(np.hypot(*(b - a))) / (0.5 * RES)) + 1)
+        s = np.linspace(0.0, 1.0, n)[:, None]
+        heading = math.atan2(b[1] - a[1], b[0] - a[0])
+        want = _motion_free_numpy(chk, a[None] + s * (b - a)[None], np.full(n, heading), chk.r)
+        assert chk.drive_free(a, b) == want
+        dyaw = (y1 - y0 + math.pi) % (2 * math.pi) - math.pi
+        m = max(2, math.ceil(abs(dyaw) / chk.turn_step) + 1)
+        yaws = y0 + np.linspace(0.0, dyaw, m)
+        assert chk.turn_free(a, y0, y1) == _motion_free_numpy(chk, np.repeat(a[None], m, 0), yaws, chk.r_turn)
+        assert chk.pose_free(a, y0) == _motion_free_numpy(chk, a[None], np.array([y0]), chk.r)
+        outcomes.append(want)
+    assert 0.2 < np.mean(outcomes) < 0.8  # both answers are exercised
+    # one blocked cell on an open drive's line, away from the end zones
+    open_grid = _grid(np.zeros((60, 120), dtype=bool))
+    a, b = np.array([2.0, 1.5]), np.array([4.0, 1.5])
+    assert BodyChecker(open_grid, BODY, math.radians(6.0)).drive_free(a, b)
+    blocked = np.zeros((60, 120), dtype=bool)
+    blocked[int(1.5 / RES), int(3.0 / RES)] = True
+    assert not BodyChecker(_grid(blocked), BODY, math.radians(6.0)).drive_free(a, b)

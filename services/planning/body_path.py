@@ -32,8 +32,8 @@ valid when the turn at ``n`` (from the heading it arrived with) to the edge head
 free; goal-tree edges are the same motions driven toward the goal (the turn at the parent is into its
 own outgoing heading, the goal yaw at the root). Trees connect with the same tests, then a greedy
 shortcut keeps the polyline valid (a jump ``i -> j`` is taken only with the turn at ``j`` into its
-next edge free). Deterministic for a seed. Numpy, no OMPL: the edge test depends on the path's own
-headings, which a state validity checker cannot see.
+next edge free). Deterministic for a seed. Numpy and one compiled motion test (numba), no OMPL: the
+edge test depends on the path's own headings, which a state validity checker cannot see.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -162,6 +163,63 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+@numba.njit(cache=True, nogil=True)
+def _motion_free(
+    clearance: FloatArray,
+    x0: float,
+    y0: float,
+    cell: float,
+    cx: FloatArray,
+    cy: FloatArray,
+    radii: FloatArray,
+    ends: FloatArray,
+    near_ends: float,
+    footprint: float,
+    ax: float,
+    ay: float,
+    bx: float,
+    by: float,
+    yaw0: float,
+    dyaw: float,
+    n: int,
+) -> bool:
+    """Whether ``n`` poses from ``(ax, ay, yaw0)`` to ``(bx, by, yaw0 + dyaw)``, spaced as ``np.linspace``
+    spaces them (the last one exact), are free: a pose within ``near_ends`` of an end needs only the
+    footprint's clearance at the base, any other every disc's (world centre ``p + R(yaw) c_k``) clearance
+    of at least ``radii[k]``. Outside the grid the clearance is 0. The planners' innermost loop, compiled:
+    one motion test of a few dozen poses and discs, which numpy spends on array overhead."""
+    h, w = clearance.shape
+    dx, dy = bx - ax, by - ay
+    step = 1.0 / (n - 1) if n > 1 else 0.0
+    ystep = dyaw / (n - 1) if n > 1 else 0.0
+    for i in range(n):
+        if i == n - 1 and n > 1:
+            x, y, yaw = ax + dx, ay + dy, yaw0 + dyaw
+        else:
+            x, y, yaw = ax + (i * step) * dx, ay + (i * step) * dy, yaw0 + i * ystep
+        near = False
+        if near_ends > 0.0:
+            for e in range(ends.shape[0]):
+                if math.sqrt((x - ends[e, 0]) ** 2 + (y - ends[e, 1]) ** 2) <= near_ends:
+                    near = True
+                    break
+        if near:
+            col = int(math.floor((x - x0) / cell))
+            row = int(math.floor((y - y0) / cell))
+            c = clearance[row, col] if 0 <= row < h and 0 <= col < w else 0.0
+            if c < footprint:
+                return False
+            continue
+        cos, sin = math.cos(yaw), math.sin(yaw)
+        for k in range(cx.shape[0]):
+            col = int(math.floor((x + cos * cx[k] - sin * cy[k] - x0) / cell))
+            row = int(math.floor((y + sin * cx[k] + cos * cy[k] - y0) / cell))
+            c = clearance[row, col] if 0 <= row < h and 0 <= col < w else 0.0
+            if c < radii[k]:
+                return False
+    return True
+
+
 class BodyChecker:
     """Pose, drive and turn tests of one body on one grid (module docstring)."""
 
@@ -181,21 +239,38 @@ class BodyChecker:
         self.r_turn = self.r + np.linalg.norm(self.c, axis=1) * math.sin(0.5 * self.turn_step)
         self.ends = np.asarray(ends, float).reshape(-1, 2)
         self.near_ends = float(near_ends_m)
+        self._clearance = np.ascontiguousarray(grid.clearance_m, dtype=np.float64)
+        self._cx, self._cy = np.ascontiguousarray(self.c[:, 0]), np.ascontiguousarray(self.c[:, 1])
 
-    def _free(self, xy: FloatArray, yaw: FloatArray, radii: FloatArray) -> bool:
-        if len(self.ends) and self.near_ends > 0:
-            d = np.linalg.norm(xy[:, None, :] - self.ends[None], axis=2).min(axis=1)
-            near = d <= self.near_ends
-            if near.any():
-                if not bool(np.all(self.grid.clearance_at(xy[near]) >= self.footprint)):
-                    return False
-                xy, yaw = xy[~near], yaw[~near]
-                if len(xy) == 0:
-                    return True
-        return bool(np.all(disc_clearance(self.grid, self.c, xy, yaw) >= radii[None]))
+    def _motion(
+        self, a: FloatArray, b: FloatArray, yaw0: float, dyaw: float, n: int, radii: FloatArray
+    ) -> bool:
+        x0, y0 = self.grid.origin_xy
+        return bool(
+            _motion_free(
+                self._clearance,
+                float(x0),
+                float(y0),
+                float(self.grid.resolution_m),
+                self._cx,
+                self._cy,
+                radii,
+                self.ends,
+                self.near_ends,
+                self.footprint,
+                float(a[0]),
+                float(a[1]),
+                float(b[0]),
+                float(b[1]),
+                float(yaw0),
+                float(dyaw),
+                int(n),
+            )
+        )
 
     def pose_free(self, xy: FloatArray, yaw: float) -> bool:
-        return self._free(np.asarray(xy, float).reshape(1, 2), np.array([yaw]), self.r)
+        p = np.asarray(xy, float).reshape(2)
+        return self._motion(p, p, yaw, 0.0, 1, self.r)
 
     def drive_free(self, a: FloatArray, b: FloatArray) -> bool:
         """The drive ``a -> b`` at its own heading (``a`` and ``b`` included)."""
@@ -204,15 +279,14 @@ class BodyChecker:
         if length < 1e-9:
             return True
         n = max(2, math.ceil(length / (0.5 * self.grid.resolution_m)) + 1)
-        s = np.linspace(0.0, 1.0, n)[:, None]
-        return self._free(a[None] + s * d[None], np.full(n, math.atan2(d[1], d[0])), self.r)
+        return self._motion(a, b, math.atan2(d[1], d[0]), 0.0, n, self.r)
 
     def turn_free(self, xy: FloatArray, yaw0: float, yaw1: float) -> bool:
         """The shortest rotation from ``yaw0`` to ``yaw1`` in place at ``xy``."""
         dyaw = _wrap(yaw1 - yaw0)
         n = max(2, math.ceil(abs(dyaw) / self.turn_step) + 1)
-        yaws = yaw0 + np.linspace(0.0, dyaw, n)
-        return self._free(np.repeat(np.asarray(xy, float).reshape(1, 2), n, axis=0), yaws, self.r_turn)
+        p = np.asarray(xy, float).reshape(2)
+        return self._motion(p, p, yaw0, dyaw, n, self.r_turn)
 
 
 def _heading(a: FloatArray, b: FloatArray, fallback: float) -> float:
@@ -226,18 +300,24 @@ class _Tree:
 
     def __init__(self, root: FloatArray, heading: float):
         self.xy = [np.asarray(root, float)]
+        self._xy = np.empty((64, 2))  # the nodes' xy as one array, grown by doubling, for nearest()
+        self._xy[0] = self.xy[0]
         self.parent = [-1]
         self.heading = [float(heading)]
 
     def nearest(self, p: FloatArray) -> int:
-        d = np.linalg.norm(np.asarray(self.xy) - p[None], axis=1)
-        return int(np.argmin(d))
+        d = self._xy[: len(self.xy)] - p[None]
+        return int(np.argmin(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]))
 
     def add(self, xy: FloatArray, parent: int, heading: float) -> int:
+        n = len(self.xy)
+        if n == len(self._xy):
+            self._xy = np.concatenate([self._xy, np.empty_like(self._xy)])
+        self._xy[n] = xy
         self.xy.append(np.asarray(xy, float))
         self.parent.append(parent)
         self.heading.append(float(heading))
-        return len(self.xy) - 1
+        return n
 
     def branch(self, i: int) -> list[FloatArray]:
         out = []
