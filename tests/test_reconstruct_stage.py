@@ -9,28 +9,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from rich.console import Console
 
 from services.demo.sim.record import load_ground_truth
 from services.reconstruction.completion import planning_meshes
 from services.reconstruction.metrics import mesh_surface_distance
 from services.reconstruction.object_metrics import object_pose_errors
 from services.rendering.splat_ply import read_splats_ply
-from services.spec import ReconstructionSpec, ScenesSpec, TaskSpec
-from wanda.local_run import run_job
 
 
 @pytest.fixture(scope="module")
-def reconstructed(recorded_demo: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> dict:
-    bundle_dir, _ = recorded_demo
-    out = tmp_path_factory.mktemp("reconstruct_run")
-    spec = TaskSpec(
-        stop_after="reconstruct",
-        scenes=ScenesSpec(source=True, sim_layouts=[1]),
-        reconstruction=ReconstructionSpec(frame_stride=6, held_out_views=3, splat_spacing_m=0.015),
-    )
-    view = run_job(bundle_dir, spec.model_dump(mode="json"), out, console=Console(quiet=True))
-    return {"view": view, "out": out}
+def reconstructed(planned_job: dict) -> dict:
+    """The session's planned job (``conftest.planned_job``): its ingest and reconstruct stages ran with this
+    module's spec (``frame_stride=6, held_out_views=3, splat_spacing_m=0.015``; the source world and sim
+    layout 1), so the reconstruction the later stages planned in is the one checked here, made once."""
+    spec = planned_job["view"]["spec"]
+    assert spec["reconstruction"]["frame_stride"] == 6 and spec["reconstruction"]["held_out_views"] == 3
+    assert spec["reconstruction"]["splat_spacing_m"] == 0.015 and spec["scenes"]["sim_layouts"] == [1]
+    return planned_job
 
 
 def _artifact(reconstructed: dict, name: str, shard: int = 0) -> Path:
@@ -45,7 +40,7 @@ def _artifact(reconstructed: dict, name: str, shard: int = 0) -> Path:
 def test_job_runs_ingest_then_reconstruct(reconstructed: dict) -> None:
     view = reconstructed["view"]
     assert view["status"] == "succeeded", view.get("failures")
-    assert [s["name"] for s in view["stages"]] == ["ingest", "reconstruct"]
+    assert [s["name"] for s in view["stages"]][:2] == ["ingest", "reconstruct"]
     names = {a["name"] for a in view["artifacts"] if a["stage"] == "reconstruct" and not a["shard"]}
     assert {"scene_mesh.ply", "splats.ply", "camera_poses.npz", "report.json", "comparison.png"} <= names
     assert {"objects.json", "object_tracks.npz", "object_tracks.png"} <= names
