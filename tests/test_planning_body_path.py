@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from services.planning.base_path import plan_base_path, retime_base_path
-from services.planning.body_path import BodyChecker, BodyDiscs, BodyPathConfig, disc_clearance, plan_body_path
+from services.planning.body_path import (
+    BodyChecker,
+    BodyDiscs,
+    BodyPathConfig,
+    body_discs,
+    disc_clearance,
+    plan_body_path,
+)
 from services.planning.occupancy import OccupancyGrid2D, PlanningInputError, _clearance
 
 RES = 0.05
@@ -197,3 +204,31 @@ def test_the_compiled_motion_test_agrees_with_the_disc_clearances() -> None:
     blocked = np.zeros((60, 120), dtype=bool)
     blocked[int(1.5 / RES), int(3.0 / RES)] = True
     assert not BodyChecker(_grid(blocked), BODY, math.radians(6.0)).drive_free(a, b)
+
+
+@pytest.mark.parametrize("robot_id", ["tiago_dual", "pr2", "tiago_pro"])
+def test_body_discs_hold_every_collision_vertex_of_the_driving_posture(robot_id: str) -> None:
+    """The grid shortcut is exact only if the discs cover the body's floor shadow: every collision mesh
+    vertex (and primitive corner) in the navigation posture lies in some disc; with a margin below zero
+    (the discs shrunk by 2 cm) some vertex of the outermost geometry falls outside."""
+    import pinocchio as pin
+
+    from services.reconstruction.unobserved import _geometry_points
+    from services.robots.model import load_robot
+
+    robot = load_robot(robot_id)
+    data = robot.new_data()
+    joints = robot.navigation_joints()
+    discs = body_discs(robot, data, joints, 0.3, margin_m=0.0)
+    gm = robot.collision_model
+    gd = pin.GeometryData(gm)
+    pin.updateGeometryPlacements(robot.model, data, gm, gd, robot.q((0.0, 0.0, 0.0), joints))
+    outside = 0.0
+    for g, M in zip(gm.geometryObjects, gd.oMg, strict=True):
+        pts = _geometry_points(g.geometry)
+        assert pts is not None, g.name
+        xy = (pts @ np.asarray(M.rotation).T + np.asarray(M.translation))[:, :2]
+        d = np.linalg.norm(xy[:, None] - discs.centres[None], axis=2) - discs.radii[None]
+        assert float(d.min(axis=1).max()) <= 1e-9, g.name
+        outside = max(outside, float((d + 0.02).min(axis=1).max()))
+    assert outside > 0.0
