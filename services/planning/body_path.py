@@ -299,22 +299,21 @@ class _Tree:
     for the goal tree; ``in``: the one it arrived with, for the start tree)."""
 
     def __init__(self, root: FloatArray, heading: float):
-        self.xy = [np.asarray(root, float)]
-        self._xy = np.empty((64, 2))  # the nodes' xy as one array, grown by doubling, for nearest()
-        self._xy[0] = self.xy[0]
+        # node i's xy is row i (rows past the node count are unused capacity, grown by doubling)
+        self.xy = np.empty((64, 2))
+        self.xy[0] = root
         self.parent = [-1]
         self.heading = [float(heading)]
 
     def nearest(self, p: FloatArray) -> int:
-        d = self._xy[: len(self.xy)] - p[None]
+        d = self.xy[: len(self.parent)] - p[None]
         return int(np.argmin(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]))
 
     def add(self, xy: FloatArray, parent: int, heading: float) -> int:
-        n = len(self.xy)
-        if n == len(self._xy):
-            self._xy = np.concatenate([self._xy, np.empty_like(self._xy)])
-        self._xy[n] = xy
-        self.xy.append(np.asarray(xy, float))
+        n = len(self.parent)
+        if n == len(self.xy):
+            self.xy = np.concatenate([self.xy, np.empty_like(self.xy)])
+        self.xy[n] = xy
         self.parent.append(parent)
         self.heading.append(float(heading))
         return n
@@ -322,7 +321,7 @@ class _Tree:
     def branch(self, i: int) -> list[FloatArray]:
         out = []
         while i >= 0:
-            out.append(self.xy[i])
+            out.append(self.xy[i].copy())
             i = self.parent[i]
         return out
 
