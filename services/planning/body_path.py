@@ -240,18 +240,19 @@ class BodyChecker:
         self.ends = np.asarray(ends, float).reshape(-1, 2)
         self.near_ends = float(near_ends_m)
         self._clearance = np.ascontiguousarray(grid.clearance_m, dtype=np.float64)
+        self._x0, self._y0 = (float(v) for v in grid.origin_xy)
+        self._cell = float(grid.resolution_m)
         self._cx, self._cy = np.ascontiguousarray(self.c[:, 0]), np.ascontiguousarray(self.c[:, 1])
 
     def _motion(
         self, a: FloatArray, b: FloatArray, yaw0: float, dyaw: float, n: int, radii: FloatArray
     ) -> bool:
-        x0, y0 = self.grid.origin_xy
         return bool(
             _motion_free(
                 self._clearance,
-                float(x0),
-                float(y0),
-                float(self.grid.resolution_m),
+                self._x0,
+                self._y0,
+                self._cell,
                 self._cx,
                 self._cy,
                 radii,
